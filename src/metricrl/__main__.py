@@ -1,0 +1,5 @@
+import sys
+
+from metricrl.cli import main
+
+sys.exit(main())
