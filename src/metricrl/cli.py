@@ -1,14 +1,139 @@
-"""Command line entry point: `metricrl <command> [key=value ...]`."""
+"""Command line: `metricrl <command> [key=value ...]`.
+
+    metricrl train agent=simsr task=walker/walk obs=state distraction=gaussian noise_std=8 seed=1 out=runs/x
+    metricrl presets            # the method presets (agent=...)
+    metricrl tasks              # the task table
+    metricrl config             # every config key with its default
+    metricrl sweep <name|file.yaml> [overrides] launcher=local|slurm|ray [dry_run=true]
+    metricrl report <run dirs...> --out <dir>
+    metricrl demo [out=demo_out]  # the README's main job
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import sys
+
+USAGE = __doc__
+
+
+def _setup_logging(quiet: bool = False) -> None:
+    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
+                        format="[%(asctime)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
+
+
+def cmd_train(args: list[str]) -> int:
+    from metricrl.training.config import ConfigError, build_config, parse_overrides
+
+    if any(a in ("-h", "--help") for a in args):
+        print(TRAIN_HELP)
+        print(_config_table())
+        return 0
+    try:
+        cfg = build_config(parse_overrides(args))
+    except ConfigError as e:
+        print(f"metricrl train: {e}", file=sys.stderr)
+        return 2
+    _setup_logging(cfg.quiet)
+    from metricrl.training.trainer import DivergenceError, Preempted, train
+
+    try:
+        run_dir = train(cfg)
+    except ConfigError as e:
+        print(f"metricrl train: {e}", file=sys.stderr)
+        return 2
+    except Preempted as e:
+        print(f"metricrl train: {e}", file=sys.stderr)
+        return 143
+    except DivergenceError as e:
+        print(f"metricrl train: diverged: {e}", file=sys.stderr)
+        return 3
+    print(f"run finished: {run_dir}")
+    return 0
+
+
+TRAIN_HELP = """usage: metricrl train [key=value ...]
+
+Runs (or resumes, when out= already holds a checkpoint of the same config) one experiment.
+  agent=<preset>            method preset, see `metricrl presets`; agent.<field>=<v> overrides a field
+  task=<domain/task>        see `metricrl tasks`
+  obs=state|pixels   distraction=<setting>   seed=<n>   steps=<transitions>   out=<dir>
+Keys (default):"""
+
+
+def _config_table() -> str:
+    from metricrl.training.config import TrainConfig
+
+    lines = []
+    for f in dataclasses.fields(TrainConfig):
+        default = getattr(TrainConfig(), f.name)
+        lines.append(f"  {f.name:<20} {default!r}")
+    return "\n".join(lines)
+
+
+def cmd_presets(args: list[str]) -> int:
+    from metricrl.agents import list_presets
+
+    presets = list_presets()
+    width = max(len(n) for n in presets)
+    for name, desc in presets.items():
+        print(f"{name:<{width}}  {desc}")
+    return 0
+
+
+def cmd_tasks(args: list[str]) -> int:
+    from metricrl.envs import PIXEL_TASKS, STATE_TASKS, get_task
+
+    print(f"{'task':<26} {'action_repeat':>13} {'state':>6} {'pixels':>7}")
+    for name in sorted(set(STATE_TASKS) | set(PIXEL_TASKS)):
+        t = get_task(name)
+        print(f"{name:<26} {t.action_repeat:>13} {'yes' if name in STATE_TASKS else '':>6} "
+              f"{'yes' if name in PIXEL_TASKS else '':>7}")
+    return 0
+
+
+def cmd_demo(args: list[str]) -> int:
+    from metricrl.demo import main as demo_main
+
+    _setup_logging(quiet=True)
+    return demo_main(args)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    print("metricrl: commands arrive with the training runner", file=sys.stderr)
-    return 0
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "train":
+        return cmd_train(rest)
+    if cmd == "presets":
+        return cmd_presets(rest)
+    if cmd == "tasks":
+        return cmd_tasks(rest)
+    if cmd == "config":
+        print(_config_table())
+        return 0
+    if cmd == "sweep":
+        from metricrl.experiments.sweeps import main_sweep
+
+        return main_sweep(rest)
+    if cmd == "report":
+        from metricrl.experiments.report import main_report
+
+        return main_report(rest)
+    if cmd == "demo":
+        return cmd_demo(rest)
+    if cmd == "envdemo":
+        from metricrl.envs.demo import write_gallery
+
+        out = rest[0] if rest else "demo_out/gallery"
+        for p in write_gallery(out_dir=out):
+            print(p)
+        return 0
+    print(f"metricrl: unknown command {cmd!r}\n{USAGE}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -1,0 +1,294 @@
+"""The run configuration: one flat, typed schema; `key=value` overrides always win over presets.
+
+`agent=<preset>` picks a method preset (metricrl.agents); `agent.<field>=<value>` overrides one of its
+fields. Everything else is a top-level key of `TrainConfig`. Unknown keys and bad values fail before any
+environment is built, with a message naming the key and the valid choices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+OBS_TYPES = ("state", "pixels")
+DEVICES = ("auto", "cpu", "cuda")
+
+# Keys that may differ between the original command and a resume of the same run directory.
+RUNTIME_KEYS = frozenset(
+    {"steps", "out", "device", "threads", "quiet", "tensorboard", "wandb", "wandb_project",
+     "checkpoint_minutes", "log_every", "progress"}
+)
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of one training run (defaults: the paper's protocol, reference-facts §2, §8)."""
+
+    agent: dict = field(default_factory=lambda: {"name": "sac"})
+    task: str = "cheetah/run"
+    obs: str = "state"
+    distraction: str = "gaussian"
+    # environment settings (metricrl.envs)
+    noise_dim: int = 32
+    noise_std: float = 1.0
+    noise_mean: float = 0.0
+    proj_std: float = 1.0
+    media_dir: str | None = None
+    media_eval_dir: str | None = None
+    num_frames: int = 1000
+    pixel_noise_std: float = 1.0
+    action_repeat: int | None = None  # None: the paper's per-task table (decisions #2)
+    render_quality: str = "fast"
+    max_episode_steps: int | None = None  # None: 1000 control steps; smaller only for tests/demos
+    # protocol
+    seed: int = 1
+    steps: int = 2_500_000  # agent transitions summed over parallel envs (decisions #1)
+    num_envs: int = 10
+    replay_capacity: int = 1_000_000
+    batch_size: int = 128
+    init_steps: int = 1000  # random warm-up transitions
+    init_updates: int = 1000  # one burst of updates after the warm-up (decisions #16)
+    replay_ratio: float = 0.2  # gradient updates per transition
+    eval_every: int | None = None  # transitions; None: every 50 training episodes (the reference)
+    eval_episodes: int = 10  # one episode per parallel eval env
+    eval_at_start: bool = False
+    df: bool = True  # compute the denoising factor where the setting has a distraction
+    df_k: int = 16  # positives and negatives per anchor
+    df_max_anchors: int | None = None  # None: every eval observation is an anchor (the paper)
+    window: list | None = None  # reporting window [lo, hi]; None: paper's or the last 5% of the budget
+    # runtime
+    out: str | None = None
+    device: str = "auto"
+    threads: int = 0  # 0: auto
+    checkpoint_minutes: float = 30.0
+    log_every: int = 5000  # transitions between train.csv rows
+    quiet: bool = False
+    progress: bool = True
+    tensorboard: bool = False
+    wandb: bool = False
+    wandb_project: str = "metricrl"
+
+
+class ConfigError(ValueError):
+    """A bad key or value in the run configuration."""
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in fields(TrainConfig)]
+
+
+def _suggest(name: str, choices) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=3)
+    return f" Did you mean {', '.join(close)}?" if close else ""
+
+
+def _parse_value(text: str) -> Any:
+    """YAML scalars: `8` -> int, `0.2` -> float, `true` -> bool, `null` -> None, `[1,2]` -> list."""
+    try:
+        return yaml.safe_load(text) if text != "" else ""
+    except yaml.YAMLError:
+        return text
+
+
+def parse_overrides(args: list[str]) -> dict[str, Any]:
+    """`["agent=dbc", "agent.lambda_M=0.3", "seed=2"]` -> nested dict of overrides."""
+    out: dict[str, Any] = {}
+    for arg in args:
+        if "=" not in arg:
+            raise ConfigError(f"expected key=value, got {arg!r} (e.g. task=cheetah/run)")
+        key, _, text = arg.partition("=")
+        key = key.strip().lstrip("+")
+        value = _parse_value(text)
+        if key == "agent":
+            out.setdefault("agent", {})["name"] = str(value)
+        elif key.startswith("agent."):
+            out.setdefault("agent", {})[key[len("agent."):]] = value
+        else:
+            out[key] = value
+    return out
+
+
+def _coerce(name: str, value: Any) -> Any:
+    default = getattr(TrainConfig(), name)
+    ftype = {f.name: f.type for f in fields(TrainConfig)}[name]
+    if value is None:
+        if "None" in str(ftype):
+            return None
+        raise ConfigError(f"{name} may not be null (default {default!r})")
+    if isinstance(default, bool) or ftype == "bool":
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+    if ftype.startswith("int"):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return value
+    if ftype.startswith("float"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if ftype.startswith("list"):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name} must be a list like [lo,hi], got {value!r}")
+        return list(value)
+    if ftype.startswith("str"):
+        return str(value)
+    return value
+
+
+def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | None = None) -> TrainConfig:
+    """Apply overrides (as from `parse_overrides`) to the defaults and validate everything."""
+    cfg = dataclasses.replace(base) if base is not None else TrainConfig()
+    cfg.agent = dict(cfg.agent)
+    names = _field_names()
+    for key, value in (overrides or {}).items():
+        if key == "agent":
+            if isinstance(value, str):
+                value = {"name": value}
+            if "name" in value and value["name"] != cfg.agent.get("name"):
+                cfg.agent = {"name": value["name"]}
+            cfg.agent.update(value)
+            continue
+        if key not in names:
+            raise ConfigError(f"unknown config key {key!r}.{_suggest(key, names)} "
+                              f"Valid keys: {', '.join(names)} (and agent.<field>)")
+        setattr(cfg, key, _coerce(key, value))
+    validate(cfg)
+    return cfg
+
+
+def resolve_agent_spec(cfg: TrainConfig):
+    """The MethodSpec of this run: the named preset with the `agent.*` overrides applied."""
+    from metricrl.agents import get_preset
+
+    agent = dict(cfg.agent)
+    name = agent.pop("name", None)
+    if not name:
+        raise ConfigError("agent is missing: pass agent=<preset> (see `metricrl presets`)")
+    spec = get_preset(name)
+    agent = {k: v for k, v in agent.items() if k not in ("name",)}
+    if agent:
+        spec = spec.replace(**agent)
+    return spec
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Cheap checks of every value; raises ConfigError naming the key and its valid choices."""
+    from metricrl.envs import get_task
+
+    if cfg.obs not in OBS_TYPES:
+        raise ConfigError(f"obs={cfg.obs!r} is not valid; choose one of {', '.join(OBS_TYPES)}")
+    if cfg.device not in DEVICES and not cfg.device.startswith("cuda:"):
+        raise ConfigError(f"device={cfg.device!r} is not valid; choose one of {', '.join(DEVICES)}")
+    if cfg.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device={cfg.device} but no CUDA device is available; use device=cpu or auto")
+    try:
+        get_task(cfg.task)
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"task: {e}") from None
+    _validate_distraction(cfg)
+    positive = ["steps", "num_envs", "replay_capacity", "batch_size", "eval_episodes", "df_k", "num_frames"]
+    for key in positive:
+        if getattr(cfg, key) <= 0:
+            raise ConfigError(f"{key} must be positive, got {getattr(cfg, key)}")
+    for key in ("init_steps", "init_updates", "threads", "noise_dim"):
+        if getattr(cfg, key) < 0:
+            raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
+    if cfg.replay_ratio < 0:
+        raise ConfigError(f"replay_ratio must be >= 0, got {cfg.replay_ratio}")
+    if cfg.batch_size > cfg.replay_capacity:
+        raise ConfigError("batch_size is larger than replay_capacity")
+    if cfg.init_steps < cfg.batch_size and cfg.init_steps < cfg.steps:
+        raise ConfigError(f"init_steps={cfg.init_steps} must be at least batch_size={cfg.batch_size} "
+                          "so that the first update has a full batch")
+    if cfg.eval_every is not None and cfg.eval_every <= 0:
+        raise ConfigError(f"eval_every must be positive or null, got {cfg.eval_every}")
+    if cfg.window is not None and (len(cfg.window) != 2 or cfg.window[0] > cfg.window[1]):
+        raise ConfigError(f"window must be [lo, hi] with lo <= hi, got {cfg.window}")
+    if cfg.action_repeat is not None and cfg.action_repeat <= 0:
+        raise ConfigError(f"action_repeat must be positive, got {cfg.action_repeat}")
+    for key in ("media_dir", "media_eval_dir"):
+        path = getattr(cfg, key)
+        if path is not None and not Path(os.path.expanduser(path)).is_dir():
+            raise ConfigError(f"{key}={path!r} is not a folder; pass a folder of clips or images "
+                              f"(mp4/avi/webm/jpg/png), or leave it unset for the offline default")
+    resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
+
+
+def _validate_distraction(cfg: TrainConfig) -> None:
+    from metricrl import envs
+
+    valid = getattr(envs, "STATE_DISTRACTIONS" if cfg.obs == "state" else "PIXEL_DISTRACTIONS", None)
+    if valid is not None and cfg.distraction not in valid:
+        other = getattr(envs, "PIXEL_DISTRACTIONS" if cfg.obs == "state" else "STATE_DISTRACTIONS", ())
+        hint = f" ({cfg.distraction!r} is a {'pixel' if cfg.obs == 'state' else 'state'} setting)" \
+            if cfg.distraction in other else _suggest(cfg.distraction, valid)
+        raise ConfigError(f"distraction={cfg.distraction!r} is not valid for obs={cfg.obs}{hint}; "
+                          f"choose one of {', '.join(valid)}")
+
+
+def env_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """The keyword settings passed to metricrl.envs.make_vector for this run."""
+    settings = dict(
+        noise_dim=cfg.noise_dim, noise_std=cfg.noise_std, noise_mean=cfg.noise_mean, proj_std=cfg.proj_std,
+        projection_seed=cfg.seed, media_dir=cfg.media_dir, media_eval_dir=cfg.media_eval_dir,
+        num_frames=cfg.num_frames, pixel_noise_std=cfg.pixel_noise_std, render_quality=cfg.render_quality,
+    )
+    if cfg.action_repeat is not None:
+        settings["action_repeat"] = cfg.action_repeat
+    if cfg.max_episode_steps is not None:
+        settings["max_episode_steps"] = cfg.max_episode_steps
+    return settings
+
+
+def to_dict(cfg: TrainConfig, spec=None) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    if spec is not None:
+        d["agent"] = {"name": cfg.agent["name"], **dataclasses.asdict(spec)}
+        d["agent"].pop("name", None)
+        d["agent"] = {"name": cfg.agent["name"], **d["agent"]}
+    return d
+
+
+def save_yaml(d: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(yaml.safe_dump(d, sort_keys=False))
+    os.replace(tmp, path)
+
+
+def load_yaml(path: Path) -> dict:
+    return yaml.safe_load(Path(path).read_text())
+
+
+def default_out(cfg: TrainConfig) -> str:
+    """runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash of the other settings>."""
+    d = dataclasses.asdict(cfg)
+    for k in RUNTIME_KEYS | {"seed", "task", "obs", "distraction"}:
+        d.pop(k, None)
+    digest = hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    task = cfg.task.replace("/", "-")
+    return str(Path("runs") / task / f"{cfg.obs}-{cfg.distraction}" / cfg.agent["name"] / f"seed_{cfg.seed}-{digest}")
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+    """Keys (outside RUNTIME_KEYS) whose values differ between two resolved configs."""
+    diffs = []
+    for key in sorted(set(old) | set(new)):
+        if key in RUNTIME_KEYS:
+            continue
+        if old.get(key) != new.get(key):
+            diffs.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
+    return diffs

@@ -1,0 +1,157 @@
+"""Metric sinks: CSV files in the run directory (always), TensorBoard and Weights & Biases (optional).
+
+Nothing here needs a network. W&B runs in offline mode unless the user configured otherwise, in a
+background thread behind a bounded queue, so a hung or crashing W&B never blocks or fails a run.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import queue
+import threading
+from pathlib import Path
+
+log = logging.getLogger("metricrl")
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "" if math.isnan(v) else repr(v)
+    return str(v)
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header (given, or taken from the first row)."""
+
+    def __init__(self, path: Path, columns: list[str] | None = None):
+        self.path = Path(path)
+        self.columns = list(columns) if columns else None
+        self.rows = 0
+        if self.path.exists():
+            with self.path.open(newline="") as f:
+                reader = csv.reader(f)
+                header = next(reader, None)
+                self.rows = sum(1 for _ in reader)
+            if header:
+                self.columns = header
+
+    def append(self, row: dict) -> None:
+        if self.columns is None:
+            self.columns = list(row)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        with self.path.open("a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(self.columns)
+            w.writerow([_fmt(row.get(c)) for c in self.columns])
+            f.flush()
+        self.rows += 1
+
+    def truncate(self, rows: int) -> None:
+        """Keep the header and the first `rows` rows (resume: drop rows written after the checkpoint)."""
+        if not self.path.exists():
+            self.rows = 0
+            return
+        with self.path.open(newline="") as f:
+            lines = list(csv.reader(f))
+        if not lines:
+            self.rows = 0
+            return
+        keep = lines[: rows + 1]
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            csv.writer(f).writerows(keep)
+        os.replace(tmp, self.path)
+        self.columns = keep[0]
+        self.rows = len(keep) - 1
+
+
+class TensorBoardSink:
+    def __init__(self, logdir: Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(logdir))
+
+    def log(self, metrics: dict, step: int) -> None:
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class WandbSink:
+    """W&B in a daemon thread; `log` never blocks (drops when the queue is full)."""
+
+    def __init__(self, project: str, run_dir: Path, config: dict, name: str):
+        self.q: queue.Queue = queue.Queue(maxsize=1000)
+        self.failed = False
+        os.environ.setdefault("WANDB_MODE", "offline")
+        self.thread = threading.Thread(target=self._work, args=(project, run_dir, config, name), daemon=True)
+        self.thread.start()
+
+    def _work(self, project, run_dir, config, name):
+        try:
+            import wandb
+
+            run = wandb.init(project=project, dir=str(run_dir), config=config, name=name, resume="allow",
+                             id=name.replace("/", "-")[-64:])
+            while True:
+                item = self.q.get()
+                if item is None:
+                    break
+                run.log(item[0], step=item[1])
+            run.finish()
+        except Exception as e:  # never fail the run because of W&B
+            self.failed = True
+            log.warning("Weights & Biases disabled: %s", e)
+
+    def log(self, metrics: dict, step: int) -> None:
+        if self.failed:
+            return
+        try:
+            self.q.put_nowait((dict(metrics), step))
+        except queue.Full:
+            pass
+
+    def close(self, timeout: float = 10.0) -> None:
+        try:
+            self.q.put_nowait(None)
+        except queue.Full:
+            pass
+        self.thread.join(timeout)
+
+
+class Sinks:
+    """Fan-out to the optional sinks; a failing sink is disabled with one warning."""
+
+    def __init__(self, run_dir: Path, cfg, config_dict: dict):
+        self.sinks = []
+        if cfg.tensorboard:
+            try:
+                self.sinks.append(TensorBoardSink(Path(run_dir) / "tb"))
+            except Exception as e:
+                log.warning("TensorBoard disabled: %s", e)
+        if cfg.wandb:
+            self.sinks.append(WandbSink(cfg.wandb_project, Path(run_dir), config_dict, name=str(run_dir)))
+
+    def log(self, metrics: dict, step: int) -> None:
+        for s in list(self.sinks):
+            try:
+                s.log(metrics, step)
+            except Exception as e:
+                log.warning("metric sink %s disabled: %s", type(s).__name__, e)
+                self.sinks.remove(s)
+
+    def close(self) -> None:
+        for s in self.sinks:
+            try:
+                s.close()
+            except Exception:
+                pass

@@ -1,0 +1,394 @@
+"""The training loop of the paper's protocol (reference-facts §2; decisions #1, #3, #16).
+
+One iteration steps all parallel envs once (N transitions). After `init_steps` random transitions comes
+one burst of `init_updates` gradient updates, then `replay_ratio` updates per transition through a
+fractional accumulator. Evaluation (returns and denoising factor, ID and OOD) and checkpoints happen at
+episode boundaries, where every parallel env truncates together.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from metricrl.training import checkpoint as ckpt
+from metricrl.training.config import (
+    ConfigError, TrainConfig, config_differences, default_out, env_settings, load_yaml, resolve_agent_spec,
+    save_yaml, to_dict,
+)
+from metricrl.training.logging import CsvLog, Sinks
+
+log = logging.getLogger("metricrl")
+
+EVAL_COLUMNS = ["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id", "df_ood",
+                "pos_id", "neg_id", "pos_ood", "neg_ood", "eval_seconds"]
+PAPER_WINDOW = (1_950_000, 2_050_000)
+
+
+class DivergenceError(RuntimeError):
+    """A loss became NaN or inf; the last checkpoint (from before) is kept."""
+
+
+class Preempted(RuntimeError):
+    """SIGTERM/SIGUSR1 received; a checkpoint was written and the run can be resumed."""
+
+
+def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
+    """The paper's [1.95M, 2.05M] when the budget reaches it, else the last 5% of the budget."""
+    if cfg.window is not None:
+        return float(cfg.window[0]), float(cfg.window[1])
+    if cfg.steps >= PAPER_WINDOW[1]:
+        return float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])
+    return 0.95 * cfg.steps, float(cfg.steps)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def default_threads() -> int:
+    """Small machines: torch gets at most 2 threads (tiny matmuls lose to thread hand-off beyond that)."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+@dataclass
+class Counters:
+    step: int = 0  # transitions, summed over parallel envs
+    episodes: int = 0
+    update_acc: float = 0.0  # fractional update accumulator
+    burst_done: bool = False
+    next_eval: int = 0
+    wall_time: float = 0.0  # seconds of training wall time before this process
+    eval_rows: int = 0
+    train_rows: int = 0
+    deferred_updates: int = 0
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.spec = resolve_agent_spec(cfg)
+        self.run_dir = Path(cfg.out or default_out(cfg))
+        self.config_dict = to_dict(cfg, self.spec)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        cfg_path = self.run_dir / "config.yaml"
+        if cfg_path.exists():
+            diffs = config_differences(load_yaml(cfg_path), self.config_dict)
+            if diffs:
+                raise ConfigError(
+                    f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
+                    "pass a new out=<dir> or delete that folder")
+        save_yaml(self.config_dict, cfg_path)
+        self.ckpt_dir = self.run_dir / "checkpoint"
+        self._signal = None
+
+    # ------------------------------------------------------------------ set-up
+    def _build(self) -> None:
+        from metricrl.agents import make_agent
+        from metricrl.envs import get_task, make_vector
+        from metricrl.training.replay import ReplayBuffer
+
+        cfg = self.cfg
+        torch.set_num_threads(cfg.threads or default_threads())
+        torch.manual_seed(cfg.seed)
+        self.device = pick_device(cfg.device)
+        self.task = get_task(cfg.task)
+        settings = env_settings(cfg)
+        self.action_repeat = cfg.action_repeat or self.task.action_repeat
+        self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
+                               num_envs=cfg.num_envs, split="train", **settings)
+        # Eval envs: seeds disjoint from the training envs' seed + i.
+        self.eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
+                                   seed=cfg.seed + 10_000, num_envs=cfg.eval_episodes, split="train", **settings)
+        self.eval_ood = None
+        if self.env.has_ood:
+            self.eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
+                                        seed=cfg.seed + 20_000, num_envs=cfg.eval_episodes, split="eval",
+                                        **settings)
+        self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
+        self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
+        self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
+                                action_repeat=self.action_repeat, device=str(self.device))
+        pixels = cfg.obs == "pixels"
+        self.buffer = ReplayBuffer(
+            capacity=min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size)), num_envs=cfg.num_envs,
+            obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
+            frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32)
+        self.rng = np.random.default_rng([cfg.seed, 1])  # warm-up actions and replay sampling
+        self.eval_rng = np.random.default_rng([cfg.seed, 2])  # DF positives / negatives
+        self.compute_df = cfg.df and cfg.distraction != "none"
+        self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
+        self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
+        self.train_log = CsvLog(self.run_dir / "train.csv")
+        self.sinks = Sinks(self.run_dir, cfg, self.config_dict)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _state(self) -> dict:
+        return {
+            "counters": self.counters.__dict__.copy(),
+            "agent": self.agent.checkpoint_state(),
+            "rng": ckpt.generator_state(self.rng),
+            "eval_rng": ckpt.generator_state(self.eval_rng),
+            "global_rng": ckpt.global_rng_state(),
+            "env": self.env.get_state(),
+            "eval_id": self.eval_id.get_state(),
+            "eval_ood": self.eval_ood.get_state() if self.eval_ood is not None else None,
+            "train_episode_returns": list(self.recent_returns),
+        }
+
+    def save_checkpoint(self) -> None:
+        t = time.time()
+        self.ckpt_dir.mkdir(exist_ok=True)
+        self.counters.wall_time = self._wall()
+        self.counters.eval_rows = self.eval_log.rows
+        self.counters.train_rows = self.train_log.rows
+        self.buffer.save(self.ckpt_dir / "replay")
+        ckpt.atomic_save(self._state(), self.ckpt_dir / "state.pt")
+        self._last_ckpt = time.time()
+        log.info("checkpoint at step %d (%.1fs)", self.counters.step, time.time() - t)
+
+    def _try_resume(self) -> bool:
+        path = self.ckpt_dir / "state.pt"
+        if not path.exists():
+            return False
+        state = ckpt.load(path)
+        self.counters = Counters(**state["counters"])
+        self.agent.load_checkpoint_state(state["agent"])
+        ckpt.set_generator_state(self.rng, state["rng"])
+        ckpt.set_generator_state(self.eval_rng, state["eval_rng"])
+        ckpt.set_global_rng_state(state["global_rng"])
+        self.env.set_state(state["env"])
+        self.eval_id.set_state(state["eval_id"])
+        if self.eval_ood is not None and state["eval_ood"] is not None:
+            self.eval_ood.set_state(state["eval_ood"])
+        self.buffer.load(self.ckpt_dir / "replay")
+        self.recent_returns = list(state.get("train_episode_returns", []))
+        # Rows written after the checkpoint are produced again: drop them so none is duplicated.
+        self.eval_log.truncate(self.counters.eval_rows)
+        self.train_log.truncate(self.counters.train_rows)
+        log.info("resumed %s at step %d (%d grad steps, %d transitions in replay)", self.run_dir,
+                 self.counters.step, self.agent.grad_steps, len(self.buffer))
+        return True
+
+    # ------------------------------------------------------------------ signals
+    def _on_signal(self, signum, frame):
+        self._signal = signum
+        log.warning("signal %d: checkpointing at the end of this episode", signum)
+
+    def _install_signals(self):
+        self._old_handlers = {}
+        for sig in (signal.SIGTERM, signal.SIGUSR1):
+            try:
+                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+            except ValueError:  # not the main thread
+                pass
+
+    def _restore_signals(self):
+        for sig, h in getattr(self, "_old_handlers", {}).items():
+            signal.signal(sig, h)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self) -> dict:
+        from metricrl.evaluation import evaluate
+
+        t = time.time()
+        row = {"step": self.counters.step, "frames": self.counters.step * self.action_repeat,
+               "grad_steps": self.agent.grad_steps}
+        policy = lambda o: self.agent.act(o, sample=False)  # noqa: E731
+        for tag, venv in (("id", self.eval_id), ("ood", self.eval_ood)):
+            if venv is None:
+                continue
+            res = evaluate(policy, self.agent.eval_encoder, venv, self.eval_rng, df_k=self.cfg.df_k,
+                           compute_df=self.compute_df, max_anchors=self.cfg.df_max_anchors,
+                           device=str(self.device))
+            row[f"return_{tag}"] = float(res.return_mean)
+            if res.df is not None:
+                row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
+        row["eval_seconds"] = time.time() - t
+        row["wall_time"] = self._wall()
+        self.eval_log.append(row)
+        self.sinks.log({f"eval/{k}": v for k, v in row.items() if k != "step"}, self.counters.step)
+        self._last_eval = row
+        return row
+
+    # ------------------------------------------------------------------ main loop
+    def _wall(self) -> float:
+        return self.counters.wall_time + (time.time() - self._t0)
+
+    def _updates_due(self) -> int:
+        c = self.counters
+        if c.step < self.cfg.init_steps:
+            return 0
+        if not c.burst_done:
+            c.burst_done = True
+            return self.cfg.init_updates
+        c.update_acc += self.cfg.num_envs * self.cfg.replay_ratio
+        n = int(c.update_acc)
+        c.update_acc -= n
+        return n
+
+    def _log_train(self, sums: dict, count: int, finite: torch.Tensor, t_window: float, steps_window: int):
+        if count and not bool(finite):
+            bad = [k for k, v in sums.items() if not torch.isfinite(v)]
+            raise DivergenceError(
+                f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
+                f"the last checkpoint in {self.ckpt_dir} is from before the divergence. Lower the learning "
+                "rates or check the inputs, then rerun with a new out=")
+        row = {"step": self.counters.step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
+               "steps_per_s": steps_window / max(t_window, 1e-9)}
+        if self.recent_returns:
+            row["episode_return"] = float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
+        if count:
+            vals = torch.stack(list(sums.values())).div_(count).tolist()  # one host sync per row
+            row.update(dict(zip(sums.keys(), vals)))
+        if self.train_log.columns is not None:
+            row = {k: row.get(k) for k in self.train_log.columns}
+        self.train_log.append(row)
+        self.sinks.log({f"train/{k}": v for k, v in row.items() if k != "step" and v is not None},
+                       self.counters.step)
+
+    def run(self) -> Path:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        self._build()
+        self.recent_returns: list[float] = []
+        resumed = self._try_resume()
+        self._write_summary("running")
+        self._t0 = time.time()
+        self._last_ckpt = time.time()
+        self._install_signals()
+        bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step", dynamic_ncols=True,
+                   disable=cfg.quiet or not cfg.progress, desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
+        c = self.counters
+        try:
+            if c.step == 0 and cfg.eval_at_start and c.eval_rows == 0:
+                self.evaluate()
+                c.next_eval = self.eval_every
+            obs, info = self.env.reset()
+            self.buffer.start_episode(obs)
+            ep_return = np.zeros(cfg.num_envs)
+            sums: dict[str, torch.Tensor] = {}
+            count, finite = 0, torch.ones((), dtype=torch.bool, device=self.device)
+            next_log = (c.step // cfg.log_every + 1) * cfg.log_every
+            t_window, steps_window = time.time(), 0
+            while c.step < cfg.steps:
+                if c.step < cfg.init_steps:
+                    action = self.rng.uniform(-1.0, 1.0, size=(cfg.num_envs, self.env.action_dim)).astype(np.float32)
+                else:
+                    action = self.agent.act(obs, sample=True)
+                next_obs, reward, terminated, truncated, info = self.env.step(action)
+                self.buffer.add(action, reward, next_obs)
+                ep_return += reward
+                c.step += cfg.num_envs
+                steps_window += cfg.num_envs
+                bar.update(cfg.num_envs)
+                n = self._updates_due()
+                if self._signal is not None:  # pre-empted: finish the episode fast, owe the updates
+                    c.deferred_updates += n
+                    n = 0
+                for _ in range(n):
+                    batch = self.buffer.sample_torch(cfg.batch_size, self.rng, self.device)
+                    terms = self.agent.update(batch)
+                    for k, v in terms.items():
+                        sums[k] = sums[k] + v if k in sums else v.clone()
+                        finite &= torch.isfinite(v)
+                    count += 1
+                obs = next_obs
+                if c.step >= next_log:
+                    self._log_train(sums, count, finite, time.time() - t_window, steps_window)
+                    sums, count = {}, 0
+                    t_window, steps_window = time.time(), 0
+                    next_log += cfg.log_every
+                if not (np.any(truncated) or np.any(terminated)):
+                    continue
+                # ---- episode boundary: every env truncates together
+                if count and not bool(finite):
+                    self._log_train(sums, count, finite, 1.0, 0)
+                c.episodes += cfg.num_envs
+                self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
+                ep_return[:] = 0
+                if c.step >= c.next_eval or c.step >= cfg.steps:
+                    row = self.evaluate()
+                    while c.next_eval <= c.step:
+                        c.next_eval += self.eval_every
+                    bar.set_postfix(ret_id=f"{row.get('return_id', float('nan')):.0f}",
+                                    df_id=f"{row.get('df_id') if row.get('df_id') is not None else float('nan'):.2f}")
+                if self._signal is not None:
+                    c.update_acc += c.deferred_updates
+                    c.deferred_updates = 0
+                    self.save_checkpoint()
+                    self._write_summary("preempted")
+                    raise Preempted(f"stopped by signal {self._signal} at step {c.step}; rerun the same command "
+                                    "to resume")
+                if c.step >= cfg.steps:
+                    break
+                if time.time() - self._last_ckpt >= cfg.checkpoint_minutes * 60:
+                    self.save_checkpoint()
+                obs, info = self.env.reset()
+                self.buffer.start_episode(obs)
+            if count:
+                self._log_train(sums, count, finite, time.time() - t_window, steps_window)
+            self.save_checkpoint()
+            self._write_summary("finished")
+        except Preempted:
+            raise
+        except DivergenceError:
+            self._write_summary("diverged")
+            raise
+        except BaseException:
+            self._write_summary("failed")
+            raise
+        finally:
+            bar.close()
+            self._restore_signals()
+            self.sinks.close()
+            for env in (self.env, self.eval_id, self.eval_ood):
+                if env is not None:
+                    env.close()
+        if resumed:
+            log.info("run finished after resume: %s", self.run_dir)
+        return self.run_dir
+
+    # ------------------------------------------------------------------ summary
+    def _write_summary(self, status: str) -> None:
+        import csv
+
+        lo, hi = reporting_window(self.cfg)
+        summary = {"status": status, "step": self.counters.step, "budget": self.cfg.steps, "window": [lo, hi],
+                   "grad_steps": getattr(getattr(self, "agent", None), "grad_steps", 0),
+                   "agent": self.cfg.agent["name"], "task": self.cfg.task, "obs": self.cfg.obs,
+                   "distraction": self.cfg.distraction, "seed": self.cfg.seed}
+        rows = []
+        path = self.run_dir / "eval.csv"
+        if path.exists():
+            with path.open(newline="") as f:
+                rows = list(csv.DictReader(f))
+        inside = [r for r in rows if lo <= float(r["step"]) <= hi]
+        summary["eval_points_in_window"] = len(inside)
+        for key in ("return_id", "return_ood", "df_id", "df_ood"):
+            vals = [float(r[key]) for r in inside if r.get(key) not in (None, "")]
+            summary[key] = float(np.mean(vals)) if vals else None
+        if rows:
+            summary["last_eval"] = {k: (float(v) if v not in ("", None) else None) for k, v in rows[-1].items()}
+        if status == "finished":
+            summary["wall_time"] = self._wall() if hasattr(self, "_t0") else None
+        tmp = self.run_dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, self.run_dir / "summary.json")
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Run (or resume) one experiment; returns its run directory."""
+    return Trainer(cfg).run()
