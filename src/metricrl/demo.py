@@ -1,0 +1,58 @@
+"""The README's main job: a short study on the offline default, then a report.
+
+SAC and SimSR on a state task with IID Gaussian distraction (m = 32, sigma = 1), two seeds each, a small
+budget; then `metricrl report` writes learning curves of return and DF (PNG) and a markdown table.
+Finishes in a few minutes on a 2-core machine; every run checkpoints, so an interrupted demo resumes.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2", agents="sac,simsr", out="demo_out")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from metricrl.training.config import ConfigError, build_config, parse_overrides
+    from metricrl.training.trainer import train
+
+    opts = dict(DEFAULTS)
+    extra = []
+    for arg in argv or []:
+        key, _, value = arg.partition("=")
+        if key in opts:
+            opts[key] = value
+        else:
+            extra.append(arg)
+    out = Path(opts["out"])
+    run_dirs = []
+    t0 = time.time()
+    for agent in str(opts["agents"]).split(","):
+        for seed in str(opts["seeds"]).split(","):
+            run_dir = out / "runs" / agent / f"seed_{seed}"
+            args = [f"agent={agent}", f"task={opts['task']}", "obs=state", "distraction=gaussian",
+                    f"seed={seed}", f"steps={opts['steps']}", f"out={run_dir}", "eval_every=2500",
+                    "quiet=true", *extra]
+            try:
+                cfg = build_config(parse_overrides(args))
+            except ConfigError as e:
+                print(f"metricrl demo: {e}", file=sys.stderr)
+                return 2
+            print(f"[demo] training {agent} seed {seed} on {opts['task']} (gaussian m=32, sigma=1), "
+                  f"{opts['steps']} transitions -> {run_dir}", flush=True)
+            t = time.time()
+            train(cfg)
+            print(f"[demo]   done in {time.time() - t:.0f}s", flush=True)
+            run_dirs.append(str(run_dir))
+    from metricrl.experiments.report import main_report
+
+    report_dir = out / "report"
+    rc = main_report([*run_dirs, "--out", str(report_dir)])
+    print(f"[demo] finished in {time.time() - t0:.0f}s; report in {report_dir} (open {report_dir}/report.md)")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
