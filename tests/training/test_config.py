@@ -1,0 +1,70 @@
+"""The run configuration: overrides win over presets, bad keys/values fail before any work."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from metricrl.training import ConfigError, build_config, parse_overrides
+from metricrl.training.config import resolve_agent_spec
+from metricrl.training.trainer import reporting_window
+
+
+def cfg(*args):
+    return build_config(parse_overrides(list(args)))
+
+
+def test_overrides_are_typed_and_win_over_presets():
+    c = cfg("agent=dbc", "agent.lambda_M=0.25", "seed=3", "noise_std=8", "task=walker/walk")
+    assert c.seed == 3 and c.noise_std == 8.0 and isinstance(c.noise_std, float)
+    spec = resolve_agent_spec(c)
+    assert spec.lambda_M == 0.25  # the preset's 0.5 loses to the command line
+    assert resolve_agent_spec(cfg("agent=dbc")).lambda_M == 0.5
+
+
+@pytest.mark.parametrize("args, match", [
+    (["nosie_std=1"], "unknown config key 'nosie_std'.*noise_std"),
+    (["obs=rgb"], "obs='rgb'.*state, pixels"),
+    (["task=cheetah/walk"], "cheetah/run"),
+    (["agent=dbcc"], "dbc"),
+    (["agent=dbc", "agent.lamda_M=1"], "lamda_M"),
+    (["distraction=video"], "pixel"),
+    (["obs=pixels", "distraction=random_projection"], "random_projection"),
+    (["steps=-5"], "steps must be positive"),
+    (["seed=abc"], "seed must be an integer"),
+    (["media_dir=/no/such/folder"], "media_dir.*not a folder"),
+    (["device=cuda"], "CUDA"),
+    (["window=[10,5]"], "window"),
+])
+def test_bad_input_fails_with_a_message_naming_the_key(args, match):
+    import torch
+
+    if args == ["device=cuda"] and torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    with pytest.raises(ConfigError, match=match):
+        cfg(*args)
+
+
+def test_reporting_window_paper_and_short_runs():
+    assert reporting_window(cfg("steps=2500000")) == (1_950_000, 2_050_000)
+    assert reporting_window(cfg("steps=100000")) == (95_000, 100_000)
+    assert reporting_window(cfg("steps=100000", "window=[10,20]")) == (10, 20)
+
+
+def test_cli_reports_bad_key_without_traceback():
+    p = subprocess.run([sys.executable, "-m", "metricrl", "train", "agent=sac", "bogus=1"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "unknown config key 'bogus'" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_cli_help_and_listings():
+    p = subprocess.run([sys.executable, "-m", "metricrl", "train", "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and "agent=<preset>" in p.stdout and "replay_ratio" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "metricrl", "presets"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0
+    for name in ("sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr"):
+        assert any(line.split()[0] == name for line in p.stdout.splitlines() if line.strip())

@@ -1,0 +1,206 @@
+"""End-to-end runs of the training loop: files, columns, resume after SIGKILL / SIGTERM, divergence."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from metricrl.training import build_config, parse_overrides
+from metricrl.training.trainer import DivergenceError, Trainer, train
+
+BENCHMARKED = ["sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr"]
+EVAL_COLS = ["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id", "df_ood",
+             "pos_id", "neg_id", "pos_ood", "neg_ood"]
+# Tiny protocol: 2 envs, 10-step episodes, 16-sample batches.
+TINY = ["num_envs=2", "eval_episodes=2", "max_episode_steps=10", "batch_size=16", "init_steps=40",
+        "init_updates=4", "steps=80", "eval_every=40", "quiet=true", "threads=1", "replay_capacity=1000",
+        "df_k=4", "checkpoint_minutes=0"]
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _run(tmp_path, *args) -> Path:
+    cfg = build_config(parse_overrides([*TINY, *args, f"out={tmp_path}"]))
+    return train(cfg)
+
+
+@pytest.mark.parametrize("agent", BENCHMARKED)
+def test_state_run_writes_documented_files(tmp_path, agent):
+    run = _run(tmp_path, f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian")
+    for name in ("config.yaml", "eval.csv", "train.csv", "summary.json"):
+        assert (run / name).is_file(), name
+    rows = _rows(run / "eval.csv")
+    assert list(rows[0])[: len(EVAL_COLS)] == EVAL_COLS
+    assert [int(r["step"]) for r in rows] == [40, 80]
+    for r in rows:
+        assert math.isfinite(float(r["return_id"]))
+        assert -1.0 <= float(r["df_id"]) <= 1.0
+        assert float(r["pos_id"]) >= 0 and float(r["neg_id"]) >= 0
+        assert r["return_ood"] == "" and r["df_ood"] == ""  # state settings have no held-out media
+        assert int(r["frames"]) == int(r["step"]) * 4  # cheetah/run: action repeat 4
+    train_rows = _rows(run / "train.csv")
+    assert train_rows and all(math.isfinite(float(v)) for r in train_rows for k, v in r.items() if v != "")
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["step"] == 80
+    # grad steps: 4 burst updates at step 40, then 0.2 per transition for 40 more transitions = 8
+    assert summary["grad_steps"] == 4 + 8
+
+
+@pytest.mark.parametrize("agent", BENCHMARKED)
+def test_pixel_run_writes_id_and_ood(tmp_path, agent):
+    run = _run(tmp_path, f"agent={agent}", "task=cartpole/balance", "obs=pixels", "distraction=video",
+               "num_frames=30", "steps=60", "eval_every=60", "batch_size=8", "init_steps=40")
+    rows = _rows(run / "eval.csv")
+    assert len(rows) == 1
+    for key in ("return_id", "return_ood", "df_id", "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"):
+        assert math.isfinite(float(rows[0][key])), key
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
+def test_no_df_for_clean_setting(tmp_path):
+    run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
+    rows = _rows(run / "eval.csv")
+    assert all(r["df_id"] == "" for r in rows) and all(r["return_id"] != "" for r in rows)
+
+
+def _cli(args, **kw):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "metricrl", "train", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
+
+
+RESUME = [*TINY, "agent=dbc-normed", "task=cheetah/run", "distraction=gaussian", "steps=400", "eval_every=100",
+          "log_every=40", "init_updates=20"]
+
+
+def _wait_for(pred, proc, timeout=120):
+    t = time.time()
+    while not pred():
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended early:\n{proc.stdout.read().decode()}")
+        if time.time() - t > timeout:
+            proc.kill()
+            raise AssertionError("timed out")
+        time.sleep(0.02)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "eval_seconds", "steps_per_s")} for r in rows]
+
+
+def test_sigkill_resume_equals_uninterrupted(tmp_path):
+    ref = train(build_config(parse_overrides([*RESUME, f"out={tmp_path / 'ref'}"])))
+
+    out = tmp_path / "killed"
+    proc = _cli([*RESUME, f"out={out}"])
+    _wait_for(lambda: (out / "train.csv").exists() and len(_rows(out / "train.csv")) >= 3
+              and (out / "checkpoint" / "state.pt").exists(), proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    killed_at = json.loads((out / "summary.json").read_text())
+    assert killed_at["status"] == "running"
+
+    proc = _cli([*RESUME, f"out={out}"])
+    assert proc.wait(300) == 0, proc.stdout.read().decode()
+
+    ev_ref, ev = _rows(ref / "eval.csv"), _rows(out / "eval.csv")
+    assert [r["step"] for r in ev] == ["100", "200", "300", "400"]  # no duplicate or missing rows
+    assert _strip(ev) == _strip(ev_ref)  # identical returns, DF, grad steps
+    assert _strip(_rows(out / "train.csv")) == _strip(_rows(ref / "train.csv"))
+    s_ref, s = (json.loads((d / "summary.json").read_text()) for d in (ref, out))
+    assert s["status"] == "finished" and s["step"] == s_ref["step"] == 400
+    assert s["grad_steps"] == s_ref["grad_steps"]
+
+    # the restored replay buffer holds every transition of the run
+    from metricrl.training import checkpoint as ckpt
+
+    state = ckpt.load(out / "checkpoint" / "state.pt")
+    a = state["agent"]
+    b = ckpt.load(ref / "checkpoint" / "state.pt")["agent"]
+    _assert_same_tensors(a, b)
+    tr = Trainer(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    tr._build()
+    tr.buffer.load(out / "checkpoint" / "replay")
+    assert len(tr.buffer) == 400
+
+
+def _assert_same_tensors(a, b):
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _assert_same_tensors(a[k], b[k])
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _assert_same_tensors(x, y)
+    else:
+        assert a == b
+
+
+def test_sigterm_checkpoints_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    args = [*RESUME, "checkpoint_minutes=100", f"out={out}"]
+    proc = _cli(args)
+    _wait_for(lambda: (out / "train.csv").exists() and len(_rows(out / "train.csv")) >= 2, proc)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 143
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "preempted" and (out / "checkpoint" / "state.pt").exists()
+    stopped_at = s["step"]
+    assert stopped_at % 20 == 0  # at an episode boundary (2 envs x 10 steps)
+    proc = _cli(args)
+    assert proc.wait(300) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "finished" and s["step"] == 400
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+
+
+def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, monkeypatch):
+    cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",
+                                        f"out={tmp_path}"]))
+    trainer = Trainer(cfg)
+    build = trainer._build
+
+    def patched_build():
+        build()
+        update = trainer.agent.update
+
+        def bad_update(batch):
+            terms = update(batch)
+            if trainer.agent.grad_steps > 10:
+                terms["critic/loss"] = terms["critic/loss"] * float("nan")
+            return terms
+
+        trainer.agent.update = bad_update
+
+    trainer._build = patched_build
+    with pytest.raises(DivergenceError, match="non-finite"):
+        trainer.run()
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
+    state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert state["agent"] is not None and state["counters"]["step"] < 200
+    assert all(np.isfinite(float(v)) for r in _rows(tmp_path / "train.csv") for k, v in r.items() if v)
+
+
+def test_rerun_with_other_config_in_same_dir_is_refused(tmp_path):
+    _run(tmp_path, "agent=sac", "task=cheetah/run")
+    from metricrl.training import ConfigError
+
+    with pytest.raises(ConfigError, match="different configuration"):
+        _run(tmp_path, "agent=sac", "task=cheetah/run", "noise_std=2.0")
