@@ -1,0 +1,64 @@
+"""Metric sinks: CSV append/truncate, TensorBoard files, a hung W&B never blocks."""
+
+from __future__ import annotations
+
+import csv
+import sys
+import threading
+import time
+import types
+
+from metricrl.training.logging import CsvLog, WandbSink
+
+
+def test_csv_append_truncate_and_reopen(tmp_path):
+    p = tmp_path / "x.csv"
+    log = CsvLog(p, ["step", "a", "b"])
+    for i in range(5):
+        log.append({"step": i, "a": i * 0.5, "b": None if i % 2 else float("nan")})
+    assert log.rows == 5
+    rows = list(csv.DictReader(p.open()))
+    assert [r["step"] for r in rows] == ["0", "1", "2", "3", "4"] and rows[1]["b"] == "" and rows[0]["b"] == ""
+    log = CsvLog(p)  # reopen: header and row count from the file
+    assert log.columns == ["step", "a", "b"] and log.rows == 5
+    log.truncate(2)
+    log.append({"step": 9, "a": 1.0})
+    assert [r["step"] for r in csv.DictReader(p.open())] == ["0", "1", "9"]
+
+
+def test_hung_wandb_never_blocks(monkeypatch, tmp_path):
+    release = threading.Event()
+    fake = types.ModuleType("wandb")
+    fake.init = lambda **kw: release.wait(60)  # a W&B that never comes up
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    sink = WandbSink("p", tmp_path, {}, name="run")
+    t = time.time()
+    for i in range(5000):  # more than the queue holds
+        sink.log({"x": float(i)}, i)
+    sink.close(timeout=0.2)
+    assert time.time() - t < 2.0
+    release.set()
+
+
+def test_crashing_wandb_is_disabled(monkeypatch, tmp_path):
+    fake = types.ModuleType("wandb")
+
+    def boom(**kw):
+        raise RuntimeError("no network")
+
+    fake.init = boom
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    sink = WandbSink("p", tmp_path, {}, name="run")
+    sink.thread.join(5)
+    assert sink.failed
+    sink.log({"x": 1.0}, 0)  # no error
+    sink.close(timeout=0.1)
+
+
+def test_tensorboard_sink_writes_events(tmp_path):
+    from metricrl.training.logging import TensorBoardSink
+
+    sink = TensorBoardSink(tmp_path / "tb")
+    sink.log({"eval/return_id": 12.5, "skip": float("nan")}, 100)
+    sink.close()
+    assert any(f.name.startswith("events.out.tfevents") for f in (tmp_path / "tb").iterdir())
