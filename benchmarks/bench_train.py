@@ -1,0 +1,68 @@
+"""End-to-end training throughput, start-up time and evaluation cost (issue #4 speed figures).
+
+    .venv/bin/python benchmarks/bench_train.py                 # all benchmarked agents, state + pixel SAC
+    .venv/bin/python benchmarks/bench_train.py --agents sac,simsr --steps 8000
+
+State: cheetah/run, Gaussian m = 32, sigma = 1, action repeat 4, 10 envs, paper protocol (0.2 updates per
+transition). Steady state = transitions/s over the train.csv rows after the warm-up burst. The reference
+implementation measured on this machine: SAC 299 transitions/s, SimSR 193, MICo 186, DBC 177, DeepMDP 173,
+DBC-normed 143, RAP 117; start-up 50-98 s; one evaluation with DF 20 s; pixel SAC 5.7 transitions/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+import time
+from pathlib import Path
+
+REFERENCE = {"sac": 299, "deepmdp": 173, "dbc": 177, "dbc-normed": 143, "mico": 186, "rap": 117, "simsr": 193}
+
+
+def run(args: list[str], out: Path):
+    from metricrl.training import build_config, parse_overrides
+    from metricrl.training.trainer import Trainer
+
+    cfg = build_config(parse_overrides([*args, f"out={out}", "quiet=true", "checkpoint_minutes=1000"]))
+    t0 = time.time()
+    tr = Trainer(cfg)
+    tr._build()
+    startup = time.time() - t0
+    tr.run()  # builds again (cheap: media and models are cached/small) and trains
+    rows = list(csv.DictReader(open(out / "train.csv")))
+    steady = [float(r["steps_per_s"]) for r in rows[1:]] or [float(rows[-1]["steps_per_s"])]
+    ev = list(csv.DictReader(open(out / "eval.csv")))
+    eval_s = float(ev[-1]["eval_seconds"]) if ev else float("nan")
+    wall = float(rows[-1]["wall_time"])
+    total_eval = sum(float(r["eval_seconds"]) for r in ev)
+    return startup, sum(steady) / len(steady), eval_s, total_eval / max(wall, 1e-9)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--agents", default="sac,deepmdp,dbc,dbc-normed,mico,rap,simsr")
+    p.add_argument("--steps", type=int, default=12_000)
+    p.add_argument("--pixel-steps", type=int, default=3_000)
+    p.add_argument("--no-pixel", action="store_true")
+    a = p.parse_args()
+    print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for agent in a.agents.split(","):
+            common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
+                      f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}"]
+            s, tps, ev, frac = run(common, Path(tmp) / agent)
+            ref = REFERENCE.get(agent)
+            print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f}",
+                  flush=True)
+        if not a.no_pixel:
+            common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video",
+                      f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}"]
+            s, tps, ev, frac = run(common, Path(tmp) / "pixel")
+            print(f"{'sac':<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f}")
+    print("eval s: one evaluation (10 ID episodes + DF; pixels also 10 OOD episodes + DF).")
+    print("In a full 2.5M-step run there are 200 evaluations (every 12,500 transitions at action repeat 4).")
+
+
+if __name__ == "__main__":
+    main()
