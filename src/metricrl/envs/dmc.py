@@ -1,0 +1,354 @@
+"""One distracting DeepMind Control env (gymnasium 1.x API): state or pixels, lean offscreen rendering."""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+
+import gymnasium as gym
+import numpy as np
+
+from . import distractions as D
+from .tasks import CONTROL_STEPS_PER_EPISODE, Task, get_task
+
+__all__ = ["DistractingDMCEnv", "make", "resolve_settings", "COMMON_SETTINGS", "STATE_SETTINGS",
+           "PIXEL_SETTINGS", "FRAME_STACK", "IMAGE_SIZE"]
+
+log = logging.getLogger(__name__)
+
+FRAME_STACK = 3
+IMAGE_SIZE = 84
+
+COMMON_SETTINGS = {"action_repeat": None, "time_limit": CONTROL_STEPS_PER_EPISODE}
+STATE_SETTINGS = {"noise_dim": 32, "noise_std": 1.0, "noise_mean": 0.0, "proj_std": 1.0,
+                  "projection_seed": None}
+PIXEL_SETTINGS = {"media_dir": None, "media_eval_dir": None, "num_frames": 1000, "pixel_noise_std": 1.0,
+                  "render_quality": "fast", "media_seed": None}
+
+
+def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
+    """Validate ``settings`` for (obs, distraction) and fill in the defaults."""
+    if obs not in ("state", "pixels"):
+        raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
+    valid = D.STATE_DISTRACTIONS if obs == "state" else D.PIXEL_DISTRACTIONS
+    if distraction not in valid:
+        raise ValueError(f"Unknown {obs} distraction {distraction!r}; valid for obs={obs!r}: {', '.join(valid)}")
+    own = STATE_SETTINGS if obs == "state" else PIXEL_SETTINGS
+    other = PIXEL_SETTINGS if obs == "state" else STATE_SETTINGS
+    out = {**COMMON_SETTINGS, **own}
+    for key, val in settings.items():
+        if key in other and key not in own:
+            raise ValueError(f"Setting {key!r} applies only to obs={'pixels' if obs == 'state' else 'state'!r} "
+                             f"envs; remove it for obs={obs!r}. Settings for {obs}: "
+                             f"{', '.join(list(COMMON_SETTINGS) + list(own))}")
+        if key not in out:
+            raise ValueError(f"Unknown env setting {key!r}. Valid for obs={obs!r}: "
+                             f"{', '.join(list(COMMON_SETTINGS) + list(own))}")
+        out[key] = val
+    if obs == "pixels" and out["render_quality"] not in ("fast", "standard"):
+        raise ValueError(f"render_quality must be 'fast' or 'standard', got {out['render_quality']!r}")
+    if int(out["time_limit"]) < 1:
+        raise ValueError(f"time_limit (control steps) must be >= 1, got {out['time_limit']}")
+    return out
+
+
+# --------------------------------------------------------------------------------- GL reporting
+_GL_REPORTED = False
+_VALID_GL = ("egl", "osmesa", "glfw")
+
+
+def _report_gl_once(renderer_string: str | None = None) -> None:
+    global _GL_REPORTED
+    if _GL_REPORTED:
+        return
+    _GL_REPORTED = True
+    backend = os.environ.get("MUJOCO_GL", "")
+    if backend.lower() not in _VALID_GL:
+        log.warning("MUJOCO_GL=%r is not one of %s; rendering may fail or fall back.", backend, _VALID_GL)
+    if renderer_string is not None:
+        soft = any(s in renderer_string.lower() for s in ("llvmpipe", "softpipe", "swrast", "software"))
+        if soft:
+            log.warning("MuJoCo renders with a software OpenGL renderer (%s, MUJOCO_GL=%s): pixel envs are "
+                        "CPU-bound. Use a GPU with EGL for speed.", renderer_string, backend)
+        else:
+            log.info("MuJoCo OpenGL renderer: %s (MUJOCO_GL=%s)", renderer_string, backend)
+
+
+def _gl_renderer_string() -> str | None:
+    try:
+        from OpenGL import GL
+
+        s = GL.glGetString(GL.GL_RENDERER)
+        return s.decode() if isinstance(s, bytes) else (str(s) if s is not None else None)
+    except Exception:  # no current context / PyOpenGL missing
+        return None
+
+
+class _Renderer:
+    """Renders camera ``camera_id`` at 84x84 to a channel-first (3, H, W) uint8 frame.
+
+    fast: a reused ``mujoco.Renderer`` on the physics' model/data, offscreen buffer sized to the image,
+    no MSAA, no shadows, no reflections. standard: dm_control's ``physics.render`` (default look).
+    """
+
+    def __init__(self, physics, camera_id: int, size: int, quality: str):
+        self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
+        if quality == "fast":
+            import mujoco
+
+            vis = physics.model.vis
+            vis.global_.offwidth = size
+            vis.global_.offheight = size
+            vis.quality.offsamples = 0
+            self._mj = mujoco
+            self._r = mujoco.Renderer(physics.model.ptr, size, size)
+            _report_gl_once(_gl_renderer_string())
+            self._opt = mujoco.MjvOption()
+            self._buf = np.empty((size, size, 3), np.uint8)
+            self._flags = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
+        else:
+            self._r = None
+
+    def render(self) -> np.ndarray:
+        if self._r is None:
+            img = self.physics.render(self.size, self.size, camera_id=self.camera_id)
+            _report_gl_once(_gl_renderer_string())
+        else:
+            self._r.update_scene(self.physics.data.ptr, camera=self.camera_id, scene_option=self._opt)
+            flags = self._r.scene.flags
+            for f in self._flags:
+                flags[f] = 0
+            img = self._r.render(out=self._buf)
+        return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+    def close(self):
+        if self._r is not None:
+            try:
+                self._r.close()
+            except Exception:
+                pass
+            self._r = None
+
+
+def _rngs(seed: int):
+    return (np.random.RandomState(int(seed) % 2**32),
+            np.random.default_rng(np.random.SeedSequence([int(seed), 1])),
+            np.random.default_rng(np.random.SeedSequence([int(seed), 2])))
+
+
+class DistractingDMCEnv(gym.Env):
+    """A DMC task with a state or pixel distraction. Use :func:`make` to build one.
+
+    Randomness (all derived from ``seed``): the DMC task's ``RandomState(seed)`` (initial states),
+    ``noise_rng`` (Gaussian state noise, pixel noise) and ``bg_rng`` (video start per episode).
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, task: str | Task, obs: str = "state", distraction: str = "none", seed: int = 0,
+                 split: str = "train", background: D.Background | None = None, **settings):
+        self.spec_task = get_task(task)
+        if split not in ("train", "eval"):
+            raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+        s = resolve_settings(obs, distraction, settings)
+        self.settings, self.obs_type, self.distraction, self.split = s, obs, distraction, split
+        self.seed_value = int(seed)
+        self.action_repeat = int(s["action_repeat"] or self.spec_task.action_repeat)
+        if self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
+        self.max_steps = -(-int(s["time_limit"]) // self.action_repeat)
+        self.render_mode = "rgb_array"
+
+        self._task_random, self.noise_rng, self.bg_rng = _rngs(seed)
+        # Media are resolved before any rendering so that a bad folder fails fast.
+        self.background: D.Background | None = None
+        if obs == "pixels":
+            if background is None:
+                mseed = seed if s["media_seed"] is None else s["media_seed"]
+                media_rng = np.random.default_rng(np.random.SeedSequence([int(mseed), 3]))
+                background = D.make_background(distraction, split, media_rng, s["media_dir"],
+                                               s["media_eval_dir"], s["num_frames"], s["pixel_noise_std"],
+                                               IMAGE_SIZE)
+            self.background = background
+
+        from dm_control import suite
+
+        self._dm = suite.load(self.spec_task.domain, self.spec_task.task,
+                              task_kwargs={"random": self._task_random, "time_limit": float("inf")},
+                              visualize_reward=False)
+        self._physics, self._task, self._nsub = self._dm._physics, self._dm._task, self._dm._n_sub_steps
+        aspec = self._dm.action_spec()
+        self._a_low = aspec.minimum.astype(np.float64)
+        self._a_scale = (aspec.maximum - aspec.minimum).astype(np.float64) / 2.0
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=aspec.shape, dtype=np.float32)
+        self.action_dim = int(aspec.shape[0])
+        self.state_dim = int(sum(int(np.prod(v.shape)) for v in self._dm.observation_spec().values()))
+
+        if obs == "state":
+            pseed = seed if s["projection_seed"] is None else s["projection_seed"]
+            self.state_distraction = D.StateDistraction(distraction, self.state_dim, s["noise_dim"], s["noise_std"],
+                                                        s["noise_mean"], s["proj_std"], pseed)
+            self.obs_shape = (self.state_distraction.obs_dim,)
+            self.clean_shape = (self.state_dim,)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=self.obs_shape, dtype=np.float32)
+            self._renderer = None
+        else:
+            self.state_distraction = None
+            self.obs_shape = self.clean_shape = (3 * FRAME_STACK, IMAGE_SIZE, IMAGE_SIZE)
+            self.observation_space = gym.spaces.Box(0, 255, shape=self.obs_shape, dtype=np.uint8)
+            self._renderer = _Renderer(self._physics, self.spec_task.camera_id, IMAGE_SIZE, s["render_quality"])
+        self.projection = None if self.state_distraction is None else self.state_distraction.projection
+        self._t = 0
+        self._stack = self._clean_stack = None
+
+    # ------------------------------------------------------------------------------- internals
+    @property
+    def task(self) -> Task:
+        return self.spec_task
+
+    @property
+    def has_ood(self) -> bool:
+        return bool(self.background is not None and self.background.has_ood)
+
+    def _state(self) -> np.ndarray:
+        ob = self._task.get_observation(self._physics)
+        return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in ob.values()])
+
+    def _observe(self, first: bool):
+        if self.obs_type == "state":
+            clean = self._state()
+            xi = None if self.state_distraction.kind == "none" else self.state_distraction.noise(self.noise_rng, ())
+            return self.state_distraction.apply(clean, xi), clean.astype(np.float32)
+        frame = self._renderer.render()
+        bg = self.background.next(self.noise_rng if self.background.kind == "noise" else self.bg_rng)
+        noisy = frame if bg is None else D.composite(frame, bg)
+        if first:
+            self._stack = np.concatenate([noisy] * FRAME_STACK)
+            self._clean_stack = np.concatenate([frame] * FRAME_STACK)
+        else:
+            self._stack = np.concatenate([self._stack[3:], noisy])
+            self._clean_stack = np.concatenate([self._clean_stack[3:], frame])
+        return self._stack, self._clean_stack
+
+    def _info(self, clean):
+        info = {"clean_obs": clean}
+        if isinstance(self.background, D.VideoBackground):
+            info["bg_index"] = self.background.loc
+        return info
+
+    # --------------------------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.reseed(seed)
+        self._dm.reset()
+        self._t = 0
+        if self.background is not None:
+            self.background.reset(self.bg_rng)
+        obs, clean = self._observe(first=True)
+        return obs, self._info(clean)
+
+    def step(self, action):
+        reward, truncated, extra = self._physics_step(action)
+        obs, clean = self._observe(first=False)
+        info = self._info(clean)
+        if extra:
+            info.update(extra)
+        return obs, reward, False, truncated, info
+
+    def _physics_step(self, action):
+        """Action repeat with the reward summed; returns (reward, truncated, extra_info or None)."""
+        if self._t >= self.max_steps:
+            raise RuntimeError("Episode is over (truncated); call reset() before step().")
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_dim), -1.0, 1.0)
+        a = self._a_low + (a + 1.0) * self._a_scale
+        reward, error = 0.0, None
+        ph, task = self._physics, self._task
+        try:
+            with ph.check_invalid_state():
+                for _ in range(self.action_repeat):
+                    task.before_step(a, ph)
+                    ph.step(self._nsub)
+                    task.after_step(ph)
+                    reward += float(task.get_reward(ph) or 0.0)
+        except Exception as e:  # dm_control.rl.control.PhysicsError
+            from dm_control.rl.control import PhysicsError
+
+            if not isinstance(e, PhysicsError):
+                raise
+            error = e
+            warnings.warn(f"MuJoCo physics error in {self.spec_task.name} (seed {self.seed_value}) at agent step "
+                          f"{self._t}: {e}. The episode is truncated.", RuntimeWarning, stacklevel=3)
+        self._t += 1
+        if error is not None:
+            self._t = self.max_steps
+            return reward, True, {"physics_error": str(error)}
+        return reward, self._t >= self.max_steps, None
+
+    def render(self):
+        if self._renderer is None:
+            return self._physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self.spec_task.camera_id)
+        return self._renderer.render().transpose(1, 2, 0)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+        super().close()
+
+    # ------------------------------------------------------------------------------ extensions
+    def emit(self, clean_obs: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+        """(B, *clean_shape) clean observations -> (B, k, *obs_shape): same task state, fresh distraction."""
+        if self.obs_type == "state":
+            return self.state_distraction.emit(clean_obs, k, rng)
+        return emit_pixels(self.background, clean_obs, k, rng)
+
+    def reseed(self, seed: int) -> None:
+        self.seed_value = int(seed)
+        rs, n, b = _rngs(seed)
+        self._task_random.set_state(rs.get_state())
+        self.noise_rng.bit_generator.state = n.bit_generator.state
+        self.bg_rng.bit_generator.state = b.bit_generator.state
+
+    def get_state(self) -> dict:
+        """Picklable snapshot of every RNG and the episode counters (restore at an episode boundary)."""
+        return {"task_random": self._task_random.get_state(), "noise_rng": self.noise_rng.bit_generator.state,
+                "bg_rng": self.bg_rng.bit_generator.state, "t": self._t,
+                "background": None if self.background is None else self.background.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        self._task_random.set_state(state["task_random"])
+        self.noise_rng.bit_generator.state = state["noise_rng"]
+        self.bg_rng.bit_generator.state = state["bg_rng"]
+        self._t = int(state["t"])
+        if self.background is not None:
+            self.background.set_state(state["background"])
+
+
+def emit_pixels(background: D.Background, clean_obs: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Pixel positives: clean stacks (B, 3*S, H, W) -> (B, k, 3*S, H, W) with fresh backgrounds.
+
+    Video: S consecutive frames of the bank at a random start; image: the run's image; noise: fresh noise.
+    Foreground pixels (mask of each clean frame) are kept exactly. Vectorised over the batch; loops over k.
+    """
+    clean = np.asarray(clean_obs)
+    if clean.ndim != 4 or clean.shape[1] % 3:
+        raise ValueError(f"emit expects clean pixel stacks (B, 3*S, H, W), got {clean.shape}")
+    b, c, h, w = clean.shape
+    s = c // 3
+    out = np.empty((b, int(k), c, h, w), np.uint8)
+    frames = clean.reshape(b, s, 3, h, w)
+    mask = D.background_mask(frames)[:, :, None]          # (B, S, 1, H, W), computed once
+    for j in range(int(k)):
+        bg = background.sample_stacks(b, 1, s, rng)
+        if bg is None:
+            out[:, j] = clean
+            continue
+        out[:, j] = np.where(mask, bg[:, 0], frames).reshape(b, c, h, w)
+    return out
+
+
+def make(task: str | Task, obs: str = "state", distraction: str = "none", seed: int = 0, split: str = "train",
+         **settings) -> DistractingDMCEnv:
+    """Build one distracting DMC env (see docs/envs.md for the settings)."""
+    return DistractingDMCEnv(task, obs=obs, distraction=distraction, seed=seed, split=split, **settings)
