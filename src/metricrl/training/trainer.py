@@ -145,6 +145,7 @@ class Trainer:
             "eval_id": self.eval_id.get_state(),
             "eval_ood": self.eval_ood.get_state() if self.eval_ood is not None else None,
             "train_episode_returns": list(self.recent_returns),
+            "buffer": self.buffer.state_dict(),
         }
 
     def save_checkpoint(self) -> None:
@@ -173,6 +174,7 @@ class Trainer:
         if self.eval_ood is not None and state["eval_ood"] is not None:
             self.eval_ood.set_state(state["eval_ood"])
         self.buffer.load(self.ckpt_dir / "replay")
+        self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
         # Rows written after the checkpoint are produced again: drop them so none is duplicated.
         self.eval_log.truncate(self.counters.eval_rows)
@@ -180,6 +182,21 @@ class Trainer:
         log.info("resumed %s at step %d (%d grad steps, %d transitions in replay)", self.run_dir,
                  self.counters.step, self.agent.grad_steps, len(self.buffer))
         return True
+
+    def _rewind_buffer(self, saved: dict) -> None:
+        """A kill between the replay save and the state save leaves the replay one checkpoint ahead.
+
+        Rewind its counters to the state's; transitions whose slots the newer save overwrote are dropped
+        from the valid range (never served corrupted), and the deterministic rerun re-adds the rest.
+        """
+        now = self.buffer.state_dict()
+        if now["t_count"] == saved["t_count"]:
+            return
+        log.warning("replay checkpoint is ahead of the trainer state (killed mid-checkpoint): rewinding "
+                    "%d -> %d transitions per env", now["t_count"], saved["t_count"])
+        rows = self.buffer._T  # ring rows per env
+        saved = dict(saved, lo=max(int(saved["lo"]), int(now["t_count"]) - rows))
+        self.buffer.load_state_dict(saved)
 
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum, frame):
@@ -277,7 +294,7 @@ class Trainer:
                 self.evaluate()
                 c.next_eval = self.eval_every
             obs, info = self.env.reset()
-            self.buffer.start_episode(obs)
+            first = True
             ep_return = np.zeros(cfg.num_envs)
             sums: dict[str, torch.Tensor] = {}
             count, finite = 0, torch.ones((), dtype=torch.bool, device=self.device)
@@ -289,7 +306,8 @@ class Trainer:
                 else:
                     action = self.agent.act(obs, sample=True)
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
-                self.buffer.add(action, reward, next_obs)
+                self.buffer.add(obs, action, reward, next_obs, first=first)
+                first = False
                 ep_return += reward
                 c.step += cfg.num_envs
                 steps_window += cfg.num_envs
@@ -337,7 +355,7 @@ class Trainer:
                 if time.time() - self._last_ckpt >= cfg.checkpoint_minutes * 60:
                     self.save_checkpoint()
                 obs, info = self.env.reset()
-                self.buffer.start_episode(obs)
+                first = True
             if count:
                 self._log_train(sums, count, finite, time.time() - t_window, steps_window)
             self.save_checkpoint()
