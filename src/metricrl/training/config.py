@@ -47,7 +47,7 @@ class TrainConfig:
     pixel_noise_std: float = 1.0
     action_repeat: int | None = None  # None: the paper's per-task table (decisions #2)
     render_quality: str = "fast"
-    max_episode_steps: int | None = None  # None: 1000 control steps; smaller only for tests/demos
+    max_episode_steps: int | None = None  # agent steps; None: 1000 control steps (tests/demos only)
     # protocol
     seed: int = 1
     steps: int = 2_500_000  # agent transitions summed over parallel envs (decisions #1)
@@ -241,16 +241,21 @@ def _validate_distraction(cfg: TrainConfig) -> None:
 
 
 def env_settings(cfg: TrainConfig) -> dict[str, Any]:
-    """The keyword settings passed to metricrl.envs.make_vector for this run."""
-    settings = dict(
-        noise_dim=cfg.noise_dim, noise_std=cfg.noise_std, noise_mean=cfg.noise_mean, proj_std=cfg.proj_std,
-        projection_seed=cfg.seed, media_dir=cfg.media_dir, media_eval_dir=cfg.media_eval_dir,
-        num_frames=cfg.num_frames, pixel_noise_std=cfg.pixel_noise_std, render_quality=cfg.render_quality,
-    )
+    """The keyword settings passed to metricrl.envs.make_vector for this run (those of its obs type)."""
+    from metricrl.envs import get_task
+
+    if cfg.obs == "state":
+        settings = dict(noise_dim=cfg.noise_dim, noise_std=cfg.noise_std, noise_mean=cfg.noise_mean,
+                        proj_std=cfg.proj_std, projection_seed=cfg.seed)
+    else:
+        settings = dict(media_dir=cfg.media_dir, media_eval_dir=cfg.media_eval_dir, num_frames=cfg.num_frames,
+                        pixel_noise_std=cfg.pixel_noise_std, render_quality=cfg.render_quality,
+                        media_seed=cfg.seed)
+    ar = cfg.action_repeat or get_task(cfg.task).action_repeat
     if cfg.action_repeat is not None:
         settings["action_repeat"] = cfg.action_repeat
     if cfg.max_episode_steps is not None:
-        settings["max_episode_steps"] = cfg.max_episode_steps
+        settings["time_limit"] = cfg.max_episode_steps * ar  # control steps
     return settings
 
 

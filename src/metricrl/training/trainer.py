@@ -108,14 +108,15 @@ class Trainer:
         self.action_repeat = cfg.action_repeat or self.task.action_repeat
         self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
                                num_envs=cfg.num_envs, split="train", **settings)
-        # Eval envs: seeds disjoint from the training envs' seed + i.
+        # Eval envs: seeds disjoint from the training envs' seed + i. The ID env shares the run's media
+        # (media_seed = seed: the same fixed image / frame bank) and projection A (projection_seed = seed).
         self.eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
                                    seed=cfg.seed + 10_000, num_envs=cfg.eval_episodes, split="train", **settings)
         self.eval_ood = None
-        if self.env.has_ood:
+        if self.env.has_ood:  # held-out media; env i draws its own frames (media_seed + i)
+            ood = dict(settings, media_seed=cfg.seed + 20_000)
             self.eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
-                                        seed=cfg.seed + 20_000, num_envs=cfg.eval_episodes, split="eval",
-                                        **settings)
+                                        seed=cfg.seed + 20_000, num_envs=cfg.eval_episodes, split="eval", **ood)
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
