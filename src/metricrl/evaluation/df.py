@@ -1,0 +1,167 @@
+"""Denoising factor (paper §4.3, Def. DF; reference-facts.md §10.2), batched.
+
+    Pos = E ||phi(x) - phi(x+)||_2 over (anchor, positive) pairs
+    Neg = E ||phi(x) - phi(x-)||_2 over (anchor, negative) pairs
+    DF  = (Neg - Pos) / (Neg + Pos), and 0.0 when Neg + Pos == 0 (e.g. a constant encoder).
+
+Everything is encoded in large batches under ``torch.no_grad`` with the encoder in eval mode (each
+submodule's training flag is restored afterwards); every distinct observation is encoded once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+
+__all__ = ["DFResult", "DFAccumulator", "denoising_factor", "encode", "eval_mode"]
+
+
+@dataclass(frozen=True)
+class DFResult:
+    """``df`` in [-1, 1]; ``pos`` / ``neg`` are the mean L2 feature distances of the two pair kinds."""
+
+    df: float
+    pos: float
+    neg: float
+
+    @classmethod
+    def from_scores(cls, pos: float, neg: float) -> "DFResult":
+        pos, neg = float(pos), float(neg)
+        den = neg + pos
+        return cls(df=(neg - pos) / den if den > 0 else 0.0, pos=pos, neg=neg)
+
+
+class DFAccumulator:
+    """Streams (anchor, example) pair distances, chunk by chunk, into the two means of Def. DF."""
+
+    def __init__(self) -> None:
+        self.pos_sum = 0.0
+        self.neg_sum = 0.0
+        self.n_pos = 0
+        self.n_neg = 0
+
+    @staticmethod
+    def _dist_sum(anchor_feats: torch.Tensor, feats: torch.Tensor) -> tuple[float, int]:
+        # anchor_feats (B, d), feats (B, K, d) -> sum over all B*K pair distances (float64)
+        if feats.shape[0] != anchor_feats.shape[0] or feats.shape[-1] != anchor_feats.shape[-1]:
+            raise ValueError(f"features {tuple(feats.shape)} do not match anchor features {tuple(anchor_feats.shape)}")
+        d = torch.linalg.vector_norm(feats.double() - anchor_feats.double()[:, None, :], dim=-1)
+        return float(d.sum()), int(d.numel())
+
+    def add_positives(self, anchor_feats: torch.Tensor, pos_feats: torch.Tensor) -> None:
+        s, n = self._dist_sum(anchor_feats, pos_feats)
+        self.pos_sum += s
+        self.n_pos += n
+
+    def add_negatives(self, anchor_feats: torch.Tensor, neg_feats: torch.Tensor) -> None:
+        s, n = self._dist_sum(anchor_feats, neg_feats)
+        self.neg_sum += s
+        self.n_neg += n
+
+    def result(self) -> DFResult:
+        if self.n_pos == 0 or self.n_neg == 0:
+            raise ValueError("DF needs at least one positive and one negative pair")
+        return DFResult.from_scores(self.pos_sum / self.n_pos, self.neg_sum / self.n_neg)
+
+
+@contextlib.contextmanager
+def eval_mode(encoder: Any) -> Iterator[None]:
+    """Put every submodule of an ``nn.Module`` in eval mode, restoring each one's flag on exit."""
+    if not isinstance(encoder, torch.nn.Module):
+        yield
+        return
+    flags = [(m, m.training) for m in encoder.modules()]
+    encoder.eval()
+    try:
+        yield
+    finally:
+        for m, f in flags:
+            m.training = f
+
+
+def _resolve_device(encoder: Any, device: Any) -> torch.device:
+    if device is not None:
+        return torch.device(device)
+    if isinstance(encoder, torch.nn.Module):
+        for t in encoder.parameters():
+            return t.device
+        for t in encoder.buffers():
+            return t.device
+    return torch.device("cpu")
+
+
+def _as_tensor(x: Any) -> torch.Tensor:
+    t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
+    if t.is_floating_point() and t.dtype != torch.float32:
+        t = t.float()
+    return t
+
+
+def encode(
+    encoder: Callable[[torch.Tensor], torch.Tensor],
+    x: Any,
+    batch_size: int = 2048,
+    device: Any = None,
+) -> torch.Tensor:
+    """Features ``(M, d)`` of raw observations ``x`` ``(M, *obs_shape)``, on ``device``.
+
+    Call inside :func:`eval_mode` and ``torch.no_grad`` (``denoising_factor`` does both).
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    dev = _resolve_device(encoder, device)
+    t = _as_tensor(x)
+    pin = dev.type == "cuda" and t.device.type == "cpu"
+    out = []
+    for i in range(0, t.shape[0], batch_size):
+        xb = t[i : i + batch_size]
+        if pin:
+            xb = xb.pin_memory()
+        f = encoder(xb.to(dev, non_blocking=pin))
+        out.append(f.reshape(f.shape[0], -1).float())
+    if not out:
+        raise ValueError("nothing to encode: got an empty batch")
+    return torch.cat(out, 0)
+
+
+def denoising_factor(
+    encoder: Callable[[torch.Tensor], torch.Tensor],
+    anchors: Any,
+    positives: Any,
+    negatives: Any,
+    batch_size: int = 2048,
+    device: Any = None,
+) -> DFResult:
+    """DF of ``encoder`` (paper Def. DF with d = L2).
+
+    Args:
+        encoder: ``nn.Module`` or callable mapping a raw obs tensor (float32 state / uint8 pixels, it
+            does its own scaling) of shape ``(b, *obs_shape)`` to features ``(b, d)``.
+        anchors: ``(B, *obs_shape)``; positives: ``(B, K, *obs_shape)``; negatives: ``(B, K', *obs_shape)``
+            (numpy arrays or tensors). Positive ``[i, j]`` and negative ``[i, j]`` pair with anchor ``i``.
+        batch_size: observations per encoder forward (results do not depend on it).
+        device: where to encode; default: the encoder's parameter device (CPU if it has none).
+    """
+    a_shape = tuple(anchors.shape)
+    for name, x in (("positives", positives), ("negatives", negatives)):
+        if x.ndim != len(a_shape) + 1 or tuple(x.shape[:1]) + tuple(x.shape[2:]) != a_shape:
+            raise ValueError(
+                f"{name} must have shape (B, K, *obs_shape) = ({a_shape[0]}, K, {', '.join(map(str, a_shape[1:]))}), "
+                f"got {tuple(x.shape)}"
+            )
+        if x.shape[1] < 1:
+            raise ValueError(f"{name} needs K >= 1 examples per anchor")
+    if a_shape[0] < 1:
+        raise ValueError("denoising_factor needs at least one anchor")
+    acc = DFAccumulator()
+    with eval_mode(encoder), torch.no_grad():
+        fa = encode(encoder, anchors, batch_size, device)
+        for x, add in ((positives, acc.add_positives), (negatives, acc.add_negatives)):
+            b, k = x.shape[:2]
+            fx = encode(encoder, x.reshape(b * k, *a_shape[1:]), batch_size, device)
+            add(fa, fx.reshape(b, k, -1))
+    return acc.result()

@@ -1,0 +1,263 @@
+"""denoising_factor / evaluate against fake vector envs with known clean and noise parts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metricrl.evaluation import DFResult, denoising_factor, evaluate
+from metricrl.evaluation.rollout import collect_rollout, rollout_df
+
+CLEAN, NOISE = 3, 5
+
+
+class FakeStateVec:
+    """obs = [clean; N(0, 1) noise]; clean = f(env, t, action); reward_{t, i} = (i + 1) * t."""
+
+    def __init__(self, num_envs=4, T=12, seed=0):
+        self.num_envs, self.T = num_envs, T
+        self.obs_shape, self.clean_shape, self.action_dim = (CLEAN + NOISE,), (CLEAN,), 2
+        self.rng = np.random.default_rng(seed)
+        self.emit_calls = 0
+
+    def _obs(self):
+        i = np.arange(self.num_envs, dtype=np.float32)
+        clean = np.stack([i, np.full_like(i, self.t), np.sin(i + 0.3 * self.t + self.acc)], 1).astype(np.float32)
+        noise = self.rng.standard_normal((self.num_envs, NOISE)).astype(np.float32)
+        return np.concatenate([clean, noise], 1), clean
+
+    def reset(self):
+        self.t, self.acc = 0, np.zeros(self.num_envs, np.float32)
+        obs, clean = self._obs()
+        return obs, {"clean_obs": clean}
+
+    def step(self, actions):
+        assert actions.shape == (self.num_envs, self.action_dim)
+        self.t += 1
+        self.acc = self.acc + actions[:, 0]
+        obs, clean = self._obs()
+        rew = (np.arange(self.num_envs) + 1.0) * self.t
+        trunc = np.full(self.num_envs, self.t >= self.T)
+        return obs, rew, np.zeros(self.num_envs, bool), trunc, {"clean_obs": clean}
+
+    def emit(self, clean, k, rng):
+        self.emit_calls += 1
+        b = clean.shape[0]
+        noise = rng.standard_normal((b, k, NOISE)).astype(np.float32)
+        return np.concatenate([np.repeat(clean[:, None], k, 1), noise], 2)
+
+
+class FakePixelVec(FakeStateVec):
+    """uint8 (9, 6, 6): rows 0-1 encode the clean state, rows 2-5 are random background."""
+
+    def __init__(self, num_envs=3, T=5, seed=0):
+        super().__init__(num_envs, T, seed)
+        self.obs_shape, self.clean_shape = (9, 6, 6), (9, 2, 6)
+
+    def _pix(self, clean, noise_shape_lead, rng):
+        bg = rng.integers(0, 256, size=(*noise_shape_lead, 9, 4, 6), dtype=np.uint8)
+        return np.concatenate([clean, bg], axis=-2)
+
+    def _obs(self):
+        base = (np.arange(self.num_envs)[:, None, None, None] * 40 + self.t * 7 + np.arange(6)).astype(np.int64)
+        clean = np.broadcast_to(base % 256, (self.num_envs, 9, 2, 6)).astype(np.uint8)
+        return self._pix(clean, (self.num_envs,), self.rng), clean
+
+    def emit(self, clean, k, rng):
+        clean = np.repeat(clean[:, None], k, 1)
+        return self._pix(clean, (clean.shape[0], k), rng)
+
+
+def oracle(x):
+    return x[:, :CLEAN].float()
+
+
+def noise_only(x):
+    return x[:, CLEAN:].float()
+
+
+def constant(x):
+    return torch.zeros(x.shape[0], 4)
+
+
+def zero_policy(o):
+    return np.zeros((o.shape[0], 2), np.float32)
+
+
+def wiggle_policy(o):
+    return np.stack([np.tanh(o[:, 0] - o[:, 2]), np.zeros(o.shape[0])], 1).astype(np.float32)
+
+
+def _triplets(rng, b=40, k=6):
+    clean = rng.standard_normal((b, CLEAN)).astype(np.float32)
+    anchors = np.concatenate([clean, rng.standard_normal((b, NOISE)).astype(np.float32)], 1)
+    pos = np.concatenate(
+        [np.repeat(clean[:, None], k, 1), rng.standard_normal((b, k, NOISE)).astype(np.float32)], 2
+    )
+    neg = anchors[rng.integers(0, b, size=(b, k))]
+    return anchors, pos, neg
+
+
+def test_oracle_encoder_df_is_exactly_one():
+    a, p, n = _triplets(np.random.default_rng(0))
+    res = denoising_factor(oracle, a, p, n)
+    assert isinstance(res, DFResult)
+    assert res.pos == 0.0 and res.neg > 0 and res.df == 1.0
+
+
+def test_noise_encoder_df_not_positive():
+    venv = FakeStateVec(num_envs=8, T=40)
+    res = evaluate(zero_policy, noise_only, venv, np.random.default_rng(1))
+    assert res.df.df <= 0.01 and abs(res.df.df) < 0.05, res.df
+
+
+def test_constant_encoder_df_zero_no_nan():
+    a, p, n = _triplets(np.random.default_rng(0))
+    res = denoising_factor(constant, a, p, n)
+    assert res.df == 0.0 and res.pos == 0.0 and res.neg == 0.0
+    assert not any(math.isnan(v) for v in (res.df, res.pos, res.neg))
+
+
+def test_matches_brute_force_per_pair_loop():
+    rng = np.random.default_rng(3)
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(CLEAN + NOISE, 4)
+    a, p, n = _triplets(rng, b=5, k=3)
+    n = n[:, :2]  # K' != K is allowed
+    res = denoising_factor(lin, a, p, n, batch_size=3)
+    w, bias = lin.weight.detach().double().numpy(), lin.bias.detach().double().numpy()
+
+    def phi(x):
+        return w @ x.astype(np.float64) + bias
+
+    pos = [np.sqrt(((phi(a[i]) - phi(p[i, j])) ** 2).sum()) for i in range(5) for j in range(3)]
+    neg = [np.sqrt(((phi(a[i]) - phi(n[i, j])) ** 2).sum()) for i in range(5) for j in range(2)]
+    mp, mn = sum(pos) / len(pos), sum(neg) / len(neg)
+    assert res.pos == pytest.approx(mp, rel=1e-5)
+    assert res.neg == pytest.approx(mn, rel=1e-5)
+    assert res.df == pytest.approx((mn - mp) / (mn + mp), rel=1e-5)
+
+
+def test_batch_size_and_chunking_do_not_change_result():
+    torch.manual_seed(0)
+    mlp = torch.nn.Sequential(torch.nn.Linear(CLEAN + NOISE, 16), torch.nn.ReLU(), torch.nn.Linear(16, 5))
+    a, p, n = _triplets(np.random.default_rng(4), b=37, k=4)
+    r1 = denoising_factor(mlp, a, p, n, batch_size=1)
+    r2 = denoising_factor(mlp, torch.from_numpy(a), torch.from_numpy(p), torch.from_numpy(n), batch_size=4096)
+    for x, y in zip((r1.df, r1.pos, r1.neg), (r2.df, r2.pos, r2.neg)):
+        assert x == pytest.approx(y, rel=1e-6, abs=1e-9)
+    ro = collect_rollout(wiggle_policy, FakeStateVec(num_envs=3, T=17))
+    venv = FakeStateVec()
+    d1, n1 = rollout_df(mlp, ro, venv, np.random.default_rng(9), df_k=5, chunk_size=7, batch_size=5)
+    d2, n2 = rollout_df(mlp, ro, venv, np.random.default_rng(9), df_k=5, chunk_size=1000)
+    assert n1 == n2 == 51
+    for x, y in zip((d1.df, d1.pos, d1.neg), (d2.df, d2.pos, d2.neg)):
+        assert x == pytest.approx(y, rel=1e-6, abs=1e-9)
+
+
+def test_rollout_df_equals_denoising_factor_on_same_draws():
+    """The batched evaluation path (features reused for anchors/negatives) equals the plain definition."""
+    torch.manual_seed(1)
+    lin = torch.nn.Linear(CLEAN + NOISE, 6)
+    ro = collect_rollout(wiggle_policy, FakeStateVec(num_envs=2, T=9))
+    venv = FakeStateVec()
+    fast, _ = rollout_df(lin, ro, venv, np.random.default_rng(5), df_k=4, chunk_size=5)
+    rng = np.random.default_rng(5)
+    neg_idx = rng.integers(0, ro.obs.shape[0], size=(ro.obs.shape[0], 4))
+    pos = np.concatenate([venv.emit(ro.clean_obs[s : s + 5], 4, rng) for s in range(0, ro.obs.shape[0], 5)])
+    ref = denoising_factor(lin, ro.obs, pos, ro.obs[neg_idx])
+    assert fast.df == pytest.approx(ref.df, rel=1e-6)
+    assert fast.pos == pytest.approx(ref.pos, rel=1e-6) and fast.neg == pytest.approx(ref.neg, rel=1e-6)
+
+
+def test_eval_mode_and_training_flags_restored():
+    net = torch.nn.Sequential(torch.nn.Linear(CLEAN + NOISE, 8), torch.nn.Dropout(0.9), torch.nn.Linear(8, 3))
+    net.train()
+    net[2].eval()  # mixed flags must come back exactly
+    a, p, n = _triplets(np.random.default_rng(0))
+    r1 = denoising_factor(net, a, p, n)
+    r2 = denoising_factor(net, a, p, n)
+    assert r1 == r2  # dropout off during DF
+    assert net.training and net[0].training and net[1].training and not net[2].training
+    x = torch.from_numpy(a)
+    out = denoising_factor(lambda t: net(t), a, p, n)  # plain callables are accepted
+    assert math.isfinite(out.df)
+    assert torch.is_grad_enabled() and x.grad is None
+
+
+def test_shape_errors():
+    a, p, n = _triplets(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="positives"):
+        denoising_factor(oracle, a, p[:, :, :4], n)
+    with pytest.raises(ValueError, match="negatives"):
+        denoising_factor(oracle, a, p, n[:3])
+
+
+def test_evaluate_returns_and_anchor_count():
+    venv = FakeStateVec(num_envs=4, T=12)
+    res = evaluate(wiggle_policy, oracle, venv, np.random.default_rng(0))
+    expected = (np.arange(4) + 1.0) * 12 * 13 / 2
+    np.testing.assert_allclose(res.returns, expected)
+    assert res.return_mean == pytest.approx(expected.mean())
+    assert res.num_anchors == 4 * 12 and (res.lengths == 12).all()
+    assert res.df.df == 1.0 and res.df.pos == 0.0
+    row = res.as_row("_id")
+    assert row["df_id"] == 1.0 and row["return_id"] == res.return_mean
+    # more episodes than envs, fewer than envs, no DF
+    more = evaluate(zero_policy, None, FakeStateVec(num_envs=4, T=3), None, num_episodes=6, compute_df=False)
+    np.testing.assert_allclose(more.returns, [6, 12, 18, 24, 6, 12])
+    assert more.df is None and more.num_anchors == 0
+    fewer = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=3), np.random.default_rng(0), num_episodes=2)
+    np.testing.assert_allclose(fewer.returns, [6, 12])
+    assert fewer.num_anchors == 2 * 3
+    sub = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=10), np.random.default_rng(0), max_anchors=7)
+    assert sub.num_anchors == 7 and sub.df.df == 1.0
+
+
+def test_evaluate_positives_are_chunked_not_per_anchor():
+    venv = FakeStateVec(num_envs=10, T=50)
+    res = evaluate(zero_policy, noise_only, venv, np.random.default_rng(0), chunk_size=250)
+    assert res.num_anchors == 500 and venv.emit_calls == 2
+
+
+def test_evaluate_pixels_uint8():
+    seen = []
+
+    class PixEnc(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, x):
+            seen.append(x.dtype)
+            return (x[:, :, :2, :].float() / 255.0).flatten(1) * self.scale  # clean rows only
+
+    venv = FakePixelVec(num_envs=3, T=5)
+    res = evaluate(zero_policy, PixEnc(), venv, np.random.default_rng(0), df_k=4, chunk_size=4)
+    assert set(seen) == {torch.uint8}
+    assert res.num_anchors == 15 and res.df.df == 1.0
+    torch.manual_seed(0)
+    conv = torch.nn.Sequential(torch.nn.Conv2d(9, 4, 3), torch.nn.Flatten(), torch.nn.LazyLinear(5))
+    res2 = evaluate(zero_policy, lambda x: conv(x.float() / 255.0), venv, np.random.default_rng(0), df_k=4)
+    assert -1.0 <= res2.df.df <= 1.0 and res2.df.pos > 0
+
+
+def test_real_state_env_integration():
+    envs = pytest.importorskip("metricrl.envs")
+    if not hasattr(envs, "make_vector"):
+        pytest.skip("metricrl.envs.make_vector not available")
+    venv = envs.make_vector("cheetah/run", obs="state", distraction="gaussian", seed=0, num_envs=2,
+                            split="eval", time_limit=40)
+    m = venv.clean_shape[0]
+    res = evaluate(lambda o: np.zeros((o.shape[0], venv.action_dim), np.float32),
+                   lambda x: x[:, :m].float(), venv, np.random.default_rng(0))
+    assert res.num_anchors == 2 * venv.max_steps and res.returns.shape == (2,)
+    assert np.isfinite(res.return_mean)
+    assert res.df.df == pytest.approx(1.0, abs=1e-6)
+    noisy = evaluate(lambda o: np.zeros((o.shape[0], venv.action_dim), np.float32),
+                     lambda x: x[:, m:].float(), venv, np.random.default_rng(0))
+    assert noisy.df.df < 0.1
+    venv.close()
