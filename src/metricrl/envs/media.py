@@ -203,7 +203,7 @@ def _resolve_images(folder, split) -> tuple[Path, ...]:
 
 
 @functools.lru_cache(maxsize=32)
-def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool) -> np.ndarray:
+def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int = 0) -> np.ndarray:
     chunks, total, bad = [], 0, []
     for p in paths:
         if total >= num_frames:
@@ -215,6 +215,8 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool) -> np.nda
             warnings.warn(f"Skipping background clip {str(p)!r}: it could not be decoded ({type(e).__name__}: {e})",
                           RuntimeWarning, stacklevel=3)
             continue
+        if not chunks and skip:      # the bank starts at a random frame of its first clip
+            clip = np.concatenate([clip[skip % len(clip):], clip[:skip % len(clip)]])
         take = clip[: num_frames - total]
         chunks.append(take)
         total += len(take)
@@ -236,12 +238,14 @@ def build_frame_bank(folder, split: str, num_frames: int, gray: bool, rng: np.ra
     """N = num_frames frames (N, C, size, size) uint8 from clips in a random order drawn from ``rng``.
 
     Clips are read in the shuffled order until N frames are filled (the last clip is truncated), as the
-    reference does. Fewer frames than N: one warning, frames cycled. Corrupt clips: skipped with a warning.
+    reference does, except that the first clip starts at a random frame (so that envs with their own
+    banks get different frames even from a small folder). Fewer frames than N: one warning, frames cycled. Corrupt clips: skipped with a warning.
     The result is cached by (clip order, N, size, gray), so envs that draw the same order share one array.
     """
     clips = _resolve_clips(folder, split)
     order = rng.permutation(len(clips))
-    return _bank_cached(tuple(str(clips[i]) for i in order), int(num_frames), int(size), bool(gray))
+    skip = int(rng.integers(2**31))
+    return _bank_cached(tuple(str(clips[i]) for i in order), int(num_frames), int(size), bool(gray), skip)
 
 
 def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size: int = 84) -> np.ndarray:

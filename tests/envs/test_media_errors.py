@@ -1,0 +1,74 @@
+import warnings
+
+import av
+import numpy as np
+import pytest
+
+from metricrl.envs import make, media
+
+
+def _write_clip(path, n=6, size=32, seed=0):
+    rng = np.random.default_rng(seed)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("mpeg4", rate=10)
+        s.width = s.height = size
+        s.pix_fmt = "yuv420p"
+        for _ in range(n):
+            img = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def test_missing_folder(tmp_path):
+    missing = tmp_path / "nope"
+    with pytest.raises(ValueError, match="does not exist") as e:
+        make("cheetah/run", obs="pixels", distraction="video", media_dir=str(missing))
+    assert str(missing) in str(e.value)
+
+
+def test_empty_folder(tmp_path):
+    (tmp_path / "readme.txt").write_text("no media")
+    with pytest.raises(ValueError, match="no video clip"):
+        make("cheetah/run", obs="pixels", distraction="video", media_dir=str(tmp_path))
+
+
+def test_nothing_decodable(tmp_path):
+    (tmp_path / "bad.mp4").write_bytes(b"\x00garbage" * 100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ValueError, match="could be decoded"):
+            make("cheetah/run", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=5)
+
+
+def test_corrupt_clip_skipped_and_short_bank_cycled(tmp_path):
+    (tmp_path / "a_corrupt.mp4").write_bytes(np.random.default_rng(0).bytes(4096))
+    _write_clip(tmp_path / "b_good.mp4", n=6)
+    with pytest.warns(RuntimeWarning) as rec:
+        env = make("cheetah/run", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=9, seed=0)
+    msgs = [str(w.message) for w in rec]
+    assert any("a_corrupt.mp4" in m for m in msgs)
+    assert sum("fewer than num_frames" in m for m in msgs) == 1
+    bank = env.background.bank
+    assert bank.shape == (9, 3, 84, 84) and bank.dtype == np.uint8
+    good = media.decode_clip(str(tmp_path / "b_good.mp4"), 84, False)
+    assert len(good) == 6
+    np.testing.assert_array_equal(bank[6:], bank[:3])          # the 6 available frames are cycled
+    r = next(i for i in range(6) if np.array_equal(bank[0], good[i]))   # random start in the clip
+    np.testing.assert_array_equal(bank[:6], np.roll(good, -r, axis=0))
+
+
+def test_image_folder_and_sequence_clip(tmp_path):
+    from skimage.io import imsave
+
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        imsave(seq / f"{i:05d}.png", rng.integers(0, 255, (40, 50, 3), dtype=np.uint8), check_contrast=False)
+    assert media.list_clips(tmp_path) == (seq,)
+    env = make("cheetah/run", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=4)
+    assert env.background.bank.shape == (4, 3, 84, 84)
+    env = make("cheetah/run", obs="pixels", distraction="images", media_dir=str(tmp_path))
+    assert env.background.image.shape == (3, 84, 84)

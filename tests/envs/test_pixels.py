@@ -1,0 +1,136 @@
+import numpy as np
+import pytest
+
+from metricrl.envs import NOISE_RATIOS, PIXEL_TASKS, make, media
+
+
+def _mask(frame):
+    """Independent background mask of one channel-first RGB frame (int arithmetic)."""
+    r, g, b = (frame[c].astype(np.int32) for c in range(3))
+    return (b - g > 0) & (b - r > 0)
+
+
+@pytest.mark.parametrize("task", PIXEL_TASKS)
+def test_noise_ratio_fast(task):
+    env = make(task, obs="pixels", distraction="none", seed=0, render_quality="fast")
+    obs, info = env.reset()
+    assert obs.shape == (9, 84, 84) and obs.dtype == np.uint8
+    ratio = 100 * _mask(info["clean_obs"][-3:]).mean()
+    assert abs(ratio - NOISE_RATIOS[task]) <= 1.0, (task, ratio)
+    env.close()
+
+
+@pytest.mark.parametrize("task", ["cheetah/run", "finger/spin", "walker/walk"])
+def test_noise_ratio_standard(task):
+    env = make(task, obs="pixels", distraction="none", seed=0, render_quality="standard")
+    _, info = env.reset()
+    ratio = 100 * _mask(info["clean_obs"][-3:]).mean()
+    assert abs(ratio - NOISE_RATIOS[task]) <= 1.0, (task, ratio)
+
+
+@pytest.fixture(scope="module")
+def video_env():
+    return make("cheetah/run", obs="pixels", distraction="video", seed=0, num_frames=10, time_limit=60)
+
+
+def test_video_compositing_and_advance(video_env):
+    env = video_env
+    bank = env.unwrapped.background.bank
+    assert bank.shape == (10, 3, 84, 84) and bank.dtype == np.uint8
+    obs, info = env.reset()
+    loc = info["bg_index"]
+    locs = [loc]
+    for t in range(14):        # more than N=10 steps: wraps
+        obs, _, _, trunc, info = env.step(np.zeros(6))
+        locs.append(info["bg_index"])
+        clean = info["clean_obs"][-3:]
+        m = _mask(clean)
+        assert m.any() and (~m).any()
+        frame = obs[-3:]
+        np.testing.assert_array_equal(frame[:, ~m], clean[:, ~m])                   # foreground kept
+        np.testing.assert_array_equal(frame[:, m], bank[(loc + t + 1) % 10][:, m])  # background replaced
+        if t:
+            np.testing.assert_array_equal(obs[:6], prev[3:])                       # stack shifts by one frame
+        prev = obs
+    assert locs == [(loc + t) % 10 for t in range(15)]
+
+
+def test_video_new_start_each_episode(video_env):
+    starts = {video_env.reset()[1]["bg_index"] for _ in range(8)}
+    assert len(starts) > 1
+
+
+def test_images_fixed_over_run():
+    env = make("cheetah/run", obs="pixels", distraction="images_gray", seed=1, time_limit=20)
+    img = env.unwrapped.background.image
+    assert img.shape == (1, 84, 84) and img.dtype == np.uint8
+    for ep in range(2):
+        obs, info = env.reset()
+        for _ in range(3):
+            obs, *_, info = env.step(np.zeros(6))
+            m = _mask(info["clean_obs"][-3:])
+            for c in range(3):
+                np.testing.assert_array_equal(obs[6 + c][m], img[0][m])
+    # an independently loaded copy of one of the offline train images matches
+    train = [media.load_image(str(p), 84, True) for p in media.offline_images("train")]
+    assert any(np.array_equal(img, t) for t in train)
+
+
+def test_noise_background_fresh():
+    env = make("cheetah/run", obs="pixels", distraction="noise", seed=0, time_limit=20)
+    obs0, info0 = env.reset()
+    obs1, *_, info1 = env.step(np.zeros(6))
+    m = _mask(info1["clean_obs"][-3:])
+    f1 = obs1[-3:][:, m].astype(np.float64)
+    assert 0.4 < (f1 == 0).mean() < 0.6            # clip(255 N(0,1)): half zeros
+    assert 0.1 < (f1 == 255).mean() < 0.22
+    f0 = obs0[-3:]
+    m0 = _mask(info0["clean_obs"][-3:])
+    both = m & m0
+    assert (obs1[-3:][:, both] != f0[:, both]).mean() > 0.3    # fresh noise each frame
+
+
+def test_eval_media_disjoint_from_train():
+    for kind in ("images", "clips"):
+        tr = {p.name for p in getattr(media, f"offline_{kind}")("train")}
+        ev = {p.name for p in getattr(media, f"offline_{kind}")("eval")}
+        assert tr and ev and not tr & ev
+    trb = make("cheetah/run", obs="pixels", distraction="video", seed=0, num_frames=50).background.bank
+    evb = make("cheetah/run", obs="pixels", distraction="video", seed=0, num_frames=50, split="eval").background.bank
+    flat_tr = {f.tobytes() for f in trb}
+    assert not any(f.tobytes() in flat_tr for f in evb)
+    tri = make("cheetah/run", obs="pixels", distraction="images", seed=0).background.image
+    evi = [media.load_image(str(p), 84, False) for p in media.offline_images("eval")]
+    assert not any(np.array_equal(tri, e) for e in evi)
+
+
+@pytest.mark.parametrize("dist", ["video", "images", "noise", "video_gray"])
+def test_pixel_emit(dist):
+    env = make("walker/walk", obs="pixels", distraction=dist, seed=0, num_frames=10, time_limit=10)
+    _, info = env.reset()
+    clean = [info["clean_obs"]]
+    for _ in range(3):
+        clean.append(env.step(env.action_space.sample())[4]["clean_obs"])
+    clean = np.stack(clean)                           # (4, 9, 84, 84)
+    out = env.unwrapped.emit(clean, 5, np.random.default_rng(0))
+    assert out.shape == (4, 5, 9, 84, 84) and out.dtype == np.uint8
+    for b in range(4):
+        for f in range(3):
+            cf = clean[b, 3 * f:3 * f + 3]
+            m = _mask(cf)
+            for j in range(5):
+                pf = out[b, j, 3 * f:3 * f + 3]
+                np.testing.assert_array_equal(pf[:, ~m], cf[:, ~m])
+                if dist == "images":
+                    np.testing.assert_array_equal(pf[:, m], np.broadcast_to(env.background.image, pf.shape)[:, m])
+    if dist != "images":
+        assert not np.array_equal(out[:, 0], out[:, 1])   # fresh distraction per positive
+    if dist.startswith("video"):   # 3 consecutive frames of the bank
+        bank = env.background.bank
+        m0 = _mask(clean[0, 0:3])
+        idx = [i for i in range(10) if np.array_equal(out[0, 0, 0:3][:, m0],
+                                                      np.broadcast_to(bank[i], (3, 84, 84))[:, m0])]
+        assert idx
+        i = idx[0]
+        m2 = _mask(clean[0, 6:9])
+        np.testing.assert_array_equal(out[0, 0, 6:9][:, m2], np.broadcast_to(bank[(i + 2) % 10], (3, 84, 84))[:, m2])
