@@ -134,3 +134,11 @@ def test_pixel_emit(dist):
         i = idx[0]
         m2 = _mask(clean[0, 6:9])
         np.testing.assert_array_equal(out[0, 0, 6:9][:, m2], np.broadcast_to(bank[(i + 2) % 10], (3, 84, 84))[:, m2])
+
+
+def test_gallery(tmp_path):
+    from metricrl.envs.demo import write_gallery
+
+    paths = write_gallery("cartpole/balance", out_dir=tmp_path, seed=0, steps=1, num_frames=10)
+    assert len(paths) == 6 * 2 + 3
+    assert all(p.is_file() and p.read_bytes()[:4] == b"\x89PNG" for p in paths)

@@ -1,0 +1,84 @@
+"""A gallery of one task under every distraction setting (the interim ``envdemo`` job)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .distractions import PIXEL_DISTRACTIONS
+from .dmc import make
+from .tasks import get_task
+
+__all__ = ["write_gallery"]
+
+
+def _frames_png(path: Path, obs: np.ndarray, clean: np.ndarray, title: str, scale: int = 3) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(10, 2.9))
+    pics = [clean[-3:]] + [obs[3 * i:3 * i + 3] for i in range(3)]
+    names = ["clean (t)", "frame t-2", "frame t-1", "frame t"]
+    for ax, p, n in zip(axes, pics, names):
+        ax.imshow(np.repeat(np.repeat(p.transpose(1, 2, 0), scale, 0), scale, 1))
+        ax.set_title(n, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _state_png(path: Path, obs: np.ndarray, clean: np.ndarray, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 2.8))
+    ax.bar(np.arange(len(obs)), obs, color="tab:orange", label=f"observation ({len(obs)} dims)")
+    ax.bar(np.arange(len(clean)), clean, color="tab:blue", alpha=0.8, label=f"clean state s_t ({len(clean)} dims)")
+    ax.set_xlabel("dimension")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, steps: int = 5,
+                  **settings) -> list[Path]:
+    """Write one PNG per distraction setting of ``task`` into ``out_dir``; returns the paths.
+
+    Pixel tasks: none, images, images_gray, video, video_gray, noise, each for the train and the eval
+    (held-out media) split. State tasks: none, gaussian, random_projection (clean vs observed vector).
+    """
+    t = get_task(task)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    rng = np.random.default_rng(seed)
+    if t.pixels:
+        for dist in PIXEL_DISTRACTIONS:
+            for split in ("train", "eval"):
+                env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **settings)
+                obs, info = env.reset()
+                for _ in range(steps):
+                    obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
+                p = out / f"{t.domain}-{t.task}_pixels_{dist}_{split}.png"
+                _frames_png(p, obs, info["clean_obs"], f"{t.name}  pixels  {dist}  ({split})")
+                env.close()
+                paths.append(p)
+    if t.state:
+        for dist in ("none", "gaussian", "random_projection"):
+            env = make(t, obs="state", distraction=dist, seed=seed)
+            obs, info = env.reset()
+            for _ in range(steps):
+                obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
+            p = out / f"{t.domain}-{t.task}_state_{dist}.png"
+            _state_png(p, obs, info["clean_obs"], f"{t.name}  state  {dist}")
+            paths.append(p)
+    return paths
