@@ -1,0 +1,435 @@
+"""One agent that composes the parts a MethodSpec asks for (reference-facts §3, §5, §7).
+
+SAC core always; ZP / RP / RAP's reward-variance model when the spec asks; a metric loss when the spec
+has one; an isolated encoder phi_tilde (with its own EMA target and latent models) when ``spec.isolated``.
+The latent losses (ZP, RP, SR, metric) act on the *latent branch* encoder: phi for ordinary agents,
+phi_tilde for isolated ones. Nothing here looks at the method's name.
+
+Data flow of one update (default, ``sequential_update=False``; see docs/agents.md "Deviations"):
+  h = trunk(x) and trunk(x') once (state: one pass over cat(x, x')), z = head(h), z' = head(h') no-grad;
+  EMA encoder once on x' (and x with the target trick) no-grad -> critic target, MICo next latents;
+  critic loss, latent losses from the same z; gradients of the critic loss (critic optimizer) and of the
+  summed latent losses (encoder + decoder optimizers) taken at the same parameters; steps; actor / alpha
+  on detached features; soft updates.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from metricrl.agents.spec import MethodSpec
+from metricrl.metrics.distances import metric_bound
+from metricrl.metrics.metric_loss import MetricConfig, metric_loss, sample_permutation
+from metricrl.nets.encoders import make_encoder
+from metricrl.nets.models import RewardDecoder, StateRewardVarianceDecoder, make_transition_model
+from metricrl.nets.sac import Actor, TwinQ
+
+
+class Batch(NamedTuple):
+    obs: Any          # uint8 (B, 9, 84, 84) pixels or float32 (B, n) state
+    action: Any       # float32 (B, |A|)
+    reward: Any       # float32 (B,)
+    next_obs: Any
+
+
+def _adam(params, lr, beta1=0.9, weight_decay=0.0):
+    return torch.optim.Adam(list(params), lr=lr, betas=(beta1, 0.999), weight_decay=weight_decay, foreach=True)
+
+
+class Agent:
+    """SAC + whatever latent losses the spec asks for. Build with :func:`make_agent`."""
+
+    def __init__(self, spec: MethodSpec, obs_shape: tuple[int, ...], action_dim: int, action_repeat: float,
+                 device: str | torch.device = "cpu"):
+        spec.validate()
+        self.spec = spec
+        self.obs_shape = tuple(int(s) for s in obs_shape)
+        if len(self.obs_shape) not in (1, 3):
+            raise ValueError(f"obs_shape must be (n,) (state) or (C, H, W) (pixels), got {obs_shape}")
+        self.pixel = len(self.obs_shape) == 3
+        self.action_dim = int(action_dim)
+        self.action_repeat = float(action_repeat)
+        self.device = torch.device(device)
+        self.grad_steps = 0
+        self.permutation_fn: Callable[[int], torch.Tensor] | None = None   # tests inject fixed permutations
+
+        s = spec
+        hidden = s.hidden_dim if s.hidden_dim is not None else (1024 if self.pixel else 256)
+        # rewards lie in [0, action_repeat] (DMC reward in [0, 1] summed over the repeat)
+        self.metric_bound = metric_bound(s.c_R, s.c_T, 0.0, self.action_repeat) if s.c_T < 1 else math.inf
+        self.max_norm_radius = s.max_norm_radius if s.max_norm_radius is not None else self.metric_bound / 2
+        mn = dict(max_norm_p=s.max_norm_p, max_norm_radius=self.max_norm_radius)
+
+        # ---- SAC core ------------------------------------------------------------------------------
+        self.encoder = make_encoder(self.obs_shape, s.feature_dim, s.resolved_post(self.pixel), **mn)
+        self.actor = Actor(s.feature_dim, self.action_dim, hidden, self.encoder.make_actor_head(),
+                           s.log_std_min, s.log_std_max)
+        self.critic = TwinQ(s.feature_dim + self.action_dim, hidden)
+        self.encoder_target = copy.deepcopy(self.encoder)
+        self.critic_target = copy.deepcopy(self.critic)
+        for p in list(self.encoder_target.parameters()) + list(self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(s.init_temperature), requires_grad=True)
+        self.target_entropy = -float(self.action_dim)
+
+        # ---- latent branch: phi (ordinary) or phi_tilde (isolated) ------------------------------------
+        nets: dict[str, nn.Module] = dict(encoder=self.encoder, actor=self.actor, critic=self.critic,
+                                          encoder_target=self.encoder_target, critic_target=self.critic_target)
+        if s.isolated:
+            self.metric_encoder = make_encoder(self.obs_shape, s.iso_feature_dim,
+                                               s.resolved_post(self.pixel, isolated_encoder=True), **mn)
+            self.metric_encoder_target = copy.deepcopy(self.metric_encoder)
+            for p in self.metric_encoder_target.parameters():
+                p.requires_grad_(False)
+            nets.update(metric_encoder=self.metric_encoder, metric_encoder_target=self.metric_encoder_target)
+            branch_dim, branch_max_norm = s.iso_feature_dim, s.iso_max_norm
+        else:
+            self.metric_encoder, self.metric_encoder_target = self.encoder, self.encoder_target
+            branch_dim, branch_max_norm = s.feature_dim, s.max_norm
+        self.branch_dim = branch_dim
+        self.transition = self.reward_decoder = self.reward_var_decoder = None
+        if s.transition != "none":
+            self.transition = make_transition_model(
+                s.transition, branch_dim, self.action_dim, s.model_hidden_dim, s.ensemble_size,
+                sigma_min=s.sigma_min, sigma_max=s.sigma_max, max_norm_p=s.max_norm_p,
+                max_norm_radius=self.max_norm_radius if branch_max_norm else None)
+            nets["transition"] = self.transition
+        if s.rp != "none":
+            in_dim = branch_dim + (self.action_dim if s.rp == "state_action" else 0)
+            self.reward_decoder = RewardDecoder(in_dim, s.model_hidden_dim)
+            nets["reward_decoder"] = self.reward_decoder
+        if s.reward_variance:
+            self.reward_var_decoder = StateRewardVarianceDecoder(branch_dim, s.model_hidden_dim)
+            nets["reward_var_decoder"] = self.reward_var_decoder
+        self.nets = nn.ModuleDict(nets).to(self.device)
+        self.log_alpha = self.log_alpha.detach().to(self.device).requires_grad_(True)
+
+        self.metric_cfg = None
+        if s.has_metric:
+            self.metric_cfg = MetricConfig(d_psi=s.d_psi, d_R=s.d_R, d_T=s.d_T, loss=s.metric_loss, c_R=s.c_R,
+                                           c_T=s.c_T, bound=self.metric_bound, beta=s.beta,
+                                           half_norm=s.mico_half_norm)
+        self.need_ema_x = s.has_metric and s.target_trick
+        self.need_ema_next = s.has_metric and s.next_latent == "ema_encoder"
+        self.need_transition_for_metric = s.has_metric and s.next_latent.startswith("transition")
+
+        # ---- optimizers (reference-facts §3.3) -------------------------------------------------------
+        self._enc_params = list(self.encoder.parameters())
+        self._q_params = list(self.critic.parameters())
+        self._actor_params = list(self.actor.parameters())
+        self._model_params = [p for k in ("transition", "reward_decoder", "reward_var_decoder") if k in nets
+                              for p in nets[k].parameters()]
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            "actor": _adam(self._actor_params, s.actor_lr, s.actor_beta1),
+            "critic": _adam(self._enc_params + self._q_params, s.critic_lr, s.critic_beta1),
+            "alpha": _adam([self.log_alpha], s.alpha_lr, s.alpha_beta1),
+        }
+        self._branch_params: list[nn.Parameter] = []
+        if s.has_latent_losses:
+            if s.isolated:
+                self._branch_params = list(self.metric_encoder.parameters())
+                self.optimizers["metric"] = _adam(self._branch_params, s.iso_lr)
+            else:
+                self.optimizers["encoder"] = _adam(self._enc_params, s.encoder_lr)
+        if self._model_params:
+            self.optimizers["decoder"] = _adam(self._model_params, s.decoder_lr, weight_decay=s.decoder_weight_decay)
+
+        # soft-update lists
+        self._soft = [(list(self.critic_target.parameters()), self._q_params, s.critic_tau),
+                      (list(self.encoder_target.parameters()), self._enc_params, s.encoder_tau)]
+        if s.isolated:
+            self._soft.append((list(self.metric_encoder_target.parameters()),
+                               list(self.metric_encoder.parameters()), s.encoder_tau))
+
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def eval_encoder(self) -> nn.Module:
+        """phi for ordinary agents, phi_tilde for isolated ones: raw obs tensor -> features."""
+        return self.metric_encoder if self.spec.isolated else self.encoder
+
+    def _tensor(self, x, float_=True) -> torch.Tensor:
+        t = torch.as_tensor(x, device=self.device)
+        return t.float() if float_ and t.dtype != torch.float32 else t
+
+    def _obs(self, x) -> torch.Tensor:
+        t = torch.as_tensor(x, device=self.device)
+        return t if self.pixel else (t if t.dtype == torch.float32 else t.float())
+
+    def _actor_features(self, h: torch.Tensor) -> torch.Tensor:
+        if self.encoder.actor_detach == "before_head":        # pixel: actor's own fc+LN train on the actor loss
+            return self.actor.head(h.detach())
+        with torch.no_grad():                                  # state: detached at the encoder output
+            return self.actor.head(h)
+
+    @torch.no_grad()
+    def act(self, obs, sample: bool = True) -> np.ndarray:
+        """obs (B, *obs_shape) numpy or tensor -> actions np.ndarray (B, |A|) in [-1, 1]."""
+        x = self._obs(obs)
+        single = x.dim() == len(self.obs_shape)
+        if single:
+            x = x.unsqueeze(0)
+        feat = self.actor.head(self.encoder.trunk(x))
+        if sample:
+            _, a, _ = self.actor.sample(feat)
+        else:
+            a = torch.tanh(self.actor.dist(feat)[0])
+        a = a.cpu().numpy()
+        return a[0] if single else a
+
+    # ------------------------------------------------------------------------------------------------
+    def _permutation(self, n: int) -> torch.Tensor:
+        if self.permutation_fn is not None:
+            return self.permutation_fn(n).to(self.device)
+        return sample_permutation(n, self.device)
+
+    def _encode_online(self, obs, next_obs, need_next: bool):
+        """-> (h, z, h_next, z_next): z with gradient, h_next / z_next without."""
+        B = obs.shape[0]
+        if self.pixel:
+            h = self.encoder.trunk(obs)
+            with torch.no_grad():
+                h_next = self.encoder.trunk(next_obs)
+        else:
+            h_all = self.encoder.trunk(torch.cat([obs, next_obs]))
+            h, h_next = h_all[:B], h_all[B:].detach()
+        z = self.encoder.head(h)
+        z_next = None
+        if need_next:
+            with torch.no_grad():
+                z_next = self.encoder.head(h_next)
+        return h, z, h_next, z_next
+
+    @staticmethod
+    @torch.no_grad()
+    def _encode_target(enc: nn.Module, obs, next_obs, need_x: bool):
+        if need_x:
+            out = enc(torch.cat([obs, next_obs]))
+            return out[: obs.shape[0]], out[obs.shape[0]:]
+        return None, enc(next_obs)
+
+    def _latent_losses(self, z, z_next, zbar, zbar_next, action, reward) -> tuple[torch.Tensor, dict]:
+        """ZP, RP, SR and metric losses on branch features. Returns (weighted sum, named terms)."""
+        s, terms = self.spec, {}
+        total = z.new_zeros(())
+        cache: dict[bool, Any] = {}
+
+        def pred(detach: bool):
+            if detach not in cache:
+                cache[detach] = self.transition(z.detach() if detach else z, action)
+            return cache[detach]
+
+        if s.zp:
+            zp = self.transition.nll(pred(s.zp_detach), z_next)
+            terms["aux/zp"] = zp.detach()
+            total = total + s.lambda_ZP * zp
+        if s.rp == "next_latent":
+            r_hat = self.reward_decoder(self.transition.sample(pred(s.rp_detach)))
+            rp = F.mse_loss(r_hat, reward)
+            terms["aux/rp"] = rp.detach()
+            total = total + s.lambda_RP * rp
+        elif s.rp == "state_action":
+            r_hat = self.reward_decoder(torch.cat([z.detach() if s.rp_detach else z, action], -1))
+            rp = F.mse_loss(r_hat, reward)
+            terms["aux/rp"] = rp.detach()
+            total = total + s.lambda_RP * rp
+        reward_var = None
+        if s.reward_variance:
+            mu_r, sig_r = self.reward_var_decoder(z)
+            sr = StateRewardVarianceDecoder.loss(mu_r, sig_r, reward)
+            terms["aux/sr"] = sr.detach()
+            total = total + s.lambda_SR * sr
+            reward_var = sig_r.detach().pow(2)
+        if self.metric_cfg is not None:
+            z2 = zbar if s.target_trick else z
+            next_mean, next_std = None, None
+            if self.need_transition_for_metric:
+                with torch.no_grad():
+                    if s.target_trick:
+                        pm = self.transition(zbar, action)
+                    elif cache:
+                        pm = next(iter(cache.values()))
+                    else:
+                        pm = self.transition(z, action)
+                    pm = type(pm)(*(None if t is None else t.detach() for t in pm))
+                    if s.next_latent == "transition_sample":
+                        next_mean = self.transition.sample(pm)
+                    else:
+                        next_mean, next_std = self.transition.gaussian(pm)
+                        if s.next_latent == "transition_mean":
+                            next_std = None
+            else:
+                next_mean = zbar_next
+            mt = metric_loss(self.metric_cfg, z, z2, reward, self._permutation(z.shape[0]),
+                             next_mean=next_mean, next_std=next_std, reward_var=reward_var)
+            terms.update({f"metric/{k}": (v.detach() if k == "loss" else v) for k, v in mt.items()})
+            total = total + s.lambda_M * mt["loss"]
+        terms["latent/loss"] = total.detach()
+        return total, terms
+
+    def _branch_inputs(self, obs, next_obs, z, z_next, zbar, zbar_next):
+        """Features for the latent branch: the shared ones (ordinary) or fresh phi_tilde ones (isolated)."""
+        s = self.spec
+        if not s.isolated:
+            return z, z_next, zbar, zbar_next
+        B = obs.shape[0]
+        if s.zp and not self.pixel:
+            out = self.metric_encoder(torch.cat([obs, next_obs]))   # one pass; the x' half only as a target
+            zt, zt_next = out[:B], out[B:].detach()
+        else:
+            zt = self.metric_encoder(obs)
+            zt_next = None
+            if s.zp:
+                with torch.no_grad():
+                    zt_next = self.metric_encoder(next_obs)
+        ztbar = ztbar_next = None
+        if self.need_ema_x or self.need_ema_next:
+            with torch.no_grad():
+                if self.need_ema_x and self.need_ema_next:
+                    ztbar, ztbar_next = self._encode_target(self.metric_encoder_target, obs, next_obs, True)
+                elif self.need_ema_x:
+                    ztbar = self.metric_encoder_target(obs)
+                else:
+                    ztbar_next = self.metric_encoder_target(next_obs)
+        return zt, zt_next, ztbar, ztbar_next
+
+    @staticmethod
+    def _set_grads(params, grads):
+        for p, g in zip(params, grads):
+            p.grad = g
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One gradient update. Returns a flat dict of detached scalar tensors (no host sync)."""
+        s = self.spec
+        obs, next_obs = self._obs(batch.obs), self._obs(batch.next_obs)
+        action = self._tensor(batch.action)
+        reward = self._tensor(batch.reward).reshape(-1)
+        step = self.grad_steps
+        terms: dict[str, torch.Tensor] = {}
+        ordinary_latent = s.has_latent_losses and not s.isolated
+
+        # ---- encode once -----------------------------------------------------------------------------
+        h, z, h_next, z_next = self._encode_online(obs, next_obs, need_next=ordinary_latent and s.zp)
+        zbar, zbar_next = self._encode_target(self.encoder_target, obs, next_obs,
+                                              need_x=ordinary_latent and self.need_ema_x)
+
+        # ---- critic ------------------------------------------------------------------------------------
+        with torch.no_grad():
+            _, a_next, logp_next = self.actor.sample(self.actor.head(h_next))
+            q_next = self.critic_target(zbar_next, a_next).min(0).values
+            target_q = reward + s.discount * (q_next - self.log_alpha.exp() * logp_next)
+        q = self.critic(z, action)
+        critic_loss = (q - target_q).pow(2).mean(1).sum()
+        terms.update({"critic/loss": critic_loss.detach(), "critic/q1": q[0].detach().mean(),
+                      "critic/q2": q[1].detach().mean(), "critic/target_q": target_q.mean()})
+
+        # ---- latent losses and optimizer steps --------------------------------------------------------
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        if not s.has_latent_losses:
+            self._set_grads(self._enc_params + self._q_params,
+                            torch.autograd.grad(critic_loss, self._enc_params + self._q_params))
+            self.optimizers["critic"].step()
+        elif s.isolated:
+            bz, bz_next, bzbar, bzbar_next = self._branch_inputs(obs, next_obs, z, z_next, zbar, zbar_next)
+            latent, lt = self._latent_losses(bz, bz_next, bzbar, bzbar_next, action, reward)
+            terms.update(lt)
+            params = self._enc_params + self._q_params + self._branch_params + self._model_params
+            self._set_grads(params, torch.autograd.grad(critic_loss + latent, params, allow_unused=True))
+            for k in ("critic", "metric", "decoder"):
+                if k in self.optimizers:
+                    self.optimizers[k].step()
+        elif s.sequential_update:
+            # the reference's order: critic step, then fresh phi(x), phi(x') for the latent losses
+            self._set_grads(self._enc_params + self._q_params,
+                            torch.autograd.grad(critic_loss, self._enc_params + self._q_params))
+            self.optimizers["critic"].step()
+            h, z, _, z_next = self._encode_online(obs, next_obs, need_next=s.zp)
+            latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
+            terms.update(lt)
+            params = self._enc_params + self._model_params
+            self._set_grads(params, torch.autograd.grad(latent, params, allow_unused=True))
+            for k in ("encoder", "decoder"):
+                if k in self.optimizers:
+                    self.optimizers[k].step()
+        else:
+            latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
+            terms.update(lt)
+            g_critic = torch.autograd.grad(critic_loss, self._enc_params + self._q_params, retain_graph=True)
+            g_latent = torch.autograd.grad(latent, self._enc_params + self._model_params, allow_unused=True)
+            self._set_grads(self._enc_params + self._q_params, g_critic)
+            self.optimizers["critic"].step()
+            self._set_grads(self._enc_params + self._model_params, g_latent)
+            for k in ("encoder", "decoder"):
+                if k in self.optimizers:
+                    self.optimizers[k].step()
+
+        # ---- actor and temperature ---------------------------------------------------------------------
+        if step % s.actor_update_freq == 0:
+            if s.sequential_update:
+                with torch.no_grad():
+                    h = self.encoder.trunk(obs)
+                    z = self.encoder.head(h)
+            feat = self._actor_features(h)
+            _, pi, logp = self.actor.sample(feat)
+            q_pi = self.critic(z.detach(), pi).min(0).values
+            alpha = self.log_alpha.exp()
+            actor_loss = (alpha.detach() * logp - q_pi).mean()
+            alpha_loss = (alpha * (-logp - self.target_entropy).detach()).mean()
+            params = self._actor_params + [self.log_alpha]
+            self._set_grads(params, torch.autograd.grad(actor_loss + alpha_loss, params, allow_unused=True))
+            self.optimizers["actor"].step()
+            self.optimizers["alpha"].step()
+            terms.update({"actor/loss": actor_loss.detach(), "actor/entropy": -logp.detach().mean(),
+                          "alpha/loss": alpha_loss.detach()})
+        terms["alpha/value"] = self.log_alpha.detach().exp()
+
+        # ---- soft target updates -----------------------------------------------------------------------
+        if step % s.target_update_freq == 0:
+            with torch.no_grad():
+                for tgt, src, tau in self._soft:
+                    torch._foreach_lerp_(tgt, src, tau)
+        self.grad_steps += 1
+        return terms
+
+    # ------------------------------------------------------------------------------------------------
+    def checkpoint_state(self) -> dict:
+        """Everything needed to continue training bit-identically: nets (incl. targets), optimizers, log_alpha,
+        grad_steps. The agent owns no RNG of its own (it draws from the global torch RNG, which the runner
+        checkpoints)."""
+        return copy.deepcopy({
+            "spec": self.spec.to_dict(),
+            "nets": self.nets.state_dict(),
+            "log_alpha": self.log_alpha.detach(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "grad_steps": self.grad_steps,
+        })
+
+    def load_checkpoint_state(self, state: dict) -> None:
+        if state.get("spec") is not None and state["spec"] != self.spec.to_dict():
+            diff = sorted(k for k in state["spec"] if state["spec"][k] != self.spec.to_dict().get(k))
+            raise ValueError(f"checkpoint was written by a different MethodSpec (fields differ: {diff})")
+        self.nets.load_state_dict(state["nets"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"].to(self.device))
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+        self.grad_steps = int(state["grad_steps"])
+
+
+def make_agent(spec_or_name: MethodSpec | str, obs_shape, action_dim: int, action_repeat: float,
+               device: str | torch.device = "cpu") -> Agent:
+    """Build the agent of a MethodSpec (or a preset name). Pixel iff len(obs_shape) == 3."""
+    from metricrl.agents.presets import get_preset
+
+    spec = get_preset(spec_or_name) if isinstance(spec_or_name, str) else spec_or_name
+    if not isinstance(spec, MethodSpec):
+        raise ValueError(f"make_agent needs a MethodSpec or a preset name, got {type(spec_or_name).__name__}")
+    return Agent(spec, obs_shape, action_dim, action_repeat, device)

@@ -1,0 +1,215 @@
+"""MethodSpec: the paper's Table 1 (tab:cand_summary) as data.
+
+One frozen dataclass; each field is one column of Table 1 (d_R, d_T, d_Psi, metric loss, target trick,
+auxiliary losses, transition model, normalisation) or a coefficient / learning rate / schedule. All
+fields are plain str / int / float / bool / None so that OmegaConf can hold them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+
+from metricrl.metrics.distances import get_distance, list_distances
+from metricrl.metrics.metric_loss import METRIC_LOSSES
+
+ENCODER_POSTS = ("auto", "none", "layer_norm", "l2_norm", "l2_norm+layer_norm")
+TRANSITIONS = ("none", "deterministic", "probabilistic", "ensemble")
+RP_KINDS = ("none", "next_latent", "state_action")
+NEXT_LATENTS = ("transition_gaussian", "transition_mean", "transition_sample", "ema_encoder")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    name: str = "custom"
+    description: str = ""
+
+    # ---- representation (agent encoder phi) -------------------------------------------------------
+    feature_dim: int = 50
+    encoder_post: str = "auto"             # auto = layer_norm (pixel) / none (state); see ENCODER_POSTS
+    layer_norm: bool = False               # paper §5.2 ablation: add LayerNorm to the representation
+    max_norm: bool = False                 # DBC-normed: MaxNorm on the encoder output and transition mean
+    max_norm_p: int = 1
+    max_norm_radius: float | None = None   # None: C/2 = c_R (r_max - r_min)/(1 - c_T)/2 = 50 x action repeat
+
+    # ---- SAC core --------------------------------------------------------------------------------
+    hidden_dim: int | None = None          # None: 256 state, 1024 pixel (decisions #4)
+    discount: float = 0.99
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    encoder_lr: float = 1e-3
+    alpha_lr: float = 1e-4
+    actor_beta1: float = 0.9
+    critic_beta1: float = 0.9
+    alpha_beta1: float = 0.5
+    init_temperature: float = 0.1
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    critic_tau: float = 0.01
+    encoder_tau: float = 0.05
+    actor_update_freq: int = 1             # decisions #3 (paper table: 2), on agent.grad_steps
+    target_update_freq: int = 1
+
+    # ---- latent models -----------------------------------------------------------------------------
+    transition: str = "none"               # TRANSITIONS
+    ensemble_size: int = 5
+    model_hidden_dim: int = 512
+    sigma_min: float = 1e-4
+    sigma_max: float = 10.0
+    decoder_lr: float = 1e-3
+    decoder_weight_decay: float = 1e-7
+
+    # ---- auxiliary losses ---------------------------------------------------------------------------
+    zp: bool = False                       # Gaussian NLL of sg(online next latent)
+    lambda_ZP: float = 1.0
+    zp_detach: bool = False                # ZP trains only the model, not the encoder
+    rp: str = "none"                       # RP_KINDS: on the sampled next latent (DBC family) or on (z, a)
+    lambda_RP: float = 1.0
+    rp_detach: bool = False
+    reward_variance: bool = False          # RAP's state reward mean/variance model
+    lambda_SR: float = 0.5
+
+    # ---- metric loss ------------------------------------------------------------------------------
+    metric_loss: str | None = None         # None | mse | huber | rap_huber
+    lambda_M: float = 0.5
+    c_R: float = 1.0
+    c_T: float = 0.99
+    d_R: str = "huber"
+    d_T: str = "L2_mean"                   # closed form between Gaussians, or "psi" (d_Psi on next latents)
+    d_psi: str = "huber_mean"
+    next_latent: str = "transition_gaussian"   # NEXT_LATENTS
+    target_trick: bool = False             # second element of each pair (and next latents) from the EMA encoder
+    beta: float = 0.1                      # angular weight of the MICo distance
+    mico_half_norm: bool = False           # decisions #6
+
+    # ---- isolated metric estimation (paper §4.4, §5.3) ------------------------------------------------
+    isolated: bool = False                 # metric / ZP / RP act on a separate encoder phi_tilde
+    iso_feature_dim: int = 50
+    iso_encoder_post: str = "auto"
+    iso_layer_norm: bool = False
+    iso_max_norm: bool = False
+    iso_lr: float = 1e-3
+
+    # ---- update order -------------------------------------------------------------------------------
+    sequential_update: bool = False        # True: the reference's exact order (fresh forwards after each step)
+
+    def __post_init__(self):
+        self.validate()
+
+    # ------------------------------------------------------------------------------------------------
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+    def replace(self, **kw) -> MethodSpec:
+        unknown = sorted(set(kw) - set(self.field_names()))
+        if unknown:
+            raise ValueError(f"unknown MethodSpec field(s) {unknown}; valid fields: {self.field_names()}")
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MethodSpec:
+        return cls().replace(**dict(d))
+
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def has_metric(self) -> bool:
+        return self.metric_loss is not None and self.lambda_M > 0
+
+    @property
+    def has_latent_losses(self) -> bool:
+        """Whether anything besides the RL loss trains an encoder (phi, or phi_tilde when isolated)."""
+        return self.has_metric or self.zp or self.rp != "none" or self.reward_variance
+
+    def resolved_post(self, pixel: bool, isolated_encoder: bool = False) -> str:
+        """Post-processing string of the agent encoder (or of phi_tilde)."""
+        post, ln, mn = ((self.iso_encoder_post, self.iso_layer_norm, self.iso_max_norm) if isolated_encoder
+                        else (self.encoder_post, self.layer_norm, self.max_norm))
+        if post == "auto":
+            post = "layer_norm" if pixel else "none"
+        tokens = [] if post == "none" else post.split("+")
+        if ln and "layer_norm" not in tokens:
+            tokens.append("layer_norm")
+        if mn:
+            tokens.append("max_norm")
+        return "+".join(tokens) if tokens else "none"
+
+    def validate(self) -> None:
+        def bad(msg):
+            raise ValueError(f"MethodSpec {self.name!r}: {msg}")
+
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is not None and not isinstance(v, (str, int, float, bool)):
+                bad(f"field {f.name} must be a plain str/int/float/bool/None, got {type(v).__name__}")
+        for name in ("encoder_post", "iso_encoder_post"):
+            if getattr(self, name) not in ENCODER_POSTS:
+                bad(f"{name}={getattr(self, name)!r} is not one of {ENCODER_POSTS}")
+        if self.transition not in TRANSITIONS:
+            bad(f"transition={self.transition!r} is not one of {TRANSITIONS}")
+        if self.rp not in RP_KINDS:
+            bad(f"rp={self.rp!r} is not one of {RP_KINDS}")
+        if self.next_latent not in NEXT_LATENTS:
+            bad(f"next_latent={self.next_latent!r} is not one of {NEXT_LATENTS}")
+        if self.metric_loss is not None and self.metric_loss not in METRIC_LOSSES:
+            bad(f"metric_loss={self.metric_loss!r} is not one of {(None,) + METRIC_LOSSES}")
+        for name in ("feature_dim", "iso_feature_dim", "actor_update_freq", "target_update_freq", "ensemble_size",
+                     "model_hidden_dim"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                bad(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.hidden_dim is not None and not (isinstance(self.hidden_dim, int) and self.hidden_dim >= 1):
+            bad(f"hidden_dim must be None (auto) or an integer >= 1, got {self.hidden_dim!r}")
+        if self.max_norm_p not in (1, 2):
+            bad(f"max_norm_p must be 1 or 2, got {self.max_norm_p!r}")
+        if self.max_norm or self.iso_max_norm:
+            if self.max_norm_radius is None:
+                if not self.c_T < 1.0 or not self.c_R > 0:
+                    bad("MaxNorm needs a bound: set max_norm_radius, or keep 0 < c_R and c_T < 1 so that the "
+                        "radius C/2 = c_R (r_max - r_min)/(1 - c_T)/2 exists")
+            elif not self.max_norm_radius > 0:
+                bad(f"max_norm_radius must be positive, got {self.max_norm_radius}")
+        if not 0.0 <= self.critic_tau <= 1.0 or not 0.0 <= self.encoder_tau <= 1.0:
+            bad("critic_tau and encoder_tau must lie in [0, 1]")
+        if self.sigma_min <= 0 or self.sigma_max <= self.sigma_min:
+            bad("need 0 < sigma_min < sigma_max")
+        if self.isolated and self.iso_max_norm is False and self.max_norm:
+            pass  # MaxNorm on the base agent encoder of an isolated agent is allowed
+        if not self.isolated and (self.iso_layer_norm or self.iso_max_norm or self.iso_encoder_post != "auto"):
+            bad("iso_* fields describe phi_tilde and need isolated=True")
+
+        needs_model = self.zp or self.rp == "next_latent"
+        if needs_model and self.transition == "none":
+            bad(f"zp={self.zp} / rp={self.rp!r} need a transition model, but transition='none'")
+        if self.reward_variance and not self.lambda_SR > 0:
+            bad("reward_variance=True needs a reward signal for the variance model: lambda_SR must be > 0")
+        if self.has_metric:
+            for kind, name in (("psi", self.d_psi), ("reward", self.d_R)):
+                try:
+                    get_distance(kind, name)
+                except ValueError as e:
+                    bad(str(e))
+            if self.d_T != "psi" and self.d_T not in list_distances("transition"):
+                bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
+            if self.d_R.startswith("rap") and not self.reward_variance:
+                bad(f"d_R={self.d_R!r} needs RAP's reward variance model: set reward_variance=True")
+            if self.next_latent.startswith("transition") and self.transition == "none":
+                bad(f"the metric target uses next_latent={self.next_latent!r}, which needs a transition model, "
+                    "but transition='none'")
+            if self.d_T != "psi":
+                if self.next_latent != "transition_gaussian":
+                    bad(f"closed-form d_T={self.d_T!r} compares the transition model's Gaussians: it needs "
+                        f"next_latent='transition_gaussian', got {self.next_latent!r} (or use d_T='psi')")
+                if self.transition == "deterministic" and not self.d_T.endswith("nostd") and self.d_T != "zero":
+                    pass  # std terms vanish for deterministic models (std = None)
+            elif self.next_latent == "transition_gaussian":
+                bad("d_T='psi' compares next latents: choose next_latent from "
+                    "'transition_mean', 'transition_sample', 'ema_encoder'")
+            if (self.target_trick or self.next_latent == "ema_encoder") and not self.encoder_tau > 0:
+                bad("the target trick / EMA next latents need an EMA encoder: encoder_tau must be > 0")
+        elif self.metric_loss is None and self.target_trick:
+            bad("target_trick=True without a metric loss has no effect; set metric_loss")
+        if self.isolated and not self.has_latent_losses:
+            bad("isolated=True but phi_tilde has nothing to learn: set a metric loss, zp or rp")

@@ -1,0 +1,197 @@
+"""Distances by name (reference-facts §6): d_Psi (representation), d_R (reward), d_T (transition).
+
+Three registries, one per kind. Add a distance with ``@register_distance("psi", "my_name")``; every
+function returns one value per row.
+
+* psi:        fn(x, y, *, beta, half_norm) -> (B,)
+* reward:     fn(r1, r2, *, var1, var2) -> (B,)         (var only used by RAP's forms)
+* transition: fn(mu1, mu2, s1, s2) -> (B,)             closed forms between diagonal Gaussians; the caller
+              clamps to [0, C] with ``transition_distance``. ``s1``/``s2`` may be None (deterministic model:
+              the std terms vanish).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+
+_REGISTRIES: dict[str, dict[str, Callable]] = {"psi": {}, "reward": {}, "transition": {}}
+
+
+def register_distance(kind: str, name: str) -> Callable[[Callable], Callable]:
+    if kind not in _REGISTRIES:
+        raise ValueError(f"unknown distance kind {kind!r}; valid kinds: {sorted(_REGISTRIES)}")
+
+    def deco(fn: Callable) -> Callable:
+        _REGISTRIES[kind][name] = fn
+        return fn
+
+    return deco
+
+
+def list_distances(kind: str) -> list[str]:
+    if kind not in _REGISTRIES:
+        raise ValueError(f"unknown distance kind {kind!r}; valid kinds: {sorted(_REGISTRIES)}")
+    return sorted(_REGISTRIES[kind])
+
+
+def get_distance(kind: str, name: str) -> Callable:
+    reg = _REGISTRIES.get(kind)
+    if reg is None:
+        raise ValueError(f"unknown distance kind {kind!r}; valid kinds: {sorted(_REGISTRIES)}")
+    if name not in reg:
+        raise ValueError(f"unknown {kind} distance {name!r}; valid {kind} distances: {sorted(reg)}")
+    return reg[name]
+
+
+def huber(d: torch.Tensor) -> torch.Tensor:
+    """Elementwise Huber (smooth_l1, beta = 1): 0.5 d^2 if |d| < 1 else |d| - 0.5."""
+    a = d.abs()
+    return torch.where(a < 1.0, 0.5 * d * d, a - 0.5)
+
+
+# ----------------------------------------------------------------------------------------------- d_Psi
+@register_distance("psi", "L1")
+def psi_l1(x, y, **_):
+    return (x - y).abs().sum(-1)
+
+
+@register_distance("psi", "L1_mean")
+def psi_l1_mean(x, y, **_):
+    return (x - y).abs().mean(-1)
+
+
+@register_distance("psi", "L2")
+def psi_l2(x, y, **_):
+    return torch.linalg.vector_norm(x - y, dim=-1)
+
+
+@register_distance("psi", "L2_mean")
+def psi_l2_mean(x, y, **_):
+    return torch.linalg.vector_norm(x - y, dim=-1) / x.shape[-1]
+
+
+@register_distance("psi", "huber")
+def psi_huber(x, y, **_):
+    return huber(x - y).sum(-1)
+
+
+@register_distance("psi", "huber_mean")
+def psi_huber_mean(x, y, **_):
+    """The paper's scaled Huber distance (1/k) sum_d h(x_d - y_d)."""
+    return huber(x - y).mean(-1)
+
+
+def angle(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """theta = atan2(sqrt(max(1 - cos^2, 1e-9)), cos): finite value and gradient also at cos = +-1."""
+    cos = F.cosine_similarity(x, y, dim=-1, eps=1e-9)
+    sin = torch.sqrt(torch.clamp(1.0 - cos * cos, min=1e-9))
+    return torch.atan2(sin, cos)
+
+
+@register_distance("psi", "mico")
+def psi_mico(x, y, *, beta: float = 0.1, half_norm: bool = False, **_):
+    """||x||^2 + ||y||^2 + beta * theta(x, y) (reference code); half_norm=True gives the 1/2 of original MICo."""
+    norms = x.pow(2).sum(-1) + y.pow(2).sum(-1)
+    if half_norm:
+        norms = 0.5 * norms
+    return norms + beta * angle(x, y)
+
+
+@register_distance("psi", "simsr")
+def psi_simsr(x, y, **_):
+    """1 - cos(x, y)."""
+    return 1.0 - F.cosine_similarity(x, y, dim=-1, eps=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------- d_R
+@register_distance("reward", "abs")
+def r_abs(r1, r2, **_):
+    return (r1 - r2).abs()
+
+
+@register_distance("reward", "huber")
+def r_huber(r1, r2, **_):
+    return huber(r1 - r2)
+
+
+@register_distance("reward", "squared")
+def r_squared(r1, r2, **_):
+    return (r1 - r2).pow(2)
+
+
+@register_distance("reward", "rap")
+def r_rap(r1, r2, *, var1=None, var2=None, **_):
+    """RAP: (r1 - r2)^2 - var1 - var2 (not clipped)."""
+    if var1 is None or var2 is None:
+        raise ValueError("the 'rap' reward distance needs reward variances (reward_variance=True)")
+    return (r1 - r2).pow(2) - var1 - var2
+
+
+@register_distance("reward", "rap_sqrt")
+def r_rap_sqrt(r1, r2, *, var1=None, var2=None, **_):
+    return torch.sqrt(torch.relu(r_rap(r1, r2, var1=var1, var2=var2)))
+
+
+# ----------------------------------------------------------------------------------------------- d_T
+def _zero_std(s1, mu):
+    return torch.zeros_like(mu) if s1 is None else s1
+
+
+@register_distance("transition", "L2_mean")
+def t_l2_mean(mu1, mu2, s1, s2):
+    """(1/k) sum_d sqrt((mu1_d - mu2_d)^2 + (s1_d - s2_d)^2)  (DBC, RAP)."""
+    ds = _zero_std(s1, mu1) - _zero_std(s2, mu2)
+    return torch.sqrt((mu1 - mu2).pow(2) + ds.pow(2)).mean(-1)
+
+
+@register_distance("transition", "huber_mean")
+def t_huber_mean(mu1, mu2, s1, s2):
+    """(1/k) sum h(mu1 - mu2) + (1/k) sum h(s1 - s2)  (DBC-normed)."""
+    out = huber(mu1 - mu2).mean(-1)
+    return out if s1 is None else out + huber(s1 - s2).mean(-1)
+
+
+@register_distance("transition", "huber")
+def t_huber(mu1, mu2, s1, s2):
+    out = huber(mu1 - mu2).sum(-1)
+    return out if s1 is None else out + huber(s1 - s2).sum(-1)
+
+
+@register_distance("transition", "L2")
+def t_l2(mu1, mu2, s1, s2):
+    ds = _zero_std(s1, mu1) - _zero_std(s2, mu2)
+    return torch.sqrt((mu1 - mu2).pow(2).sum(-1) + ds.pow(2).sum(-1))
+
+
+@register_distance("transition", "L1")
+def t_l1(mu1, mu2, s1, s2):
+    ds = _zero_std(s1, mu1) - _zero_std(s2, mu2)
+    return torch.sqrt((mu1 - mu2).abs().sum(-1).pow(2) + ds.abs().sum(-1).pow(2))
+
+
+for _name in ("L2_mean", "huber_mean", "huber", "L2", "L1"):
+    def _nostd(mu1, mu2, s1, s2, _f=_REGISTRIES["transition"][_name]):
+        return _f(mu1, mu2, None, None)
+
+    _nostd.__doc__ = f"{_name} without the std term."
+    register_distance("transition", f"{_name}_nostd")(_nostd)
+
+
+@register_distance("transition", "zero")
+def t_zero(mu1, mu2, s1, s2):
+    return torch.zeros(mu1.shape[:-1], dtype=mu1.dtype, device=mu1.device)
+
+
+def metric_bound(c_R: float, c_T: float, r_min: float, r_max: float) -> float:
+    """C = c_R (max r - min r) / (1 - c_T): the largest value the metric can take."""
+    if not c_T < 1.0:
+        raise ValueError(f"the metric bound C = c_R (r_max - r_min)/(1 - c_T) needs c_T < 1, got c_T={c_T}")
+    return c_R * (r_max - r_min) / (1.0 - c_T)
+
+
+def transition_distance(name: str, mu1, mu2, s1, s2, bound: float) -> torch.Tensor:
+    """Closed-form d_T by name, clamped to [0, bound] (reference; decisions #8)."""
+    return get_distance("transition", name)(mu1, mu2, s1, s2).clamp(0.0, bound)
