@@ -1,0 +1,405 @@
+"""Launch sweep runs through existing engines: a local process pool, submitit (Slurm) or Ray.
+
+Every engine runs the same thing: the train command as a subprocess,
+``[*train_cmd, *run.args(), f"threads={threads}", f"out={run_dir}"]``, with its stdout/stderr
+appended to ``<run_dir>/run.log``. A run is finished iff ``<run_dir>/summary.json`` says
+``"status": "finished"``; finished runs are skipped, unfinished ones are simply re-run (the trainer
+resumes from its checkpoint in the same directory).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from metricrl.experiments.sweeps import Run
+
+try:  # optional dependency (extra "cluster"); only the slurm launcher needs it
+    from submitit.helpers import Checkpointable as _Checkpointable
+except ImportError:  # pragma: no cover
+    _Checkpointable = object
+
+LAUNCHERS = ("local", "slurm", "ray")
+DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
+
+
+def default_train_cmd() -> list[str]:
+    """``METRICRL_TRAIN_CMD`` (a shell-quoted command) if set, else ``python -m metricrl train``."""
+    env = os.environ.get("METRICRL_TRAIN_CMD")
+    return shlex.split(env) if env else list(DEFAULT_TRAIN_CMD)
+
+
+# ----------------------------------------------------------------------------- run state
+def read_summary(run_dir: str | Path) -> dict | None:
+    path = Path(run_dir) / "summary.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_state(run_dir: str | Path) -> str:
+    """``finished`` | ``failed`` | ``running`` (summary says so) | ``partial`` (files, no summary) | ``new``."""
+    s = read_summary(run_dir)
+    if s is not None:
+        return str(s.get("status", "partial"))
+    d = Path(run_dir)
+    if d.is_dir() and any(p.name != "run.log" for p in d.iterdir()):
+        return "partial"
+    return "new"
+
+
+def is_finished(run_dir: str | Path) -> bool:
+    return run_state(run_dir) == "finished"
+
+
+def pending_runs(runs: Sequence[Run], max_runs: int | None = None) -> list[Run]:
+    """Runs that still need work, in sweep order, at most ``max_runs`` of them."""
+    todo = [r for r in runs if not is_finished(r.run_dir)]
+    return todo[:max_runs] if max_runs is not None else todo
+
+
+def build_command(run: Run, train_cmd: Sequence[str] | None = None, threads: int = 1) -> list[str]:
+    cmd = list(train_cmd) if train_cmd is not None else default_train_cmd()
+    return [*cmd, *run.args(), f"threads={threads}", f"out={run.run_dir}"]
+
+
+def _env(threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env[k] = str(threads)
+    return env
+
+
+def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: float | None = None,
+            on_start=None) -> int:
+    """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out)."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "run.log", "ab") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} $ {shlex.join(map(str, cmd))}\n".encode())
+        log.flush()
+        proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT, env=_env(threads),
+                                start_new_session=True)
+        if on_start is not None:
+            on_start(proc)
+        try:
+            return proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            terminate(proc)
+            log.write(f"\n=== timed out after {timeout}s\n".encode())
+            return 124
+        except BaseException:
+            terminate(proc)
+            raise
+
+
+def terminate(proc: subprocess.Popen, grace: float = 60.0) -> None:
+    """SIGTERM (the trainer checkpoints on it), then SIGKILL after ``grace`` seconds."""
+    if proc.poll() is not None:
+        return
+    try:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+    except ProcessLookupError:
+        pass
+
+
+@dataclass
+class Outcome:
+    run_dir: str
+    rc: int | None
+    status: str          # run_state after the attempt
+    resumed: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "finished"
+
+
+def _outcome(run: Run, rc: int | None, resumed: bool) -> Outcome:
+    return Outcome(str(run.run_dir), rc, run_state(run.run_dir), resumed)
+
+
+# ----------------------------------------------------------------------------- local
+def auto_jobs(threads: int = 1) -> int:
+    return max(1, (os.cpu_count() or 1) // max(1, threads))
+
+
+def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: int | str = "auto",
+                 timeout: float | None = None, progress: bool = True, **_: Any) -> list[Outcome]:
+    """A pool of ``jobs`` workers, each running one train subprocess at a time."""
+    n = auto_jobs(threads) if str(jobs) == "auto" else max(1, int(jobs))
+    resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
+    out: list[Outcome] = []
+    bar = _bar(len(runs), progress, "runs")
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        futs = {pool.submit(execute, build_command(r, train_cmd, threads), r.run_dir, threads, timeout): r
+                for r in runs}
+        for fut in as_completed(futs):
+            r = futs[fut]
+            try:
+                rc = fut.result()
+            except Exception as e:  # noqa: BLE001 - a launcher error is one failed run
+                _log(r.run_dir, f"launcher error: {e!r}")
+                rc = None
+            out.append(_outcome(r, rc, resumed[r.run_dir]))
+            bar.update(1)
+    bar.close()
+    return out
+
+
+# ----------------------------------------------------------------------------- slurm (submitit)
+class TrainJob(_Checkpointable):
+    """A submitit-checkpointable train command: on time-out / pre-emption submitit calls
+    ``checkpoint()``, which SIGTERMs the trainer (it checkpoints) and resubmits the same command, which
+    then resumes from the run's checkpoint."""
+
+    def __init__(self, cmd: Sequence[str], run_dir: str, threads: int = 1, timeout: float | None = None):
+        self.cmd, self.run_dir, self.threads, self.timeout = list(cmd), str(run_dir), threads, timeout
+        self._proc: subprocess.Popen | None = None
+
+    def __call__(self) -> int:
+        def keep(proc):
+            self._proc = proc
+        return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep)
+
+    def checkpoint(self, *args: Any, **kwargs: Any):
+        import submitit
+
+        if self._proc is not None:
+            terminate(self._proc)
+        fresh = TrainJob(self.cmd, self.run_dir, self.threads, self.timeout)
+        return submitit.helpers.DelayedSubmission(fresh, *args, **kwargs)
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_proc"] = None
+        return d
+
+
+def _parse_time(value: Any) -> int:
+    """Minutes from ``90``, ``"90"``, ``"01:30:00"`` or ``"1-00:00:00"``."""
+    text = str(value)
+    if ":" not in text:
+        return int(float(text))
+    days = 0
+    if "-" in text:
+        d, text = text.split("-", 1)
+        days = int(d)
+    parts = [int(p) for p in text.split(":")]
+    while len(parts) < 3:
+        parts.append(0)
+    h, m, s = parts[:3]
+    return days * 1440 + h * 60 + m + (1 if s else 0)
+
+
+def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
+                 progress: bool = True, options: dict | None = None, folder: str | Path | None = None,
+                 **_: Any) -> list[Outcome]:
+    """Through ``submitit.AutoExecutor``. Options (``slurm.<key>=``): time (minutes or HH:MM:SS, default
+    24:00:00), mem_gb (16), gpus (0), cpus (= threads), partition, account, qos, constraint,
+    array_parallelism (256), max_num_timeout (requeues, 10), cluster (slurm | local | debug; default: what
+    submitit detects), folder (logs; default <root>/<sweep>/.submitit), wait (true: block until done)."""
+    import submitit
+
+    opts = dict(options or {})
+    folder = Path(opts.pop("folder", folder or "submitit_logs"))
+    cluster = opts.pop("cluster", None)
+    wait = str(opts.pop("wait", True)).lower() not in {"false", "0", "no"}
+    max_timeout = int(opts.pop("max_num_timeout", 10))
+    ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=max_timeout)
+    params: dict[str, Any] = {
+        "timeout_min": _parse_time(opts.pop("time", "24:00:00")),
+        "mem_gb": float(opts.pop("mem_gb", 16)),
+        "gpus_per_node": int(opts.pop("gpus", 0)),
+        "cpus_per_task": int(opts.pop("cpus", threads)),
+        "tasks_per_node": 1,
+        "nodes": 1,
+        "name": str(opts.pop("name", "metricrl")),
+    }
+    slurm_map = {"partition": "slurm_partition", "array_parallelism": "slurm_array_parallelism",
+                 "account": "slurm_account", "qos": "slurm_qos", "constraint": "slurm_constraint",
+                 "comment": "slurm_comment"}
+    params["slurm_array_parallelism"] = int(opts.pop("array_parallelism", 256))
+    for key, val in list(opts.items()):
+        if key in slurm_map:
+            params[slurm_map[key]] = val
+            opts.pop(key)
+    if opts:
+        params["slurm_additional_parameters"] = {k: v for k, v in opts.items()}
+    ex.update_parameters(**params)   # submitit drops slurm_* keys on non-slurm executors
+
+    resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
+    fns = [TrainJob(build_command(r, train_cmd, threads), str(r.run_dir), threads, timeout) for r in runs]
+    with ex.batch():
+        jobs = [ex.submit(fn) for fn in fns]
+    for r, j in zip(runs, jobs):
+        _log(r.run_dir, f"submitted submitit job {j.job_id} (logs in {folder})")
+    if not wait:
+        return [Outcome(str(r.run_dir), None, "submitted", resumed[r.run_dir]) for r in runs]
+    out: list[Outcome] = []
+    bar = _bar(len(runs), progress, "runs")
+    left = dict(zip(range(len(jobs)), jobs))
+    deadline = None if timeout is None else time.time() + timeout * max(1, len(runs)) + 120
+    while left:
+        for i, job in list(left.items()):
+            if job.done():
+                try:
+                    rc = job.result()
+                except Exception as e:  # noqa: BLE001
+                    _log(runs[i].run_dir, f"submitit job {job.job_id} failed: {e!r}")
+                    rc = None
+                out.append(_outcome(runs[i], rc, resumed[runs[i].run_dir]))
+                bar.update(1)
+                del left[i]
+        if left:
+            if deadline is not None and time.time() > deadline:
+                for i, job in left.items():
+                    job.cancel(check=False)
+                    out.append(_outcome(runs[i], None, resumed[runs[i].run_dir]))
+                break
+            time.sleep(0.5)
+    bar.close()
+    return out
+
+
+# ----------------------------------------------------------------------------- ray
+def _ray_execute(cmd, run_dir, threads, timeout):
+    return execute(cmd, run_dir, threads, timeout)
+
+
+def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
+               progress: bool = True, options: dict | None = None, **_: Any) -> list[Outcome]:
+    """Through Ray. Options (``ray.<key>=``): address (an existing cluster, e.g. ``auto`` or
+    ``ray://host:10001``; default: start a local one), num_cpus (local cluster size), num_cpus_per_run
+    (= threads), num_gpus_per_run (0). A local cluster started here is shut down at the end; an already
+    initialised Ray (``ray.is_initialized()``) is used as is."""
+    import ray
+
+    opts = dict(options or {})
+    started = False
+    if not ray.is_initialized():
+        address = opts.get("address")
+        if address:
+            ray.init(address=str(address), log_to_driver=False)
+        else:
+            ray.init(num_cpus=int(opts.get("num_cpus", os.cpu_count() or 1)), include_dashboard=False,
+                     log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(_ray_execute).options(
+            num_cpus=float(opts.get("num_cpus_per_run", threads)),
+            num_gpus=float(opts.get("num_gpus_per_run", 0)), max_retries=0)
+        resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
+        refs = {task.remote(build_command(r, train_cmd, threads), str(r.run_dir), threads, timeout): r
+                for r in runs}
+        out: list[Outcome] = []
+        bar = _bar(len(runs), progress, "runs")
+        left = list(refs)
+        while left:
+            done, left = ray.wait(left, num_returns=1, timeout=None if timeout is None else timeout + 60)
+            if not done:
+                for ref in left:
+                    ray.cancel(ref, force=True)
+                    out.append(_outcome(refs[ref], None, resumed[refs[ref].run_dir]))
+                break
+            for ref in done:
+                r = refs[ref]
+                try:
+                    rc = ray.get(ref)
+                except Exception as e:  # noqa: BLE001
+                    _log(r.run_dir, f"ray task failed: {e!r}")
+                    rc = None
+                out.append(_outcome(r, rc, resumed[r.run_dir]))
+                bar.update(1)
+        bar.close()
+        return out
+    finally:
+        if started and str(opts.get("keep", "false")).lower() not in {"true", "1"}:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- sweep
+def launch(runs: Sequence[Run], launcher: str = "local", **kw: Any) -> list[Outcome]:
+    if launcher == "local":
+        return launch_local(runs, **kw)
+    if launcher == "slurm":
+        return launch_slurm(runs, **kw)
+    if launcher == "ray":
+        return launch_ray(runs, **kw)
+    raise ValueError(f"launcher={launcher!r}; choose one of {', '.join(LAUNCHERS)}")
+
+
+def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", launcher: str = "local",
+                 train_cmd: Sequence[str] | None = None, threads: int = 1, jobs: int | str = "auto",
+                 timeout: float | None = None, max_runs: int | None = None, progress: bool = True,
+                 options: dict | None = None, out=None) -> dict:
+    """Skip finished runs, launch the rest, print and write ``<root>/<sweep>/sweep_summary.json``."""
+    out = out or sys.stdout
+    root = Path(root)
+    t0 = time.time()
+    todo = pending_runs(runs, max_runs)
+    skipped = [r for r in runs if is_finished(r.run_dir)]
+    held = len(runs) - len(skipped) - len(todo)
+    kw: dict[str, Any] = dict(train_cmd=train_cmd, threads=threads, jobs=jobs, timeout=timeout,
+                              progress=progress, options=options)
+    if launcher == "slurm":
+        kw["folder"] = root / sweep / ".submitit"
+    outcomes = launch(todo, launcher, **kw) if todo else []
+    done = [o for o in outcomes if o.ok]
+    submitted = [o for o in outcomes if o.status == "submitted"]
+    failed = [o for o in outcomes if not o.ok and o.status != "submitted"]
+    summary = {
+        "sweep": sweep, "launcher": launcher, "root": str(root), "total": len(runs),
+        "launched": len(todo), "done": len(done), "failed": len(failed),
+        "resumed": sum(o.resumed for o in outcomes), "skipped": len(skipped), "not_launched": held,
+        "submitted": len(submitted), "wall_time_s": round(time.time() - t0, 2),
+        "failed_runs": [{"run_dir": o.run_dir, "rc": o.rc, "status": o.status,
+                         "log": str(Path(o.run_dir) / "run.log")} for o in failed],
+        "logs": "each run's stdout/stderr: <run_dir>/run.log",
+    }
+    path = root / sweep / "sweep_summary.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2))
+    print(f"sweep {sweep!r} [{launcher}]: {summary['total']} runs: {summary['done']} done, "
+          f"{summary['failed']} failed, {summary['resumed']} resumed, {summary['skipped']} skipped "
+          f"(already finished)" + (f", {held} not launched (max_runs)" if held else "")
+          + (f", {len(submitted)} submitted" if submitted else ""), file=out)
+    for f in summary["failed_runs"]:
+        print(f"  FAILED rc={f['rc']} status={f['status']}: {f['log']}", file=out)
+    print(f"  logs: <run_dir>/run.log; summary: {path}", file=out)
+    return summary
+
+
+def _bar(total: int, enabled: bool, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, disable=not enabled, unit=unit, dynamic_ncols=True, file=sys.stderr)
+
+
+def _log(run_dir: str | Path, msg: str) -> None:
+    try:
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        with open(Path(run_dir) / "run.log", "a") as f:
+            f.write(f"\n=== {msg}\n")
+    except OSError:
+        pass
+
+
+__all__ = [
+    "LAUNCHERS", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
+    "execute", "run_state", "is_finished", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
+]

@@ -1,0 +1,502 @@
+"""Sweeps: the paper's experiment grids as data, expanded into deterministic runs.
+
+A sweep is a small YAML file (see ``docs/experiments.md``)::
+
+    description: "..."
+    group: state                 # first directory level under root (default: the sweep name)
+    base: {obs: state, distraction: gaussian, noise_dim: 32}   # fixed keys
+    grid:                        # key -> list of values; cartesian product
+      task: "@state_tasks"       # "@name" expands a named list (see NAMED_LISTS)
+      noise_std: [0.2, 1, 2]
+      agent: ["@methods", sac-ln]
+    zip:                         # optional: list of dicts, each one variant crossed with the grid
+      - {agent: dbc, agent.lambda_M: 0.3}
+    include:                     # optional: extra configurations (merged on base), not crossed
+      - {task: cheetah/run, agent: sac, noise_std: 16}
+    seeds: "1-12"                # a list, an int, or "a-b" / "a,b,c"
+
+or a meta-sweep ``sweeps: [name_or_path, ...]`` (the union; identical runs listed once).
+
+Each run's directory is a pure function of its overrides (``run_dir``), so re-launching a sweep
+skips finished runs and resumes unfinished ones.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import functools
+import hashlib
+import itertools
+import json
+import re
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import yaml
+
+SWEEP_DIR = Path(__file__).with_name("sweeps")
+
+STATE_TASKS = [
+    "ball_in_cup/catch", "cartpole/balance", "cartpole/balance_sparse", "walker/stand",
+    "cartpole/swingup", "walker/walk", "reacher/easy", "finger/spin", "quadruped/walk",
+    "cartpole/swingup_sparse", "reacher/hard", "finger/turn_easy", "walker/run", "cheetah/run",
+    "pendulum/swingup", "quadruped/run", "finger/turn_hard", "hopper/stand", "acrobot/swingup",
+    "hopper/hop",
+]
+PIXEL_TASKS = [
+    "cartpole/balance", "cartpole/balance_sparse", "walker/stand", "finger/spin", "cartpole/swingup",
+    "ball_in_cup/catch", "walker/walk", "point_mass/easy", "cartpole/swingup_sparse", "reacher/easy",
+    "pendulum/swingup", "cheetah/run", "walker/run", "hopper/hop",
+]
+CASE_STUDY_TASKS = [
+    "cartpole/balance", "finger/turn_easy", "walker/run", "quadruped/run", "finger/turn_hard", "hopper/hop",
+]
+METHODS = ["sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr"]
+METHODS_LN = [m + "-ln" for m in METHODS]
+STATE_SEEDS = list(range(1, 13))
+PIXEL_SEEDS = list(range(1, 6))
+
+NAMED_LISTS: dict[str, list] = {
+    "state_tasks": STATE_TASKS,
+    "pixel_tasks": PIXEL_TASKS,
+    "case_study_tasks": CASE_STUDY_TASKS,
+    "methods": METHODS,
+    "methods_ln": METHODS_LN,
+    "state_seeds": STATE_SEEDS,
+    "pixel_seeds": PIXEL_SEEDS,
+}
+
+#: keys that never change results: excluded from the run-dir hash and label.
+RUNTIME_KEYS = frozenset({"device", "threads", "quiet", "out"})
+#: keys shown elsewhere in the path (or paths, which are only hashed).
+_PATH_KEYS = ("task", "obs", "distraction", "agent", "seed")
+_UNLABELLED = frozenset({"media_dir", "media_eval_dir"})
+#: keys of ``metricrl sweep`` itself; everything else on its command line is a run override.
+SWEEP_SETTINGS = frozenset({
+    "launcher", "root", "dry_run", "filter", "max_runs", "jobs", "threads", "train_cmd", "seeds",
+    "timeout", "progress",
+})
+
+
+class SweepError(ValueError):
+    """A sweep file or sweep command line is malformed."""
+
+
+# ----------------------------------------------------------------------------- values
+_SCALAR = re.compile(r"^\s*([-+]?[0-9.][0-9._eE+-]*|[-+]?\.?inf|\.nan|true|false|yes|no|on|off|null|~)\s*$",
+                     re.IGNORECASE)
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse_scalar(text: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(text.replace("_", "") if conv is int else text)
+        except ValueError:
+            pass
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def canon(value: Any) -> Any:
+    """Canonical form of an override value: 1.0 -> 1, "true" -> True, numbers parsed from strings."""
+    if isinstance(value, str):
+        if not _SCALAR.match(value):
+            return value
+        parsed = _parse_scalar(value)
+        if isinstance(parsed, (bool, int, float)) or parsed is None:
+            value = parsed
+        else:
+            return value
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return int(value)
+    return value
+
+
+def fmt(value: Any) -> str:
+    """``key=value`` text of a canonical value (what the trainer receives)."""
+    value = canon(value)
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def parse_seeds(spec: Any) -> list[int]:
+    """``[1, 2]``, ``3`` (just seed 3), ``"1-12"`` (inclusive range) or ``"1,4,7"``."""
+    if isinstance(spec, bool):
+        raise SweepError(f"seeds: expected a list, an int or 'a-b', got {spec!r}")
+    if isinstance(spec, int):
+        return [spec]
+    if isinstance(spec, (list, tuple)):
+        out: list[int] = []
+        for s in spec:
+            out.extend(parse_seeds(s))
+        return out
+    if isinstance(spec, str):
+        text = spec.strip()
+        if text.startswith("@"):
+            return parse_seeds(_named(text))
+        out = []
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
+                try:
+                    a, b = int(lo), int(hi)
+                except ValueError as e:
+                    raise SweepError(f"seeds: cannot parse range {part!r} (use e.g. 1-12)") from e
+                if b < a:
+                    raise SweepError(f"seeds: empty range {part!r}")
+                out.extend(range(a, b + 1))
+            else:
+                try:
+                    out.append(int(part))
+                except ValueError as e:
+                    raise SweepError(f"seeds: cannot parse {part!r} (use e.g. 1-12 or 1,2,3)") from e
+        return out
+    raise SweepError(f"seeds: expected a list, an int or 'a-b', got {spec!r}")
+
+
+def _named(ref: str) -> list:
+    name = ref[1:]
+    if name not in NAMED_LISTS:
+        raise SweepError(f"unknown list reference {ref!r}; known: {', '.join('@' + k for k in NAMED_LISTS)}")
+    return list(NAMED_LISTS[name])
+
+
+def _values(key: str, spec: Any) -> list:
+    """Grid values: a list whose items may be "@name" references or nested lists (flattened)."""
+    if isinstance(spec, str) and spec.startswith("@"):
+        return _named(spec)
+    if not isinstance(spec, (list, tuple)):
+        return [spec]
+    out: list = []
+    for item in spec:
+        if isinstance(item, (list, tuple)) or (isinstance(item, str) and item.startswith("@")):
+            out.extend(_values(key, item))
+        else:
+            out.append(item)
+    if not out:
+        raise SweepError(f"grid key {key!r} has no values")
+    return out
+
+
+# ----------------------------------------------------------------------------- runs
+def slug(text: str) -> str:
+    return "".join(c if (c.isalnum() or c in "._=+-") else "-" for c in str(text).replace("/", "-"))
+
+
+def config_hash(overrides: dict[str, Any]) -> str:
+    """Short hash of every result-relevant override except the seed."""
+    items = sorted((k, fmt(v)) for k, v in overrides.items() if k not in RUNTIME_KEYS and k != "seed")
+    return hashlib.sha1(json.dumps(items).encode()).hexdigest()[:8]
+
+
+def run_dir(root: str | Path, group: str, overrides: dict[str, Any]) -> Path:
+    """``<root>/<group>/<task>/<obs>-<distraction>[-k=v...]/<agent>[-agent.k=v...]-<hash>/seed_<n>``."""
+    ov = {k: canon(v) for k, v in overrides.items()}
+    task = slug(ov.get("task", "default-task"))
+    setting = [str(ov.get("obs", "default")), str(ov.get("distraction", "default"))]
+    agent_parts = [str(ov.get("agent", "default"))]
+    for k in sorted(ov):
+        if k in _PATH_KEYS or k in RUNTIME_KEYS or k in _UNLABELLED:
+            continue
+        (agent_parts if k.startswith("agent.") else setting).append(
+            f"{k[6:] if k.startswith('agent.') else k}={fmt(ov[k])}")
+    setting_s = slug("-".join(setting))[:120]
+    agent_s = slug("-".join(agent_parts))[:100] + "-" + config_hash(ov)
+    seed = ov.get("seed", 0)
+    return Path(root) / slug(group) / task / setting_s / agent_s / f"seed_{seed}"
+
+
+@dataclass
+class Run:
+    sweep: str
+    group: str
+    overrides: dict[str, Any]      # includes "seed"
+    run_dir: Path
+
+    @property
+    def seed(self) -> int:
+        return int(self.overrides.get("seed", 0))
+
+    def args(self) -> list[str]:
+        return [f"{k}={fmt(v)}" for k, v in self.overrides.items()]
+
+    def key(self) -> tuple:
+        return tuple(sorted((k, fmt(v)) for k, v in self.overrides.items() if k not in RUNTIME_KEYS))
+
+
+@dataclass
+class Sweep:
+    name: str
+    description: str = ""
+    group: str | None = None
+    base: dict[str, Any] = field(default_factory=dict)
+    grid: dict[str, Any] = field(default_factory=dict)
+    zip: list[dict[str, Any]] = field(default_factory=list)
+    include: list[dict[str, Any]] = field(default_factory=list)
+    seeds: list[int] = field(default_factory=lambda: [1])
+    sweeps: list["Sweep"] = field(default_factory=list)   # meta-sweep parts
+    path: Path | None = None
+
+    # -- expansion
+    def configs(self) -> list[dict[str, Any]]:
+        """Task configurations x agents (everything but the seed), in file order."""
+        if self.sweeps:
+            return [c for s in self.sweeps for c in s.configs()]
+        grid_keys = list(self.grid)
+        grid_vals = [_values(k, self.grid[k]) for k in grid_keys]
+        variants = self.zip or [{}]
+        out = []
+        for combo in itertools.product(*grid_vals) if grid_keys else [()]:
+            for var in variants:
+                cfg = dict(self.base)
+                cfg.update(zip(grid_keys, combo))
+                cfg.update(var)
+                out.append({k: canon(v) for k, v in cfg.items()})
+        for extra in self.include:
+            cfg = dict(self.base)
+            cfg.update(extra)
+            out.append({k: canon(v) for k, v in cfg.items()})
+        return out
+
+    def runs(self, root: str | Path = "runs", overrides: dict[str, Any] | None = None,
+             seeds: list[int] | None = None) -> list[Run]:
+        """Every run (config x seed), with CLI ``overrides`` applied on top; duplicates listed once."""
+        if self.sweeps:
+            parts = [r for s in self.sweeps for r in s.runs(root, overrides, seeds)]
+            return _dedupe([Run(self.name, r.group, r.overrides, r.run_dir) for r in parts])
+        out = []
+        extra = {k: canon(v) for k, v in (overrides or {}).items()}
+        for cfg in self.configs():
+            cfg = {**cfg, **{k: v for k, v in extra.items() if k != "seed"}}
+            run_seeds = seeds if seeds is not None else (
+                parse_seeds(cfg.pop("seeds")) if "seeds" in cfg else self.seeds)
+            cfg.pop("seeds", None)
+            for s in run_seeds:
+                ov = {**{k: v for k, v in cfg.items() if k != "seed"}, "seed": int(s)}
+                group = self.group or self.name
+                out.append(Run(self.name, group, ov, run_dir(root, group, ov)))
+        return _dedupe(out)
+
+    def task_configurations(self) -> list[dict[str, Any]]:
+        """Distinct (task, setting) configurations of each part, summed over parts (the paper's count)."""
+        if self.sweeps:
+            return [c for s in self.sweeps for c in s.task_configurations()]
+        seen: dict[tuple, dict] = {}
+        for cfg in self.configs():
+            c = {k: v for k, v in cfg.items() if k != "agent" and not k.startswith("agent.") and k != "seeds"}
+            seen.setdefault(tuple(sorted((k, fmt(v)) for k, v in c.items())), c)
+        return list(seen.values())
+
+
+def _dedupe(runs: Iterable[Run]) -> list[Run]:
+    seen: set = set()
+    out = []
+    for r in runs:
+        key = r.run_dir
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append(r)
+    return out
+
+
+# ----------------------------------------------------------------------------- loading
+def named_sweeps() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(SWEEP_DIR.glob("*.yaml"))}
+
+
+def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
+    """A named sweep (``state_noise_std``) or a YAML file path."""
+    text = str(name_or_path)
+    path = Path(text)
+    if not (text.endswith((".yaml", ".yml")) or path.exists()):
+        known = named_sweeps()
+        if text not in known:
+            raise SweepError(f"unknown sweep {text!r}; named sweeps: {', '.join(known)} (or pass a .yaml path)")
+        path = known[text]
+    if not path.is_file():
+        raise SweepError(f"sweep file {path} does not exist")
+    if path.resolve() in _stack:
+        raise SweepError(f"sweep {path} includes itself")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise SweepError(f"{path}: invalid YAML: {e}") from e
+    if not isinstance(data, dict):
+        raise SweepError(f"{path}: a sweep file is a mapping (base/grid/zip/include/seeds or sweeps)")
+    allowed = {"name", "description", "group", "base", "grid", "zip", "include", "seeds", "sweeps"}
+    unknown = set(data) - allowed
+    if unknown:
+        raise SweepError(f"{path}: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
+    name = str(data.get("name", path.stem))
+    if "sweeps" in data:
+        parts = []
+        for part in data["sweeps"] or []:
+            p = Path(part)
+            ref = str(path.parent / p) if str(part).endswith((".yaml", ".yml")) and not p.is_absolute() else part
+            parts.append(load_sweep(ref, _stack + (path.resolve(),)))
+        return Sweep(name=name, description=str(data.get("description", "")), sweeps=parts, path=path)
+    for key in ("base", "grid"):
+        if not isinstance(data.get(key, {}) or {}, dict):
+            raise SweepError(f"{path}: {key!r} must be a mapping of key -> value(s)")
+    for key in ("zip", "include"):
+        val = data.get(key, []) or []
+        if not (isinstance(val, list) and all(isinstance(v, dict) for v in val)):
+            raise SweepError(f"{path}: {key!r} must be a list of mappings")
+    return Sweep(
+        name=name, description=str(data.get("description", "")), group=data.get("group"),
+        base=dict(data.get("base") or {}), grid=dict(data.get("grid") or {}),
+        zip=list(data.get("zip") or []), include=list(data.get("include") or []),
+        seeds=parse_seeds(data.get("seeds", [1])), path=path)
+
+
+# ----------------------------------------------------------------------------- filtering
+def parse_filter(expr: str) -> list[tuple[str, bool, list[str]]]:
+    """``task=cheetah/*,agent=sac|simsr,seed!=3`` -> [(key, negate, [glob, ...]), ...] (all must hold)."""
+    conds = []
+    for part in (p.strip() for p in expr.split(",")):
+        if not part:
+            continue
+        if "!=" in part:
+            key, pat = part.split("!=", 1)
+            neg = True
+        elif "=" in part:
+            key, pat = part.split("=", 1)
+            neg = False
+        else:
+            raise SweepError(f"filter term {part!r}: expected key=pattern or key!=pattern")
+        conds.append((key.strip(), neg, [p.strip() for p in pat.split("|")]))
+    return conds
+
+
+def matches(run: Run, conds: list[tuple[str, bool, list[str]]]) -> bool:
+    for key, neg, pats in conds:
+        value = fmt(run.overrides[key]) if key in run.overrides else ""
+        hit = any(fnmatch.fnmatchcase(value, p) or (value == fmt(canon(p))) for p in pats)
+        if hit == neg:
+            return False
+    return True
+
+
+# ----------------------------------------------------------------------------- CLI
+def _parse_kv(items: list[str]) -> tuple[dict[str, str], dict[str, str]]:
+    settings: dict[str, str] = {}
+    overrides: dict[str, str] = {}
+    for item in items:
+        if "=" not in item:
+            raise SweepError(f"argument {item!r}: expected key=value")
+        key, val = item.split("=", 1)
+        key = key.strip()
+        if key == "filter" and "filter" in settings:
+            settings["filter"] += "," + val
+        elif key in SWEEP_SETTINGS or key.startswith(("slurm.", "ray.")):
+            settings[key] = val
+        else:
+            overrides[key] = val
+    return settings, overrides
+
+
+def _truthy(text: str | None) -> bool:
+    return str(text).strip().lower() in {"1", "true", "yes", "on"}
+
+
+def list_sweeps(out=None) -> None:
+    out = out or sys.stdout
+    for name, path in named_sweeps().items():
+        try:
+            sw = load_sweep(path)
+            n, ntc = len(sw.runs()), len(sw.task_configurations())
+            print(f"{name:22s} {n:7d} runs  {ntc:4d} task configs  {sw.description}", file=out)
+        except SweepError as e:  # pragma: no cover - a broken packaged file
+            print(f"{name:22s} ERROR {e}", file=out)
+
+
+USAGE = """usage: metricrl sweep <name|file.yaml> [key=value ...] [launcher=local|slurm|ray] [root=DIR]
+                      [dry_run=true] [filter=EXPR] [max_runs=N] [seeds=1-12] [jobs=auto|N]
+                      [threads=N] [timeout=SECONDS] [train_cmd="..."] [slurm.*=...] [ray.*=...]
+       metricrl sweep --list
+Any key=value that is not a sweep setting is applied to every run (e.g. steps=500000 device=cuda).
+filter: comma-separated key=glob terms (all must hold), '|' for alternatives, != to exclude,
+        e.g. filter=task=cheetah/run,agent=sac|simsr,seed!=3
+"""
+
+
+def main_sweep(argv: list[str]) -> int:
+    """``metricrl sweep ...``; returns the exit status (1 when a run failed)."""
+    argv = list(argv)
+    if not argv or argv[0] in {"-h", "--help", "help"}:
+        print(USAGE)
+        return 0 if argv else 2
+    if argv[0] in {"--list", "list", "-l"}:
+        list_sweeps()
+        return 0
+    from metricrl.experiments import launch as launch_mod
+
+    try:
+        sweep = load_sweep(argv[0])
+        settings, overrides = _parse_kv(argv[1:])
+        seeds = parse_seeds(settings["seeds"]) if "seeds" in settings else None
+        if "seed" in overrides:
+            seeds = parse_seeds(overrides.pop("seed"))
+        root = Path(settings.get("root", "runs"))
+        runs = sweep.runs(root, overrides, seeds)
+        if "filter" in settings:
+            conds = parse_filter(settings["filter"])
+            runs = [r for r in runs if matches(r, conds)]
+        max_runs = int(settings["max_runs"]) if "max_runs" in settings else None
+        train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
+        launcher = settings.get("launcher", "local")
+        if launcher not in launch_mod.LAUNCHERS:
+            raise SweepError(f"launcher={launcher!r}; choose one of {', '.join(launch_mod.LAUNCHERS)}")
+        sub = {k.split(".", 1)[1]: canon(v) for k, v in settings.items() if k.startswith(launcher + ".")}
+        threads = int(settings.get("threads", 1))
+        timeout = float(settings["timeout"]) if "timeout" in settings else None
+    except (SweepError, ValueError) as e:
+        print(f"metricrl sweep: {e}", file=sys.stderr)
+        return 2
+
+    if _truthy(settings.get("dry_run")):
+        pending = launch_mod.pending_runs(runs, max_runs)
+        pend = {r.run_dir for r in pending}
+        for r in runs:
+            state = launch_mod.run_state(r.run_dir)
+            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else "hold")
+            print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
+        n_fin = sum(launch_mod.run_state(r.run_dir) == "finished" for r in runs)
+        print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished); would launch {len(pending)} "
+              f"with launcher={launcher}")
+        return 0
+    summary = launch_mod.launch_sweep(
+        runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
+        jobs=settings.get("jobs", "auto"), timeout=timeout, max_runs=max_runs,
+        progress=not settings.get("progress") or _truthy(settings.get("progress")), options=sub)
+    return 1 if summary["failed"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:  # pragma: no cover - `python -m` convenience
+    return main_sweep(sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+
+__all__ = [
+    "Sweep", "Run", "SweepError", "load_sweep", "named_sweeps", "run_dir", "config_hash", "parse_seeds",
+    "parse_filter", "matches", "main_sweep", "STATE_TASKS", "PIXEL_TASKS", "CASE_STUDY_TASKS", "METHODS",
+    "METHODS_LN", "NAMED_LISTS",
+]

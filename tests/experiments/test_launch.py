@@ -1,0 +1,129 @@
+"""Launchers on a tiny sweep (2 runs). The train command comes from conftest.TRAIN_CMD (a fake
+trainer); switching it to the real `python -m metricrl train` needs no other change."""
+
+import json
+import sys
+
+import pytest
+
+from metricrl.experiments.launch import (build_command, launch_sweep, pending_runs, run_state)
+from metricrl.experiments.sweeps import load_sweep, main_sweep
+
+from .conftest import TINY, TRAIN_CMD
+
+pytestmark = pytest.mark.timeout(120)
+
+TINY_SWEEP = """
+base: {obs: state, distraction: gaussian, noise_dim: 4, noise_std: 1}
+grid:
+  task: [cheetah/run]
+  agent: [sac, simsr]
+seeds: [1]
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    f = tmp_path / "tiny.yaml"
+    f.write_text(TINY_SWEEP)
+    return load_sweep(str(f)), tmp_path / "runs"
+
+
+def _check_finished(runs):
+    for r in runs:
+        assert run_state(r.run_dir) == "finished", (r.run_dir / "run.log").read_text()
+        for name in ("config.yaml", "eval.csv", "train.csv", "summary.json", "run.log"):
+            assert (r.run_dir / name).is_file(), name
+
+
+def test_build_command(tiny):
+    sweep, root = tiny
+    r = sweep.runs(root)[0]
+    cmd = build_command(r, ["python", "-m", "metricrl", "train"], threads=2)
+    assert cmd[:4] == ["python", "-m", "metricrl", "train"]
+    assert "agent=sac" in cmd and "seed=1" in cmd and "threads=2" in cmd and cmd[-1] == f"out={r.run_dir}"
+    assert build_command(r)[:3] == [sys.executable, "-m", "metricrl"]
+
+
+def test_local_idempotent_and_resume(tiny, capsys):
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert (s["done"], s["failed"], s["skipped"], s["resumed"]) == (2, 0, 0, 0)
+    _check_finished(runs)
+    assert json.loads((root / "tiny" / "sweep_summary.json").read_text())["done"] == 2
+    # second launch: nothing runs
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert (s["launched"], s["skipped"]) == (0, 2)
+    # delete one summary: only that one reruns, as a resume
+    (runs[1].run_dir / "summary.json").unlink()
+    assert [r.run_dir for r in pending_runs(runs)] == [runs[1].run_dir]
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert (s["launched"], s["done"], s["resumed"], s["skipped"]) == (1, 1, 1, 1)
+    assert (runs[1].run_dir / "resumes.txt").is_file() and not (runs[0].run_dir / "resumes.txt").exists()
+    out = capsys.readouterr().out
+    assert "1 done, 0 failed, 1 resumed, 1 skipped" in out
+
+
+def test_failure_does_not_stop_others(tmp_path):
+    f = tmp_path / "f.yaml"
+    f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n")
+    sweep = load_sweep(str(f))
+    runs = sweep.runs(tmp_path / "runs", TINY)
+    assert len(runs) == 3
+    s = launch_sweep(runs, "f", tmp_path / "runs", "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60,
+                     progress=False)
+    assert (s["done"], s["failed"]) == (2, 1)
+    assert s["failed_runs"][0]["run_dir"] == str(runs[2].run_dir) and s["failed_runs"][0]["rc"] == 1
+    assert "fake train dbc" in (runs[2].run_dir / "run.log").read_text()
+
+
+def test_cli_local(tiny, capsys):
+    sweep, root = tiny
+    cmd = " ".join(TRAIN_CMD)
+    rc = main_sweep([str(sweep.path), f"root={root}", "launcher=local", "jobs=2", "steps=1000",
+                     f"train_cmd={cmd}", "progress=false", "timeout=60"])
+    assert rc == 0
+    _check_finished(sweep.runs(root, TINY))
+    assert "2 done" in capsys.readouterr().out
+
+
+def test_slurm_through_submitit_local(tiny):
+    pytest.importorskip("submitit")
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                     options={"cluster": "local", "time": 5, "mem_gb": 1, "gpus": 0, "partition": "x",
+                              "array_parallelism": 2})
+    assert (s["done"], s["failed"]) == (2, 0), s
+    _check_finished(runs)
+    assert (root / "tiny" / ".submitit").is_dir()
+
+
+def test_submitit_checkpoint_resubmits_same_command(tmp_path):
+    submitit = pytest.importorskip("submitit")
+    from metricrl.experiments.launch import TrainJob
+
+    job = TrainJob(["echo", "hi"], str(tmp_path / "r"), 1, 10)
+    assert isinstance(job, submitit.helpers.Checkpointable)
+    delayed = job.checkpoint()
+    assert isinstance(delayed, submitit.helpers.DelayedSubmission)
+    assert delayed.function.cmd == ["echo", "hi"] and delayed.function.run_dir == str(tmp_path / "r")
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_local_cluster(tiny, ray_cluster):
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "tiny", root, "ray", train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                     options={"num_cpus_per_run": 1, "num_gpus_per_run": 0})
+    assert (s["done"], s["failed"]) == (2, 0), s
+    _check_finished(runs)
+    assert ray_cluster.is_initialized()  # an existing cluster is not shut down by the launcher

@@ -1,0 +1,148 @@
+import importlib
+
+import pytest
+
+from metricrl.experiments import sweeps as sw
+from metricrl.experiments.sweeps import Sweep, SweepError, load_sweep, main_sweep, named_sweeps
+
+
+def test_task_lists():
+    assert len(sw.STATE_TASKS) == 20 and len(set(sw.STATE_TASKS)) == 20
+    assert len(sw.PIXEL_TASKS) == 14 and len(set(sw.PIXEL_TASKS)) == 14
+    assert set(sw.CASE_STUDY_TASKS) <= set(sw.STATE_TASKS)
+    envs = importlib.import_module("metricrl.envs")
+    for name, ours in (("STATE_TASKS", sw.STATE_TASKS), ("PIXEL_TASKS", sw.PIXEL_TASKS),
+                       ("CASE_STUDY_TASKS", sw.CASE_STUDY_TASKS)):
+        theirs = getattr(envs, name, None)
+        if theirs is not None:
+            names = [getattr(t, "name", t) for t in theirs]
+            assert list(names) == ours or set(names) == set(ours), name
+
+
+def test_paper_has_370_task_configurations():
+    paper = load_sweep("paper")
+    parts = {s.name: len(s.task_configurations()) for s in paper.sweeps}
+    assert parts == {"state_noise_std": 100, "state_noise_dim": 100, "pixel_id": 84, "state_rp": 30,
+                     "pixel_ood": 56}
+    state_iid = parts["state_noise_std"] + parts["state_noise_dim"]
+    assert state_iid == 200
+    assert len(paper.task_configurations()) == 370
+
+
+def test_named_sweep_run_counts():
+    counts = {n: len(load_sweep(n).runs()) for n in named_sweeps()}
+    assert counts["state_noise_std"] == 20 * 5 * 7 * 12
+    assert counts["state_noise_dim"] == 20 * 5 * 7 * 12
+    assert counts["state_rp"] == 6 * 5 * 7 * 12
+    assert counts["pixel_id"] == 14 * 6 * 7 * 5
+    assert counts["pixel_ood"] == 14 * 4 * 7 * 5
+    assert counts["ablation_ln"] == 6 * 7 * 2 * 12
+    assert counts["ablation_dbc_normed"] == 6 * 4 * 12
+    assert counts["ablation_simsr_zp"] == 6 * 4 * 12
+    # shared runs are trained once: sigma=1/m=32 in both state sweeps, pixel OOD = pixel ID runs
+    assert counts["paper"] == 2 * 8400 - 20 * 7 * 12 + 2520 + 2940
+    seeds = {r.seed for r in load_sweep("pixel_id").runs()}
+    assert seeds == {1, 2, 3, 4, 5}
+    assert {r.seed for r in load_sweep("state_rp").runs()} == set(range(1, 13))
+
+
+def test_shared_dirs_between_sweeps(tmp_path):
+    a = {r.run_dir for r in load_sweep("pixel_ood").runs(tmp_path)}
+    b = {r.run_dir for r in load_sweep("pixel_id").runs(tmp_path)}
+    assert a <= b
+
+
+def test_agents_are_known_presets():
+    agents_mod = importlib.import_module("metricrl.agents")
+    list_presets = getattr(agents_mod, "list_presets", None)
+    if list_presets is None:
+        pytest.skip("metricrl.agents.list_presets not available yet")
+    known = set(list_presets())
+    used = {r.overrides["agent"] for n in named_sweeps() for r in load_sweep(n).runs()}
+    assert used <= known, sorted(used - known)
+
+
+def test_run_dir_deterministic_and_distinct(tmp_path):
+    s = load_sweep("ablation_ln")
+    r1, r2 = s.runs(tmp_path), s.runs(tmp_path)
+    assert [r.run_dir for r in r1] == [r.run_dir for r in r2]
+    assert len({r.run_dir for r in r1}) == len(r1)
+    d = sw.run_dir(tmp_path, "g", {"task": "cheetah/run", "obs": "state", "distraction": "gaussian",
+                                   "noise_std": 1.0, "agent": "sac", "agent.lambda_M": 0.3, "seed": 3})
+    assert d.parts[-4] == "cheetah-run" and d.parts[-5] == "g"
+    assert d.name == "seed_3" and "noise_std=1" in str(d) and "lambda_M=0.3" in str(d)
+    same = sw.run_dir(tmp_path, "g", {"seed": 3, "agent": "sac", "task": "cheetah/run", "obs": "state",
+                                      "distraction": "gaussian", "noise_std": "1", "agent.lambda_M": "0.3",
+                                      "threads": 4})
+    assert d == same  # order, 1 vs 1.0, runtime keys do not matter
+    other = sw.run_dir(tmp_path, "g", {"task": "cheetah/run", "obs": "state", "distraction": "gaussian",
+                                       "noise_std": 1.0, "agent": "sac", "agent.lambda_M": 0.3, "seed": 3,
+                                       "steps": 1000})
+    assert other != d
+
+
+def test_file_format(tmp_path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("""
+base: {obs: state, distraction: gaussian}
+grid:
+  task: [cheetah/run, walker/walk]
+  noise_std: [1, 2]
+zip:
+  - {agent: sac}
+  - {agent: dbc, agent.lambda_M: 0.3}
+include:
+  - {task: hopper/hop, agent: simsr, noise_std: 8, seeds: [7]}
+seeds: "1-2"
+""")
+    s = load_sweep(str(f))
+    runs = s.runs(tmp_path / "r", overrides={"steps": "500"})
+    assert len(runs) == 2 * 2 * 2 * 2 + 1
+    assert all(r.overrides["steps"] == 500 for r in runs)
+    assert runs[-1].overrides["seed"] == 7 and runs[-1].overrides["agent"] == "simsr"
+    assert any(r.overrides.get("agent.lambda_M") == 0.3 for r in runs)
+    assert all(str(r.run_dir).startswith(str(tmp_path / "r" / "mine")) for r in runs)
+    assert len(s.task_configurations()) == 2 * 2 + 1
+
+
+def test_seeds_and_errors(tmp_path):
+    assert sw.parse_seeds("1-3") == [1, 2, 3]
+    assert sw.parse_seeds("1,4") == [1, 4]
+    assert sw.parse_seeds(5) == [5]
+    with pytest.raises(SweepError):
+        sw.parse_seeds("a-b")
+    with pytest.raises(SweepError, match="unknown sweep"):
+        load_sweep("no_such_sweep")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("grid: {task: '@nope'}\n")
+    with pytest.raises(SweepError, match="unknown list"):
+        load_sweep(str(bad)).runs()
+    bad.write_text("gird: {}\n")
+    with pytest.raises(SweepError, match="unknown keys"):
+        load_sweep(str(bad))
+
+
+def test_filter():
+    runs = load_sweep("ablation_ln").runs()
+    conds = sw.parse_filter("task=cheetah/run")
+    assert [r for r in runs if sw.matches(r, conds)] == []
+    conds = sw.parse_filter("task=walker/*,agent=sac|simsr-ln,seed!=1")
+    sel = [r for r in runs if sw.matches(r, conds)]
+    assert len(sel) == 2 * 11
+    assert {r.overrides["agent"] for r in sel} == {"sac", "simsr-ln"}
+
+
+def test_cli_list_and_dry_run(capsys, tmp_path):
+    assert main_sweep(["--list"]) == 0
+    out = capsys.readouterr().out
+    assert "paper" in out and "20580 runs" in out and "370 task configs" in out
+    assert main_sweep(["ablation_ln", f"root={tmp_path}", "dry_run=true", "filter=task=hopper/hop,agent=dbc*",
+                       "steps=1000"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1].startswith("48 runs")  # dbc, dbc-normed, dbc-ln, dbc-normed-ln x 12 seeds
+    assert "steps=1000" in out[0] and str(tmp_path) in out[0]
+    assert not any(tmp_path.iterdir())  # nothing launched
+    assert main_sweep(["ablation_ln", "dry_run=true", "max_runs=3", "seeds=1"]) == 0
+    assert "would launch 3" in capsys.readouterr().out
+    assert main_sweep(["nope"]) == 2
+    assert main_sweep(["paper", "launcher=pbs", "dry_run=true"]) == 2
