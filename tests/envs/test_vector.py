@@ -104,3 +104,17 @@ def test_physics_error_truncates_with_warning():
     v.reset()
     _, _, _, trunc, _ = v.step(np.zeros((2, 6)))
     assert not trunc.any()
+
+
+@pytest.mark.parametrize("task", ["reacher/easy", "walker/walk"])
+def test_shared_renderer_frames_match_single_envs(task):
+    v = make_vector(task, obs="pixels", distraction="none", seed=2, num_envs=3, time_limit=8)
+    e = make(task, obs="pixels", distraction="none", seed=4, time_limit=8)
+    vo, _ = v.reset()
+    eo, _ = e.reset()
+    np.testing.assert_array_equal(vo[2], eo)
+    a = np.full((3, v.action_dim), 0.5)
+    vo, *_ = v.step(a)
+    eo, *_ = e.step(a[2])
+    np.testing.assert_array_equal(vo[2], eo)
+    assert not np.array_equal(vo[0], vo[2])

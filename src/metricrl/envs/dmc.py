@@ -92,9 +92,15 @@ class _Renderer:
     no MSAA, no shadows, no reflections. standard: dm_control's ``physics.render`` (default look).
     """
 
-    def __init__(self, physics, camera_id: int, size: int, quality: str):
+    def __init__(self, physics, camera_id: int, size: int, quality: str, share: "_Renderer | None" = None):
         self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
-        if quality == "fast":
+        self._owner = share is None
+        if share is not None and share._r is not None and quality == "fast":
+            # Same task => identical models: one GL context / mujoco.Renderer serves every env of a vector
+            # env (the scene is rebuilt from each env's own MjData), which avoids GL context switches.
+            self._mj, self._r, self._opt, self._buf, self._flags = (share._mj, share._r, share._opt,
+                                                                   share._buf, share._flags)
+        elif quality == "fast":
             import mujoco
 
             vis = physics.model.vis
@@ -123,7 +129,7 @@ class _Renderer:
         return np.ascontiguousarray(img.transpose(2, 0, 1))
 
     def close(self):
-        if self._r is not None:
+        if self._r is not None and self._owner:
             try:
                 self._r.close()
             except Exception:
@@ -147,7 +153,8 @@ class DistractingDMCEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, task: str | Task, obs: str = "state", distraction: str = "none", seed: int = 0,
-                 split: str = "train", background: D.Background | None = None, **settings):
+                 split: str = "train", background: D.Background | None = None, _share_renderer=None,
+                 **settings):
         self.spec_task = get_task(task)
         if split not in ("train", "eval"):
             raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
@@ -197,7 +204,8 @@ class DistractingDMCEnv(gym.Env):
             self.state_distraction = None
             self.obs_shape = self.clean_shape = (3 * FRAME_STACK, IMAGE_SIZE, IMAGE_SIZE)
             self.observation_space = gym.spaces.Box(0, 255, shape=self.obs_shape, dtype=np.uint8)
-            self._renderer = _Renderer(self._physics, self.spec_task.camera_id, IMAGE_SIZE, s["render_quality"])
+            self._renderer = _Renderer(self._physics, self.spec_task.camera_id, IMAGE_SIZE, s["render_quality"],
+                                        share=None if _share_renderer is None else _share_renderer._renderer)
         self.projection = None if self.state_distraction is None else self.state_distraction.projection
         self._t = 0
         self._stack = self._clean_stack = None

@@ -166,5 +166,5 @@ def make_vector(task, obs: str = "state", distraction: str = "none", seed: int =
             bg = shared if isinstance(shared, (D.NoBackground, D.NoiseBackground, D.ImageBackground)) else \
                 D.VideoBackground(shared.bank, shared.kind)     # own position, shared bank
         envs.append(DistractingDMCEnv(t, obs=obs, distraction=distraction, seed=seed + i, split=split,
-                                      background=bg, **kw))
+                                      background=bg, _share_renderer=envs[0] if envs else None, **kw))
     return DistractingVectorEnv(envs)
