@@ -310,15 +310,19 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ sample
     def _gather_stack(self, g: np.ndarray, env: np.ndarray, out: np.ndarray) -> None:
-        k = self.frame_stack
+        # One np.take over the flattened ring: row (slot * N + env) of a (F*N, frame_size) view, with a
+        # (B, k) index array, lands directly in the (B, k * C, ...) output (no temporaries).
+        k, n = self.frame_stack, self.num_envs
+        flat = self._frames.reshape(self._F * n, -1)
+        b = g.shape[0]
         if k == 1:
-            out[...] = self._frames[g % self._F, env]
-            return
-        ep = self._ep_pos[g % self._F].astype(np.int64)
-        c = self.frame_shape[0]
-        for j in range(k):  # loop over stack positions (k = 3), never over samples
-            src = (g - np.minimum(k - 1 - j, ep)) % self._F
-            out[:, j * c : (j + 1) * c] = self._frames[src, env]
+            idx = (g % self._F) * n + env
+        else:
+            ep = self._ep_pos[g % self._F].astype(np.int64)
+            back = np.minimum(np.arange(k - 1, -1, -1)[None, :], ep[:, None])  # (B, k), oldest first
+            idx = ((g[:, None] - back) % self._F) * n + env[:, None]
+        # mode="clip" (indices are always in range) lets numpy write into out without buffering
+        np.take(flat, idx.reshape(b, -1), axis=0, out=out.reshape(b, k, -1), mode="clip")
 
     def gather(self, t_abs: np.ndarray, env: np.ndarray, out: dict | None = None) -> dict[str, np.ndarray]:
         """Transitions by absolute index ``t_abs`` (as counted by ``add``) and env index (vectorised)."""
@@ -327,6 +331,8 @@ class ReplayBuffer:
         lo = self._valid_lo()
         if t_abs.size and (t_abs.min() < lo or t_abs.max() >= self._t_count):
             raise IndexError(f"transition indices must lie in the valid range [{lo}, {self._t_count})")
+        if env.shape != t_abs.shape or (env.size and (env.min() < 0 or env.max() >= self.num_envs)):
+            raise IndexError(f"env indices must match t_abs in shape and lie in [0, {self.num_envs})")
         b = t_abs.shape[0]
         if out is None:
             out = {
@@ -335,6 +341,8 @@ class ReplayBuffer:
                 "reward": np.empty((b,), dtype=np.float32),
                 "next_obs": np.empty((b, *self.obs_shape), dtype=self.obs_dtype),
             }
+        elif not all(out[key].flags.c_contiguous for key in ("obs", "next_obs")):
+            raise ValueError("out['obs'] and out['next_obs'] must be C-contiguous arrays")
         rows = t_abs % self._T
         g = self._obs_frame[rows]
         self._gather_stack(g, env, out["obs"])
