@@ -1,0 +1,944 @@
+"""Reports: scores, 95% CIs, tables (Markdown, CSV, LaTeX) and figures (PNG) from run directories.
+
+Scoring (documented in docs/experiments.md):
+
+* run score = mean of the eval points with ``lo <= step <= hi`` (the reporting window). Window: the
+  ``--window`` given; else the paper's [1.95M, 2.05M] if the run's budget >= 2.05M; else the last 5% of
+  the budget, [0.95 * budget, budget]. No eval point inside -> the last eval point (flagged).
+* per task x setting x method: mean over seeds, 95% CI = Student-t interval over seeds
+  (mean +- t_{0.975, n-1} * sd / sqrt(n), sd with ddof=1); one seed -> CI NaN (flagged).
+* across tasks (per setting x method): the mean over tasks of the per-task means; 95% CI by a stratified
+  bootstrap (seeds resampled with replacement within each task, percentile interval; the rliable
+  recipe) or, with ``--agg-ci seed-t``, a t-interval over seeds of the per-seed average over tasks.
+  IQM (interquartile mean of all run scores) with its stratified-bootstrap CI is reported alongside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from metricrl.experiments import paper_numbers as paper
+
+METRICS = ("return_id", "return_ood", "df_id", "df_ood")
+PAPER_WINDOW = paper.REPORT_WINDOW
+CI_LEVEL = 0.95
+
+
+# ----------------------------------------------------------------------------- statistics
+def t_interval(values: Iterable[float], level: float = CI_LEVEL) -> tuple[float, float, int]:
+    """(mean, half-width, n) of the Student-t interval; half-width NaN with fewer than 2 values."""
+    from scipy import stats
+
+    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    n = len(x)
+    if n == 0:
+        return math.nan, math.nan, 0
+    if n == 1:
+        return float(x[0]), math.nan, 1
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
+    return float(x.mean()), half, n
+
+
+def iqm(x: np.ndarray) -> float:
+    from scipy import stats
+
+    return float(stats.trim_mean(np.asarray(x, float), 0.25)) if len(x) else math.nan
+
+
+def stratified_bootstrap(per_task: Sequence[np.ndarray], reps: int = 2000, level: float = CI_LEVEL,
+                         seed: int = 0) -> dict[str, float]:
+    """Mean over tasks of per-task means and IQM of all scores, with percentile CIs from resampling the
+    scores of each task (with replacement) independently."""
+    rng = np.random.default_rng(seed)
+    tasks = [np.asarray(t, float) for t in per_task if len(t)]
+    if not tasks:
+        return dict(mean=math.nan, lo=math.nan, hi=math.nan, iqm=math.nan, iqm_lo=math.nan, iqm_hi=math.nan)
+    point = float(np.mean([t.mean() for t in tasks]))
+    point_iqm = iqm(np.concatenate(tasks))
+    if all(len(t) < 2 for t in tasks) or reps <= 0:
+        return dict(mean=point, lo=math.nan, hi=math.nan, iqm=point_iqm, iqm_lo=math.nan, iqm_hi=math.nan)
+    means = np.zeros(reps)
+    iqms = np.zeros(reps)
+    for b in range(reps):
+        samples = [t[rng.integers(0, len(t), len(t))] for t in tasks]
+        means[b] = np.mean([s.mean() for s in samples])
+        iqms[b] = iqm(np.concatenate(samples))
+    a = (1 - level) / 2 * 100
+    lo, hi = np.percentile(means, [a, 100 - a])
+    ilo, ihi = np.percentile(iqms, [a, 100 - a])
+    return dict(mean=point, lo=float(lo), hi=float(hi), iqm=point_iqm, iqm_lo=float(ilo), iqm_hi=float(ihi))
+
+
+def seed_t_aggregate(per_task_by_seed: Sequence[dict[int, float]], level: float = CI_LEVEL) -> dict[str, float]:
+    """Per-seed average over tasks (seeds present in every task), then a t-interval over seeds."""
+    common = set.intersection(*(set(d) for d in per_task_by_seed)) if per_task_by_seed else set()
+    avgs = [float(np.mean([d[s] for d in per_task_by_seed])) for s in sorted(common)]
+    mean, half, n = t_interval(avgs, level)
+    return dict(mean=mean, lo=mean - half, hi=mean + half, n_seeds=n)
+
+
+# ----------------------------------------------------------------------------- runs
+@dataclass
+class RunRecord:
+    path: str
+    task: str
+    obs: str
+    distraction: str
+    setting: str
+    params: dict
+    agent: str
+    agent_fields: dict
+    seed: int
+    status: str
+    budget: int
+    last_step: float
+    window: tuple[float, float]
+    window_source: str
+    n_points: int
+    fallback: bool
+    scores: dict[str, float]
+    method: str = ""
+    flags: list[str] = field(default_factory=list)
+
+
+def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
+    """Every folder under ``dirs`` (recursively, following no symlinks) holding a config.yaml."""
+    found: list[Path] = []
+    for d in dirs:
+        d = Path(d)
+        if (d / "config.yaml").is_file():
+            found.append(d)
+            continue
+        for root, subdirs, files in os.walk(d):
+            subdirs[:] = sorted(s for s in subdirs if s not in {"checkpoint", "tb", ".submitit"})
+            if "config.yaml" in files:
+                found.append(Path(root))
+                subdirs[:] = []
+    return sorted(set(found))
+
+
+def _num(v: Any, default: float = math.nan) -> float:
+    try:
+        f = float(v)
+        return f
+    except (TypeError, ValueError):
+        return default
+
+
+def _fmt_num(v: Any) -> str:
+    f = _num(v)
+    if math.isnan(f):
+        return str(v)
+    return str(int(f)) if f.is_integer() else f"{f:g}"
+
+
+def setting_of(cfg: dict) -> tuple[str, dict]:
+    """A setting label and its parameters: obs, distraction and the noise parameters that apply."""
+    obs = str(cfg.get("obs", "state"))
+    dist = str(cfg.get("distraction", "none"))
+    params: dict[str, Any] = {"obs": obs, "distraction": dist}
+    label = f"{obs}/{dist}"
+    if dist in ("gaussian", "random_projection"):
+        for key, short in (("noise_std", "std"), ("noise_dim", "dim")):
+            if key in cfg and cfg[key] is not None:
+                params[key] = _num(cfg[key])
+                label += f" {short}={_fmt_num(cfg[key])}"
+        if dist == "random_projection" and cfg.get("proj_std") not in (None, 1, 1.0):
+            params["proj_std"] = _num(cfg["proj_std"])
+            label += f" proj_std={_fmt_num(cfg['proj_std'])}"
+    elif dist == "noise" and cfg.get("noise_std") not in (None, 1, 1.0) and obs == "pixels":
+        params["noise_std"] = _num(cfg["noise_std"])
+        label += f" std={_fmt_num(cfg['noise_std'])}"
+    return label, params
+
+
+def window_for(budget: float, window: tuple[float, float] | None) -> tuple[tuple[float, float], str]:
+    if window is not None:
+        return (float(window[0]), float(window[1])), "given"
+    if budget >= PAPER_WINDOW[1]:
+        return (float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])), "paper [1.95M, 2.05M]"
+    return (0.95 * budget, float(budget)), "last 5% of budget"
+
+
+def score_run(ev: pd.DataFrame, window: tuple[float, float], metrics: Sequence[str] = METRICS
+              ) -> tuple[dict[str, float], int, bool]:
+    """(metric -> mean over the window's eval points, number of points, fell back to the last point)."""
+    if ev is None or ev.empty or "step" not in ev:
+        return {m: math.nan for m in metrics}, 0, False
+    ev = ev.sort_values("step")
+    inside = ev[(ev["step"] >= window[0]) & (ev["step"] <= window[1])]
+    fallback = inside.empty
+    rows = ev.iloc[[-1]] if fallback else inside
+    scores = {}
+    for m in metrics:
+        col = pd.to_numeric(rows[m], errors="coerce") if m in rows else pd.Series(dtype=float)
+        scores[m] = float(col.mean()) if col.notna().any() else math.nan
+    return scores, len(rows), fallback
+
+
+def read_eval(path: Path) -> pd.DataFrame:
+    try:
+        df = pd.read_csv(path)
+    except (OSError, pd.errors.EmptyDataError, pd.errors.ParserError):
+        return pd.DataFrame()
+    for c in df.columns:
+        df[c] = pd.to_numeric(df[c], errors="coerce")
+    return df
+
+
+def load_run(path: str | Path, window: tuple[float, float] | None = None,
+             metrics: Sequence[str] = METRICS) -> tuple[RunRecord, pd.DataFrame]:
+    path = Path(path)
+    cfg = yaml.safe_load((path / "config.yaml").read_text()) or {}
+    agent = cfg.get("agent", "?")
+    fields = {}
+    if isinstance(agent, dict):
+        fields = {k: v for k, v in agent.items() if k != "name"}
+        agent = agent.get("name", "?")
+    try:
+        summary = json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = {}
+    ev = read_eval(path / "eval.csv") if (path / "eval.csv").is_file() else pd.DataFrame()
+    budget = int(_num(summary.get("budget", cfg.get("steps", paper.DEFAULT_BUDGET)), paper.DEFAULT_BUDGET))
+    win, source = window_for(budget, window)
+    scores, npts, fallback = score_run(ev, win, metrics)
+    setting, params = setting_of(cfg)
+    last = float(ev["step"].max()) if not ev.empty and "step" in ev else math.nan
+    status = str(summary.get("status", "no summary"))
+    flags = []
+    if status != "finished":
+        flags.append(f"unfinished ({status})")
+    if ev.empty:
+        flags.append("no eval points")
+    elif fallback:
+        flags.append(f"no eval point in window, used last point (step {_fmt_num(last)})")
+    rec = RunRecord(str(path), str(cfg.get("task", "?")), params["obs"], params["distraction"], setting,
+                    params, str(agent), fields, int(_num(cfg.get("seed", 0), 0)), status, budget, last,
+                    win, source, npts, fallback, scores, flags=flags)
+    return rec, ev
+
+
+def _label_methods(records: list[RunRecord]) -> None:
+    """Method = agent preset name, plus the agent fields that differ between runs of that preset."""
+    by_agent: dict[str, list[RunRecord]] = {}
+    for r in records:
+        by_agent.setdefault(r.agent, []).append(r)
+    for agent, rs in by_agent.items():
+        keys = sorted({k for r in rs for k in r.agent_fields})
+        varying = [k for k in keys if len({json.dumps(r.agent_fields.get(k), default=str) for r in rs}) > 1]
+        for r in rs:
+            extra = ",".join(f"{k}={r.agent_fields.get(k)}" for k in varying)
+            r.method = f"{agent}[{extra}]" if extra else agent
+
+
+# ----------------------------------------------------------------------------- tables
+def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataFrame:
+    rows = []
+    groups: dict[tuple, list[RunRecord]] = {}
+    for r in records:
+        groups.setdefault((r.setting, r.task, r.method), []).append(r)
+    for (setting, task, method), rs in sorted(groups.items()):
+        for m in metrics:
+            vals = [r.scores.get(m, math.nan) for r in rs]
+            if not any(np.isfinite(v) for v in vals):
+                continue
+            mean, half, n = t_interval(vals)
+            flags = []
+            if n == 1:
+                flags.append("one seed: no CI")
+            if any(r.status != "finished" for r in rs):
+                flags.append("includes unfinished runs")
+            if any(r.fallback for r in rs):
+                flags.append("some runs: last point, not window")
+            rows.append(dict(setting=setting, obs=rs[0].obs, distraction=rs[0].distraction, task=task,
+                             method=method, metric=m, n_seeds=n, mean=mean, ci=half, ci_lo=mean - half,
+                             ci_hi=mean + half, seeds=",".join(str(r.seed) for r in sorted(rs, key=lambda r: r.seed)),
+                             flags="; ".join(flags)))
+    return pd.DataFrame(rows, columns=["setting", "obs", "distraction", "task", "method", "metric", "n_seeds",
+                                       "mean", "ci", "ci_lo", "ci_hi", "seeds", "flags"])
+
+
+def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: str = "bootstrap",
+                    reps: int = 2000) -> pd.DataFrame:
+    rows = []
+    groups: dict[tuple, dict[str, list[RunRecord]]] = {}
+    for r in records:
+        groups.setdefault((r.setting, r.method), {}).setdefault(r.task, []).append(r)
+    all_tasks: dict[str, set] = {}
+    for (setting, _), by_task in groups.items():
+        all_tasks.setdefault(setting, set()).update(by_task)
+    for (setting, meth), by_task in sorted(groups.items()):
+        for m in metrics:
+            per_task = {t: {r.seed: r.scores.get(m, math.nan) for r in rs} for t, rs in by_task.items()}
+            per_task = {t: {s: v for s, v in d.items() if np.isfinite(v)} for t, d in per_task.items()}
+            per_task = {t: d for t, d in per_task.items() if d}
+            if not per_task:
+                continue
+            arrays = [np.array(list(d.values())) for d in per_task.values()]
+            boot = stratified_bootstrap(arrays, reps=reps)
+            if method == "seed-t":
+                st = seed_t_aggregate(list(per_task.values()))
+                lo, hi = st["lo"], st["hi"]
+            else:
+                lo, hi = boot["lo"], boot["hi"]
+            missing = sorted(all_tasks[setting] - set(per_task))
+            rows.append(dict(setting=setting, method=meth, metric=m, n_tasks=len(per_task),
+                             n_runs=int(sum(len(a) for a in arrays)), mean=boot["mean"], ci_lo=lo, ci_hi=hi,
+                             ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],
+                             flags=("missing tasks: " + ",".join(missing)) if missing else ""))
+    return pd.DataFrame(rows, columns=["setting", "method", "metric", "n_tasks", "n_runs", "mean", "ci_lo",
+                                       "ci_hi", "ci_method", "iqm", "iqm_lo", "iqm_hi", "flags"])
+
+
+def gap_records(records: list[RunRecord]) -> list[RunRecord]:
+    """Copies of runs with both ID and OOD returns, scored by the ID - OOD reward gap."""
+    out = []
+    for r in records:
+        a, b = r.scores.get("return_id", math.nan), r.scores.get("return_ood", math.nan)
+        if np.isfinite(a) and np.isfinite(b):
+            c = RunRecord(**{**r.__dict__, "scores": {"gap_id_ood": a - b}, "flags": list(r.flags)})
+            out.append(c)
+    return out
+
+
+def task_levels_table(per_task: pd.DataFrame) -> pd.DataFrame:
+    """Reproduction of tab:state_levels / tab:pixel_levels: per task, Avg over (settings x methods) of the
+    return_id task means, Max / Min over methods of their average over settings, with the paper's."""
+    rows = []
+    pt = per_task[per_task.metric == "return_id"]
+    for obs, df in pt.groupby("obs"):
+        if obs == "state":
+            df = df[df.distraction == "gaussian"]
+        for task, d in df.groupby("task"):
+            by_method = d.groupby("method")["mean"].mean()
+            ref = paper.task_level(task, obs) or {}
+            rows.append(dict(obs=obs, task=task, avg=float(d["mean"].mean()), max=float(by_method.max()),
+                             min=float(by_method.min()), n_settings=d.setting.nunique(),
+                             n_methods=len(by_method), paper_avg=ref.get("avg", math.nan),
+                             paper_max=ref.get("max", math.nan), paper_min=ref.get("min", math.nan),
+                             paper_level=ref.get("level", "")))
+    out = pd.DataFrame(rows, columns=["obs", "task", "avg", "max", "min", "n_settings", "n_methods",
+                                      "paper_avg", "paper_max", "paper_min", "paper_level"])
+    return out.sort_values(["obs", "paper_avg"], ascending=[True, False], na_position="last")
+
+
+def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
+    """tab:5.2ln: per setting x task x method, R (method) and R' (method-ln), with the paper's."""
+    pt = per_task[per_task.metric == "return_id"].set_index(["setting", "task", "method"])
+    rows = []
+    for (setting, task, meth), row in pt.iterrows():
+        if meth.endswith("-ln") or (setting, task, meth + "-ln") not in pt.index:
+            continue
+        ln = pt.loc[(setting, task, meth + "-ln")]
+        pr = paper.ln_paper(task, meth, False) or (math.nan, math.nan)
+        pl = paper.ln_paper(task, meth, True) or (math.nan, math.nan)
+        rows.append(dict(setting=setting, task=task, method=meth, R=row["mean"], R_ci=row["ci"],
+                         R_ln=ln["mean"], R_ln_ci=ln["ci"], diff=ln["mean"] - row["mean"],
+                         paper_R=pr[0], paper_R_ci=pr[1], paper_R_ln=pl[0], paper_R_ln_ci=pl[1],
+                         paper_diff=pl[0] - pr[0]))
+    return pd.DataFrame(rows, columns=["setting", "task", "method", "R", "R_ci", "R_ln", "R_ln_ci", "diff",
+                                       "paper_R", "paper_R_ci", "paper_R_ln", "paper_R_ln_ci", "paper_diff"])
+
+
+def update_time_table(path: str | Path) -> pd.DataFrame:
+    """From a CSV with columns method, obs, ms (ms per model update; repeats are averaged): the multiple of
+    SAC's time per obs, with the paper's tab:model_update_time ratio."""
+    df = pd.read_csv(path)
+    missing = {"method", "obs", "ms"} - set(df.columns)
+    if missing:
+        raise ValueError(f"{path}: update-time CSV needs columns method, obs, ms (missing {sorted(missing)})")
+    df["obs"] = df["obs"].replace({"pixel": "pixels"})
+    g = df.groupby(["obs", "method"], as_index=False)["ms"].mean()
+    rows = []
+    for obs, d in g.groupby("obs"):
+        sac = d[d.method == "sac"]["ms"]
+        base = float(sac.iloc[0]) if len(sac) else math.nan
+        for _, r in d.iterrows():
+            rows.append(dict(obs=obs, method=r.method, ms=r.ms, ratio=r.ms / base if base else math.nan,
+                             paper_ratio=paper.UPDATE_TIME_RATIO.get(obs, {}).get(r.method, math.nan)))
+    return pd.DataFrame(rows, columns=["obs", "method", "ms", "ratio", "paper_ratio"])
+
+
+# ----------------------------------------------------------------------------- text output
+def _cell(v: Any, digits: int = 1) -> str:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.{digits}f}"
+    return str(v)
+
+
+def _pm(mean: float, ci: float, digits: int = 1) -> str:
+    if not np.isfinite(mean):
+        return ""
+    return f"{mean:.{digits}f} ± {ci:.{digits}f}" if np.isfinite(ci) else f"{mean:.{digits}f} (1 seed)"
+
+
+def markdown_table(df: pd.DataFrame, digits: int = 1) -> str:
+    if df.empty:
+        return "_(none)_\n"
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
+    for _, row in df.iterrows():
+        lines.append("| " + " | ".join(_cell(row[c], digits).replace("|", "\\|") for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _tex(s: str) -> str:
+    return str(s).replace("\\", "/").replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("#", r"\#")
+
+
+def _tex_pm(mean: float, ci: float) -> str:
+    if not np.isfinite(mean):
+        return "--"
+    return f"{mean:.1f}{{\\footnotesize $\\pm${ci:.1f}}}" if np.isfinite(ci) else f"{mean:.1f}"
+
+
+def latex_per_task(per_task: pd.DataFrame, setting: str, metric: str) -> str:
+    d = per_task[(per_task.setting == setting) & (per_task.metric == metric)]
+    methods = _order_methods(d.method.unique())
+    tasks = list(dict.fromkeys(d.task))
+    lines = [r"\begin{table}[htbp]", r"\centering",
+             f"\\caption{{{_tex(metric)} per task, setting {_tex(setting)} (mean $\\pm$ 95\\% CI over seeds).}}",
+             r"\begin{adjustbox}{max width=\linewidth}", r"\begin{tabular}{l" + "c" * len(methods) + "}",
+             r"\toprule", "Task & " + " & ".join(_tex(m) for m in methods) + r" \\", r"\midrule"]
+    idx = d.set_index(["task", "method"])
+    for t in tasks:
+        cells = [(_tex_pm(idx.loc[(t, m), "mean"], idx.loc[(t, m), "ci"]) if (t, m) in idx.index else "--")
+                 for m in methods]
+        lines.append(_tex(t) + " & " + " & ".join(cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{adjustbox}", r"\end{table}", ""]
+    return "\n".join(lines)
+
+
+def _shade(diff: float, scale: float = 600.0) -> str:
+    """\\cellcolor for R' - R: red if positive, blue if negative, darker for larger |diff| (2..60)."""
+    if not np.isfinite(diff) or diff == 0:
+        return ""
+    level = int(min(60, max(2, round(abs(diff) / scale * 60))))
+    return f"\\cellcolor{{{'red' if diff > 0 else 'blue'}!{level}}} "
+
+
+def latex_ln_table(ln: pd.DataFrame, setting: str, paper_rows: bool = True) -> str:
+    d = ln[ln.setting == setting]
+    methods = _order_methods(d.method.unique())
+    tasks = list(dict.fromkeys(d.task))
+    idx = d.set_index(["task", "method"])
+    lines = [r"% needs \usepackage{booktabs,multirow,adjustbox,colortbl} and \usepackage[table]{xcolor}",
+             r"\begin{table}[t]", r"\centering",
+             f"\\caption{{Reward without ($R$) and with LayerNorm ($R'$), setting {_tex(setting)}. "
+             r"$R'$ cells: \colorbox{red!20}{red} if $R'-R>0$, \colorbox{blue!20}{blue} if $R'-R<0$, darker for "
+             r"larger magnitude." + (r" Rows marked (paper) are the published tab:5.2ln." if paper_rows else "")
+             + "}", r"\begin{adjustbox}{max width=\linewidth}",
+             r"\begin{tabular}{ll" + "c" * len(methods) + "}", r"\toprule",
+             r"\textbf{Task} & & " + " & ".join(r"\textbf{" + _tex(paper.METHOD_LABELS.get(m, m)) + "}"
+                                                for m in methods) + r" \\", r"\midrule"]
+    for t in tasks:
+        nrows = 4 if paper_rows and t in paper.LN_TABLE_R else 2
+        r_cells, l_cells, pr_cells, pl_cells = [], [], [], []
+        for m in methods:
+            if (t, m) not in idx.index:
+                r_cells.append("--"), l_cells.append("--"), pr_cells.append("--"), pl_cells.append("--")
+                continue
+            row = idx.loc[(t, m)]
+            r_cells.append(_tex_pm(row.R, row.R_ci))
+            l_cells.append(_shade(row["diff"]) + _tex_pm(row.R_ln, row.R_ln_ci))
+            pr_cells.append(_tex_pm(row.paper_R, row.paper_R_ci))
+            pl_cells.append(_shade(row.paper_diff) + _tex_pm(row.paper_R_ln, row.paper_R_ln_ci))
+        lines.append(f"\\multirow{{{nrows}}}{{*}}{{\\textbf{{{_tex(t)}}}}} & $R$ & " + " & ".join(r_cells) + r" \\")
+        lines.append(" & $R'$ & " + " & ".join(l_cells) + r" \\")
+        if nrows == 4:
+            lines.append(" & $R$ (paper) & " + " & ".join(pr_cells) + r" \\")
+            lines.append(" & $R'$ (paper) & " + " & ".join(pl_cells) + r" \\")
+        lines.append(r"\midrule")
+    lines[-1] = r"\bottomrule"
+    lines += [r"\end{tabular}", r"\end{adjustbox}", r"\end{table}", ""]
+    return "\n".join(lines)
+
+
+def latex_update_time(ut: pd.DataFrame) -> str:
+    methods = _order_methods(ut.method.unique())
+    lines = [r"\begin{table}[t]", r"\centering",
+             r"\caption{Relative model-update time (multiple of SAC); (paper): tab:model\_update\_time.}",
+             r"\begin{tabular}{l" + "c" * len(methods) + "}", r"\toprule",
+             " & " + " & ".join(_tex(paper.METHOD_LABELS.get(m, m)) for m in methods) + r" \\", r"\midrule"]
+    for obs, d in ut.groupby("obs"):
+        idx = d.set_index("method")
+        lines.append(_tex(obs) + " & " + " & ".join(
+            f"{idx.loc[m, 'ratio']:.2f}" if m in idx.index and np.isfinite(idx.loc[m, "ratio"]) else "--"
+            for m in methods) + r" \\")
+        lines.append(_tex(obs) + " (paper) & " + " & ".join(
+            f"{paper.UPDATE_TIME_RATIO.get(obs, {}).get(m, math.nan):.2f}"
+            if m in paper.UPDATE_TIME_RATIO.get(obs, {}) else "--" for m in methods) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}", ""]
+    return "\n".join(lines)
+
+
+def _order_methods(methods: Iterable[str]) -> list[str]:
+    order = {m: i for i, m in enumerate(paper.METHODS)}
+
+    def key(m: str):
+        base = m.split("[")[0]
+        stem = base.removesuffix("-ln")
+        return (order.get(stem, len(order)), stem, base.endswith("-ln"), m)
+
+    return sorted(set(methods), key=key)
+
+
+# ----------------------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colors(methods: Sequence[str]) -> dict[str, Any]:
+    plt = _plt()
+    cmap = plt.get_cmap("tab10" if len(methods) <= 10 else "tab20")
+    return {m: cmap(i % cmap.N) for i, m in enumerate(methods)}
+
+
+def _slug(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s).strip("_")
+
+
+def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path) -> None:
+    """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI)."""
+    plt = _plt()
+    d = agg[(agg.metric == metric) & agg.setting.isin(settings)]
+    methods = _order_methods(d.method.unique())
+    colors = _colors(methods)
+    n = len(settings)
+    fig, axes = plt.subplots(1, n, figsize=(max(3.0, 2.6 * n), 3.2), squeeze=False, sharey=True)
+    for ax, s in zip(axes[0], settings):
+        ds = d[d.setting == s].set_index("method")
+        xs = np.arange(len(methods))
+        means = [ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
+        lo = [ds.loc[m, "mean"] - ds.loc[m, "ci_lo"] if m in ds.index else np.nan for m in methods]
+        hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
+        err = np.nan_to_num(np.array([lo, hi], float))
+        ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
+        ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
+        ax.set_title(s.split("/", 1)[-1], fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel(metric)
+    fig.suptitle(f"{family}: {metric} aggregated over tasks (95% CI)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: str, metric: str,
+               path: Path) -> bool:
+    """Per-task learning curves of ``metric``: mean over seeds with a 95% t-band."""
+    plt = _plt()
+    keys = [k for k in curves if k[0] == setting]
+    tasks = list(dict.fromkeys(k[1] for k in keys))
+    methods = _order_methods({k[2] for k in keys})
+    colors = _colors(methods)
+    ncol = min(5, len(tasks))
+    nrow = math.ceil(len(tasks) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.5 * nrow), squeeze=False)
+    drew = False
+    for ax, task in zip(axes.flat, tasks):
+        for m in methods:
+            runs = curves.get((setting, task, m))
+            if not runs:
+                continue
+            cat = pd.concat([r[["step", metric]].assign(run=i) for i, r in enumerate(runs) if metric in r])
+            cat = cat.dropna()
+            if cat.empty:
+                continue
+            stats = cat.groupby("step")[metric].agg(list)
+            steps = stats.index.to_numpy(float)
+            mci = [t_interval(v) for v in stats]
+            mean = np.array([a for a, _, _ in mci])
+            half = np.nan_to_num(np.array([b for _, b, _ in mci]))
+            ax.plot(steps, mean, color=colors[m], label=m, lw=1.2)
+            ax.fill_between(steps, mean - half, mean + half, color=colors[m], alpha=0.2, lw=0)
+            drew = True
+        ax.set_title(task, fontsize=8)
+        ax.tick_params(labelsize=6)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    if not drew:
+        plt.close(fig)
+        return False
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(7, len(labels)), fontsize=7)
+    fig.suptitle(f"{setting}: {metric} (mean over seeds, 95% CI)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def fig_sensitivity(agg: pd.DataFrame, params: dict[str, dict], metric: str, family: str, param: str,
+                    fixed: tuple, settings: list[str], path: Path) -> None:
+    """Aggregated ``metric`` against a noise parameter (sigma or m), one line + CI band per method."""
+    plt = _plt()
+    d = agg[(agg.metric == metric) & agg.setting.isin(settings)].copy()
+    d["x"] = [params[s][param] for s in d.setting]
+    methods = _order_methods(d.method.unique())
+    colors = _colors(methods)
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    for m in methods:
+        dm = d[d.method == m].sort_values("x")
+        ax.plot(dm.x, dm["mean"], "o-", color=colors[m], label=m, ms=3)
+        ax.fill_between(dm.x, dm.ci_lo.fillna(dm["mean"]), dm.ci_hi.fillna(dm["mean"]), color=colors[m],
+                        alpha=0.15, lw=0)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel({"noise_std": "noise std σ", "noise_dim": "noise dim m"}.get(param, param))
+    ax.set_ylabel(metric)
+    ax.set_title(f"{family} ({', '.join(f'{k}={_fmt_num(v)}' for k, v in fixed)})", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
+    """tab:5.2ln as a heatmap of R' - R (red: LN helps, blue: LN hurts), with the paper's alongside."""
+    plt = _plt()
+    d = ln[ln.setting == setting]
+    methods = _order_methods(d.method.unique())
+    tasks = list(dict.fromkeys(d.task))
+    mat = np.full((len(tasks), len(methods)), np.nan)
+    pmat = np.full_like(mat, np.nan)
+    idx = d.set_index(["task", "method"])
+    for i, t in enumerate(tasks):
+        for j, m in enumerate(methods):
+            if (t, m) in idx.index:
+                mat[i, j] = idx.loc[(t, m), "diff"]
+                pmat[i, j] = idx.loc[(t, m), "paper_diff"]
+    has_paper = np.isfinite(pmat).any()
+    panels = [("reproduction", mat)] + ([("paper", pmat)] if has_paper else [])
+    vmax = np.nanmax(np.abs(np.concatenate([p.ravel() for _, p in panels]))) if np.isfinite(mat).any() else 1.0
+    vmax = vmax if np.isfinite(vmax) and vmax > 0 else 1.0
+    fig, axes = plt.subplots(1, len(panels), figsize=(1.1 * len(methods) * len(panels) + 2, 0.5 * len(tasks) + 1.8),
+                             squeeze=False)
+    for ax, (name, m) in zip(axes[0], panels):
+        im = ax.imshow(m, cmap="bwr", vmin=-vmax, vmax=vmax, aspect="auto")
+        for i in range(m.shape[0]):
+            for j in range(m.shape[1]):
+                if np.isfinite(m[i, j]):
+                    ax.text(j, i, f"{m[i, j]:+.0f}", ha="center", va="center", fontsize=6)
+        ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
+        ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
+        ax.set_title(f"R' - R ({name})", fontsize=8)
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
+    fig.suptitle(f"LayerNorm effect, {setting}", fontsize=9)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def fig_gap(agg_gap: pd.DataFrame, path: Path) -> None:
+    """Fig. gen_gap: ID - OOD reward gap per method, one panel per setting with held-out media."""
+    settings = list(dict.fromkeys(agg_gap.setting))
+    fig_bars(agg_gap, "gap_id_ood", "ID - OOD reward gap", settings, path)
+
+
+# ----------------------------------------------------------------------------- the report
+@dataclass
+class Report:
+    records: list[RunRecord]
+    per_task: pd.DataFrame
+    aggregate: pd.DataFrame
+    files: list[Path]
+
+
+def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
+                 metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
+                 agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
+                 finished_only: bool = False, expected: Sequence[str | Path] = ()) -> Report:
+    """Read every run under ``dirs`` and write the report files into ``out``."""
+    out = Path(out)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    metrics = list(metrics or METRICS)
+    unknown = set(metrics) - set(METRICS)
+    if unknown:
+        raise ValueError(f"unknown metric(s) {sorted(unknown)}; choose from {', '.join(METRICS)}")
+    if agg_ci not in ("bootstrap", "seed-t"):
+        raise ValueError(f"agg_ci={agg_ci!r}; choose bootstrap or seed-t")
+    records: list[RunRecord] = []
+    curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
+    bad: list[tuple[str, str]] = []
+    for d in find_run_dirs(dirs):
+        try:
+            rec, ev = load_run(d, window, metrics)
+        except Exception as e:  # noqa: BLE001 - a broken run dir is reported, not fatal
+            bad.append((str(d), f"unreadable: {e}"))
+            continue
+        records.append(rec)
+        curves_src.append((rec, ev))
+    found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
+    missing = [str(p) for p in expected if Path(p).resolve() not in found]
+    _label_methods(records)
+    used = [r for r in records if (r.status == "finished" or not finished_only)]
+    present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
+    per_task = per_task_table(used, present)
+    agg = aggregate_table(used, present, agg_ci, reps)
+    gaps = gap_records(used)
+    agg_gap = aggregate_table(gaps, ["gap_id_ood"], agg_ci, reps) if gaps else pd.DataFrame()
+    files: list[Path] = []
+
+    def write(name: str, text: str) -> Path:
+        p = out / name
+        p.write_text(text)
+        files.append(p)
+        return p
+
+    # runs table (every run, with its status and window)
+    runs_df = pd.DataFrame([dict(path=r.path, task=r.task, setting=r.setting, method=r.method, seed=r.seed,
+                                 status=r.status, budget=r.budget, last_step=r.last_step, window_lo=r.window[0],
+                                 window_hi=r.window[1], window_source=r.window_source, n_points=r.n_points,
+                                 used_last_point=r.fallback, used=(r in used),
+                                 **{m: r.scores.get(m, math.nan) for m in metrics}, flags="; ".join(r.flags))
+                            for r in records]
+                           + [dict(path=p, status="unreadable", flags=why, used=False) for p, why in bad]
+                           + [dict(path=p, status="missing", flags="expected by the sweep, no run dir", used=False)
+                              for p in missing])
+    runs_df.to_csv(out / "runs.csv", index=False)
+    files.append(out / "runs.csv")
+    per_task.to_csv(out / "per_task.csv", index=False)
+    agg.to_csv(out / "aggregate.csv", index=False)
+    files += [out / "per_task.csv", out / "aggregate.csv"]
+    if not agg_gap.empty:
+        agg_gap.to_csv(out / "gap_id_ood.csv", index=False)
+        files.append(out / "gap_id_ood.csv")
+    levels = task_levels_table(per_task) if not per_task.empty else pd.DataFrame()
+    if not levels.empty:
+        levels.to_csv(out / "task_levels.csv", index=False)
+        files.append(out / "task_levels.csv")
+    ln = ln_table(per_task) if not per_task.empty else pd.DataFrame()
+    if not ln.empty:
+        ln.to_csv(out / "ln_table.csv", index=False)
+        files.append(out / "ln_table.csv")
+    ut = update_time_table(update_times) if update_times else pd.DataFrame()
+    if not ut.empty:
+        ut.to_csv(out / "update_time.csv", index=False)
+        files.append(out / "update_time.csv")
+
+    # LaTeX
+    tex = ["% metricrl report tables; needs booktabs, adjustbox, multirow, colortbl, xcolor[table]\n"]
+    for setting in dict.fromkeys(per_task.setting):
+        for m in present:
+            if ((per_task.setting == setting) & (per_task.metric == m)).any():
+                tex.append(latex_per_task(per_task, setting, m))
+    ln_tex = [latex_ln_table(ln, s) for s in dict.fromkeys(ln.setting)] if not ln.empty else []
+    if ln_tex:
+        write("ln_table.tex", "\n".join(ln_tex))
+        tex += ln_tex
+    if not ut.empty:
+        tex.append(latex_update_time(ut))
+    write("tables.tex", "\n".join(tex))
+
+    # figures
+    figs: list[Path] = []
+    if figures and records:
+        figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures")
+        files += figs
+
+    # markdown
+    write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
+                                 window, agg_ci, bad, missing, finished_only))
+    return Report(records, per_task, agg, files)
+
+
+def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path) -> list[Path]:
+    figs: list[Path] = []
+    params = {r.setting: r.params for r in used}
+    fams: dict[str, list[str]] = {}
+    for s in dict.fromkeys(agg.setting):
+        p = params[s]
+        fams.setdefault(f"{p['obs']}-{p['distraction'] if p['distraction'] in ('gaussian', 'random_projection') else 'backgrounds'}",
+                        []).append(s)
+    for fam, settings in fams.items():
+        settings = sorted(settings, key=lambda s: (params[s].get("noise_dim", 0), params[s].get("noise_std", 0), s))
+        for m in metrics:
+            if (agg.setting.isin(settings) & (agg.metric == m)).any():
+                p = fdir / f"bars_{_slug(fam)}_{m}.png"
+                fig_bars(agg, m, fam, settings, p)
+                figs.append(p)
+        # sensitivity to sigma / m with the other parameter fixed
+        for param in ("noise_std", "noise_dim"):
+            groups: dict[tuple, list[str]] = {}
+            for s in settings:
+                if param not in params[s]:
+                    continue
+                fixed = tuple(sorted((k, v) for k, v in params[s].items()
+                                     if k not in (param, "obs", "distraction")))
+                groups.setdefault(fixed, []).append(s)
+            for fixed, ss in groups.items():
+                if len({params[s][param] for s in ss}) < 2:
+                    continue
+                for m in metrics:
+                    if not (agg.setting.isin(ss) & (agg.metric == m)).any():
+                        continue
+                    tag = "_".join(f"{k}={_fmt_num(v)}" for k, v in fixed)
+                    p = fdir / f"sensitivity_{_slug(fam)}_{param}_{_slug(tag)}_{m}.png"
+                    fig_sensitivity(agg, params, m, fam, param, fixed, ss, p)
+                    figs.append(p)
+    curves: dict[tuple, list[pd.DataFrame]] = {}
+    used_paths = {r.path for r in used}
+    for rec, ev in curves_src:
+        if rec.path in used_paths and not ev.empty:
+            curves.setdefault((rec.setting, rec.task, rec.method), []).append(ev)
+    for s in dict.fromkeys(k[0] for k in curves):
+        for m in metrics:
+            p = fdir / f"curves_{_slug(s)}_{m}.png"
+            if fig_curves(curves, s, m, p):
+                figs.append(p)
+    if agg_gap is not None and not agg_gap.empty:
+        p = fdir / "gap_id_ood.png"
+        fig_gap(agg_gap, p)
+        figs.append(p)
+    if ln is not None and not ln.empty:
+        for s in dict.fromkeys(ln.setting):
+            p = fdir / f"ln_heatmap_{_slug(s)}.png"
+            fig_ln_heatmap(ln, s, p)
+            figs.append(p)
+    return figs
+
+
+def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
+              missing, finished_only) -> str:
+    md = ["# metricrl report\n"]
+    n_fin = sum(r.status == "finished" for r in records)
+    md.append(f"{len(records)} runs read: {n_fin} finished, {len(records) - n_fin} unfinished"
+              + (f", {len(bad)} unreadable" if bad else "") + (f", {len(missing)} missing" if missing else "")
+              + (" (unfinished runs excluded: --finished-only)" if finished_only else
+                 " (unfinished runs are included in scores and flagged)") + ".\n")
+    wins = runs_df.dropna(subset=["window_lo"]) if "window_lo" in runs_df else runs_df.iloc[0:0]
+    if not wins.empty:
+        md.append("Reporting windows used: " + "; ".join(
+            f"[{_fmt_num(lo)}, {_fmt_num(hi)}] ({src}) x{len(g)}"
+            for (lo, hi, src), g in wins.groupby(["window_lo", "window_hi", "window_source"])) + ".\n")
+    md.append("Run score = mean of the eval points inside the window (last point if none, flagged); per task: "
+              "mean over seeds, 95% Student-t CI over seeds; across tasks: mean of task means, 95% CI by "
+              + ("stratified bootstrap over seeds within tasks" if agg_ci == "bootstrap" else
+                 "t-interval over per-seed task averages") + "; IQM of all run scores alongside.\n")
+    flagged = runs_df[(runs_df.get("flags", "").astype(str) != "")] if "flags" in runs_df else runs_df.iloc[0:0]
+    md.append("## Runs needing attention\n")
+    md.append(markdown_table(flagged[[c for c in ("path", "status", "window_source", "n_points", "flags")
+                                      if c in flagged]]) if not flagged.empty else "All runs finished and scored "
+              "inside their window.\n")
+    md.append("\nAll runs with status and window: `runs.csv`.\n")
+    md.append("## Aggregates over tasks\n")
+    for m in dict.fromkeys(agg.metric):
+        d = agg[agg.metric == m]
+        piv = d.assign(cell=[_pm(a, (h - l) / 2) if np.isfinite(l) else _pm(a, math.nan)
+                             for a, l, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
+        table = piv.pivot(index="setting", columns="method", values="cell").reindex(
+            columns=_order_methods(piv.method.unique())).fillna("").reset_index()
+        md.append(f"### {m}\n")
+        md.append(markdown_table(table))
+        md.append("\n")
+    if agg_gap is not None and not agg_gap.empty:
+        md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
+        md.append(markdown_table(agg_gap[["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi"]]))
+    if ln is not None and not ln.empty:
+        md.append("## LayerNorm table (tab:5.2ln): R, R' and the paper's\n")
+        show = ln.assign(R=[_pm(a, b) for a, b in zip(ln.R, ln.R_ci)],
+                         R_ln=[_pm(a, b) for a, b in zip(ln.R_ln, ln.R_ln_ci)],
+                         paper_R=[_pm(a, b) for a, b in zip(ln.paper_R, ln.paper_R_ci)],
+                         paper_R_ln=[_pm(a, b) for a, b in zip(ln.paper_R_ln, ln.paper_R_ln_ci)])
+        md.append(markdown_table(show[["setting", "task", "method", "R", "R_ln", "diff", "paper_R", "paper_R_ln",
+                                       "paper_diff"]]))
+        md.append("\nLaTeX with \\cellcolor shading: `ln_table.tex`; heatmap: `figures/ln_heatmap_*.png`.\n")
+    if levels is not None and not levels.empty:
+        md.append("## Task difficulty (tab:state_levels / tab:pixel_levels) vs the paper\n")
+        md.append(markdown_table(levels))
+    if ut is not None and not ut.empty:
+        md.append("## Relative model-update time (tab:model_update_time)\n")
+        md.append(markdown_table(ut, digits=2))
+    md.append("## Per task (mean ± 95% CI over seeds)\n")
+    for m in dict.fromkeys(per_task.metric):
+        for s in dict.fromkeys(per_task.setting):
+            d = per_task[(per_task.metric == m) & (per_task.setting == s)]
+            if d.empty:
+                continue
+            piv = d.assign(cell=[_pm(a, b, 2 if m.startswith("df") else 1) for a, b in zip(d["mean"], d.ci)])
+            table = piv.pivot(index="task", columns="method", values="cell").reindex(
+                columns=_order_methods(piv.method.unique())).fillna("").reset_index()
+            md.append(f"### {m}, {s}\n")
+            md.append(markdown_table(table))
+            md.append("\n")
+    if figs:
+        md.append("## Figures\n")
+        for p in figs:
+            rel = p.relative_to(out)
+            md.append(f"![{p.stem}]({rel})\n")
+    md.append("\nFiles: runs.csv, per_task.csv, aggregate.csv, tables.tex" + (", ln_table.tex/csv" if not ln.empty else "")
+              + (", task_levels.csv" if not levels.empty else "") + (", update_time.csv" if not ut.empty else "")
+              + ", figures/*.png\n")
+    return "\n".join(md)
+
+
+# ----------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="metricrl report", description=(
+        "Aggregate run directories (any mix of sweeps: every folder with config.yaml) into Markdown, CSV, "
+        "LaTeX and PNG."))
+    p.add_argument("dirs", nargs="+", help="run directories or folders containing them (searched recursively)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--window", nargs=2, type=float, metavar=("LO", "HI"),
+                   help="reporting window in steps (default: [1.95M, 2.05M] if the budget reaches 2.05M, "
+                        "else the last 5%% of the budget)")
+    p.add_argument("--metric", nargs="+", choices=METRICS, help="metrics to report (default: all present)")
+    p.add_argument("--update-times", help="CSV with columns method, obs, ms (ms per model update)")
+    p.add_argument("--agg-ci", choices=("bootstrap", "seed-t"), default="bootstrap",
+                   help="CI across tasks: stratified bootstrap (default) or t over per-seed task averages")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--finished-only", action="store_true", help="score only finished runs (others still listed)")
+    p.add_argument("--sweep", help="a sweep name or file: list its runs missing under --root as 'missing'")
+    p.add_argument("--root", default="runs", help="root of --sweep's run dirs (default: runs)")
+    return p
+
+
+def main_report(argv: list[str]) -> int:
+    """``metricrl report ...``; returns the exit status."""
+    args = _parser().parse_args(list(argv))
+    expected: list[str] = []
+    try:
+        if args.sweep:
+            from metricrl.experiments.sweeps import load_sweep
+
+            expected = [str(r.run_dir) for r in load_sweep(args.sweep).runs(args.root)]
+        rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
+                           args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
+                           expected)
+    except (ValueError, OSError) as e:
+        print(f"metricrl report: {e}", file=sys.stderr)
+        return 2
+    n_unf = sum(r.status != "finished" for r in rep.records)
+    print(f"report: {len(rep.records)} runs ({n_unf} unfinished) -> {args.out}/report.md "
+          f"({len(rep.files)} files)")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main_report(sys.argv[1:]))
+
+
+__all__ = [
+    "build_report", "main_report", "load_run", "find_run_dirs", "score_run", "window_for", "t_interval",
+    "stratified_bootstrap", "seed_t_aggregate", "per_task_table", "aggregate_table", "ln_table",
+    "task_levels_table", "update_time_table", "RunRecord", "Report", "METRICS",
+]
