@@ -25,8 +25,6 @@ from metricrl.evaluation import evaluate
 from metricrl.evaluation.rollout import collect_rollout, rollout_df
 from metricrl.training.replay import ReplayBuffer
 
-torch.set_num_threads(max(1, torch.get_num_threads()))
-
 
 def _timeit(fn, repeat=1):
     best = float("inf")
@@ -96,7 +94,8 @@ class FakeStateVec:
         self.rng = np.random.default_rng(seed)
 
     def _obs(self):
-        clean = np.sin(self.t * 0.05 + np.arange(self.num_envs)[:, None] + np.arange(self.c)).astype(np.float32)
+        clean = np.sin(self.t * 0.05 + np.arange(self.num_envs)[:, None] + np.arange(self.c))
+        clean = clean.astype(np.float32)
         noise = self.rng.standard_normal((self.num_envs, self.m)).astype(np.float32)
         return np.concatenate([clean, noise], 1), clean
 
@@ -117,7 +116,7 @@ class FakeStateVec:
 
 
 def naive_df(encoder, ro, venv, rng, k=16, mvn=False):
-    """Per-anchor Python loop, as the reference (§13.5): emit, draw, encode and score one anchor at a time."""
+    """Per-anchor Python loop as in the reference (§13.5): emit, draw, encode, score one anchor at a time."""
     m_noise = venv.m
     cov = np.eye(m_noise)
     n = ro.obs.shape[0]
@@ -140,24 +139,38 @@ def naive_df(encoder, ro, venv, rng, k=16, mvn=False):
     return (neg_sum - pos_sum) / (neg_sum + pos_sum)
 
 
+def _mlp(n_in):
+    return torch.nn.Sequential(
+        torch.nn.Linear(n_in, 256), torch.nn.ReLU(),
+        torch.nn.Linear(256, 256), torch.nn.ReLU(),
+        torch.nn.Linear(256, 50),
+    )
+
+
 def bench_df(quick=False, real_env=True):
     torch.manual_seed(0)
-    mlp = torch.nn.Sequential(
-        torch.nn.Linear(56, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 50)
-    )
+    mlp = _mlp(56)
     venv = FakeStateVec()
     zero = lambda o: np.zeros((o.shape[0], 6), np.float32)  # noqa: E731
     ro = collect_rollout(zero, venv)
     n = ro.obs.shape[0]
     res = {}
-    t_fast = _timeit(lambda: res.setdefault("fast", rollout_df(mlp, ro, venv, np.random.default_rng(0))), repeat=3)
-    t_naive = _timeit(lambda: res.setdefault("naive", naive_df(mlp, ro, venv, np.random.default_rng(0))))
-    print(f"DF state eval ({n} anchors x 16 pos + 16 neg, MLP 56-256-256-50, CPU threads={torch.get_num_threads()}):")
+
+    def fast():
+        res["fast"] = rollout_df(mlp, ro, venv, np.random.default_rng(0))
+
+    def naive(mvn=False):
+        res["mvn" if mvn else "naive"] = naive_df(mlp, ro, venv, np.random.default_rng(0), mvn=mvn)
+
+    t_fast = _timeit(fast, repeat=3)
+    t_naive = _timeit(naive)
+    print(f"DF state eval ({n} anchors x 16 pos + 16 neg, MLP 56-256-256-50, "
+          f"CPU threads={torch.get_num_threads()}):")
     print(f"  metricrl batched rollout_df        {t_fast * 1e3:9.1f} ms   DF={res['fast'][0].df:+.4f}")
     print(f"  naive per-anchor loop              {t_naive * 1e3:9.1f} ms   DF={res['naive']:+.4f}   "
           f"ratio {t_naive / t_fast:6.1f}x")
     if not quick:
-        t_mvn = _timeit(lambda: res.setdefault("mvn", naive_df(mlp, ro, venv, np.random.default_rng(0), mvn=True)))
+        t_mvn = _timeit(lambda: naive(mvn=True))
         print(f"  naive loop + multivariate_normal   {t_mvn * 1e3:9.1f} ms   DF={res['mvn']:+.4f}   "
               f"ratio {t_mvn / t_fast:6.1f}x  (the reference's noise draws)")
     if real_env:
@@ -167,8 +180,7 @@ def bench_df(quick=False, real_env=True):
             print(f"  (real env skipped: {e})")
             return
         v = make_vector("cheetah/run", obs="state", distraction="gaussian", seed=0, num_envs=10, split="eval")
-        enc = torch.nn.Sequential(torch.nn.Linear(v.obs_shape[0], 256), torch.nn.ReLU(),
-                                  torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 50))
+        enc = _mlp(v.obs_shape[0])
         pol = lambda o: np.zeros((o.shape[0], v.action_dim), np.float32)  # noqa: E731
         t0 = time.perf_counter()
         ro_real = collect_rollout(pol, v)
@@ -179,14 +191,16 @@ def bench_df(quick=False, real_env=True):
         t0 = time.perf_counter()
         full = evaluate(pol, enc, v, np.random.default_rng(0))
         t_eval = time.perf_counter() - t0
-        print(f"  real cheetah/run state gaussian ({v.obs_shape[0]}-dim, {na} anchors): rollout {t_roll:.2f} s, "
-              f"DF {t_df * 1e3:.0f} ms (incl. env emit), evaluate() total {t_eval:.2f} s, DF={full.df.df:+.4f}")
+        print(f"  real cheetah/run state gaussian ({v.obs_shape[0]}-dim, {na} anchors): "
+              f"rollout {t_roll:.2f} s, DF {t_df * 1e3:.0f} ms (incl. env emit), "
+              f"evaluate() total {t_eval:.2f} s, DF={full.df.df:+.4f}")
         v.close()
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="smaller replay runs, skip the multivariate_normal loop")
+    ap.add_argument("--quick", action="store_true",
+                    help="smaller replay runs, skip the multivariate_normal loop")
     ap.add_argument("--no-real-env", action="store_true")
     args = ap.parse_args()
     bench_replay("state", steps=3000 if args.quick else 20000, capacity=100_000)

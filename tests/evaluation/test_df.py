@@ -25,7 +25,8 @@ class FakeStateVec:
 
     def _obs(self):
         i = np.arange(self.num_envs, dtype=np.float32)
-        clean = np.stack([i, np.full_like(i, self.t), np.sin(i + 0.3 * self.t + self.acc)], 1).astype(np.float32)
+        clean = np.stack([i, np.full_like(i, self.t), np.sin(i + 0.3 * self.t + self.acc)], 1)
+        clean = clean.astype(np.float32)
         noise = self.rng.standard_normal((self.num_envs, NOISE)).astype(np.float32)
         return np.concatenate([clean, noise], 1), clean
 
@@ -62,7 +63,7 @@ class FakePixelVec(FakeStateVec):
         return np.concatenate([clean, bg], axis=-2)
 
     def _obs(self):
-        base = (np.arange(self.num_envs)[:, None, None, None] * 40 + self.t * 7 + np.arange(6)).astype(np.int64)
+        base = np.arange(self.num_envs)[:, None, None, None] * 40 + self.t * 7 + np.arange(6)
         clean = np.broadcast_to(base % 256, (self.num_envs, 9, 2, 6)).astype(np.uint8)
         return self._pix(clean, (self.num_envs,), self.rng), clean
 
@@ -210,10 +211,11 @@ def test_evaluate_returns_and_anchor_count():
     more = evaluate(zero_policy, None, FakeStateVec(num_envs=4, T=3), None, num_episodes=6, compute_df=False)
     np.testing.assert_allclose(more.returns, [6, 12, 18, 24, 6, 12])
     assert more.df is None and more.num_anchors == 0
-    fewer = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=3), np.random.default_rng(0), num_episodes=2)
+    rng = np.random.default_rng(0)
+    fewer = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=3), rng, num_episodes=2)
     np.testing.assert_allclose(fewer.returns, [6, 12])
     assert fewer.num_anchors == 2 * 3
-    sub = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=10), np.random.default_rng(0), max_anchors=7)
+    sub = evaluate(zero_policy, oracle, FakeStateVec(num_envs=4, T=10), rng, max_anchors=7)
     assert sub.num_anchors == 7 and sub.df.df == 1.0
 
 

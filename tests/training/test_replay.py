@@ -292,23 +292,47 @@ def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
 
 _CHILD = textwrap.dedent(
     """
-    import sys, numpy as np
+    import json, os, signal, sys
+    import numpy as np
+    import metricrl.training.replay as replay_mod
     from metricrl.training.replay import ReplayBuffer
-    folder = sys.argv[1]
+    folder, mode = sys.argv[1], sys.argv[2]
     buf = ReplayBuffer.from_checkpoint(folder, segment_bytes=4096, strict=False)
-    st = buf.state_dict()
     n = buf.num_envs
     def frame(g):  # frame g of env i is filled with a value derived from (g, i)
         return np.stack([np.full((3, 8, 8), (g * 7 + i) % 256, np.uint8) for i in range(n)])
-    g = st["f_count"] - 1
-    while True:
-        for _ in range(7):
+    g = buf.state_dict()["f_count"] - 1
+    def advance(steps):
+        global g
+        for _ in range(steps):
             o = np.concatenate([frame(max(g - 2, 0)), frame(max(g - 1, 0)), frame(g)], axis=1)
             buf.add(o, np.full((n, 2), g, np.float32), np.full(n, g, np.float32),
                     np.concatenate([frame(g - 1), frame(g), frame(g + 1)], axis=1))
             g += 1
-        buf.save(folder)
-        print("saved", flush=True)
+    advance(9)
+    buf.save(folder)
+    print(json.dumps(buf.state_dict()), flush=True)   # the last good checkpoint
+    advance(23)                                       # several dirty segments
+    print(json.dumps(buf.state_dict()), flush=True)   # what the next save would hold
+    real_replace, real_unlink = os.replace, os.unlink
+    calls = {"replace": 0}
+    def die():
+        os.kill(os.getpid(), signal.SIGKILL)
+    def replace(src, dst):
+        calls["replace"] += 1
+        is_manifest = str(dst).endswith("manifest.json")
+        if (mode == "seg1" and calls["replace"] == 1) or (mode == "seg3" and calls["replace"] == 3) \\
+                or (mode == "manifest" and is_manifest):
+            die()
+        return real_replace(src, dst)
+    def unlink(path, *a, **k):
+        if mode == "cleanup":
+            die()
+        return real_unlink(path, *a, **k)
+    replay_mod.os.replace = replace
+    os.unlink = unlink
+    buf.save(folder)
+    print("finished", flush=True)
     """
 )
 
@@ -321,11 +345,16 @@ def _check_self_consistent(buf):
     got = buf.gather(ts, envs)
     g = got["action"][:, 0].astype(np.int64)  # the child stores the obs frame id as the action
     np.testing.assert_array_equal(got["reward"], g)
-    np.testing.assert_array_equal(got["obs"][:, 6:, 0, 0], ((g * 7 + envs) % 256)[:, None].repeat(3, 1))
-    np.testing.assert_array_equal(got["next_obs"][:, 6:, 0, 0], (((g + 1) * 7 + envs) % 256)[:, None].repeat(3, 1))
+    newest = got["obs"][:, 6:, 0, 0]
+    np.testing.assert_array_equal(newest, ((g * 7 + envs) % 256)[:, None].repeat(3, 1))
+    nxt = got["next_obs"][:, 6:, 0, 0]
+    np.testing.assert_array_equal(nxt, (((g + 1) * 7 + envs) % 256)[:, None].repeat(3, 1))
 
 
-def test_sigkill_during_saves_leaves_a_loadable_checkpoint(tmp_path):
+@pytest.mark.parametrize("mode", ["seg1", "seg3", "manifest", "cleanup", "none"])
+def test_sigkill_during_save_leaves_a_loadable_checkpoint(tmp_path, mode):
+    """A real SIGKILL at each point of a save: before any segment, between segments, just before the
+    manifest replace, during the cleanup of superseded files (and no kill)."""
     n = 4
     buf = ReplayBuffer(400, n, (9, 8, 8), 2, frame_stack=3, obs_dtype=np.uint8, segment_bytes=4096)
     f0 = np.stack([np.full((3, 8, 8), (0 * 7 + i) % 256, np.uint8) for i in range(n)])
@@ -336,14 +365,20 @@ def test_sigkill_during_saves_leaves_a_loadable_checkpoint(tmp_path):
     env = dict(os.environ)
     src = str(Path(__file__).resolve().parents[2] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
-    rng = np.random.default_rng(0)
-    for trial in range(3):
-        p = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path)], env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert p.stdout.readline().strip() == "saved", p.stderr.read()
-        time.sleep(float(rng.uniform(0.0, 0.3)))
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        loaded = ReplayBuffer.from_checkpoint(tmp_path, segment_bytes=4096)
-        assert len(loaded) > 0
-        _check_self_consistent(loaded)
+    p = subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path), mode], env=env,
+                       capture_output=True, text=True, timeout=120)
+    lines = p.stdout.splitlines()
+    assert len(lines) >= 2, p.stderr
+    last_good, newer = json.loads(lines[0]), json.loads(lines[1])
+    if mode == "none":
+        assert p.returncode == 0 and lines[2] == "finished"
+    else:
+        assert p.returncode == -signal.SIGKILL and "finished" not in lines
+    loaded = ReplayBuffer.from_checkpoint(tmp_path, segment_bytes=4096)
+    expected = newer if mode in ("cleanup", "none") else last_good
+    assert loaded.state_dict() == expected
+    _check_self_consistent(loaded)
+    # the folder keeps working after the crash: an incremental save of the loaded buffer, reload
+    loaded.save(tmp_path)
+    again = ReplayBuffer.from_checkpoint(tmp_path, segment_bytes=4096)
+    _same(loaded, again)

@@ -48,7 +48,9 @@ class DFAccumulator:
     def _dist_sum(anchor_feats: torch.Tensor, feats: torch.Tensor) -> tuple[float, int]:
         # anchor_feats (B, d), feats (B, K, d) -> sum over all B*K pair distances (float64)
         if feats.shape[0] != anchor_feats.shape[0] or feats.shape[-1] != anchor_feats.shape[-1]:
-            raise ValueError(f"features {tuple(feats.shape)} do not match anchor features {tuple(anchor_feats.shape)}")
+            raise ValueError(
+                f"features {tuple(feats.shape)} do not match anchor features {tuple(anchor_feats.shape)}"
+            )
         d = torch.linalg.vector_norm(feats.double() - anchor_feats.double()[:, None, :], dim=-1)
         return float(d.sum()), int(d.numel())
 
@@ -150,8 +152,8 @@ def denoising_factor(
     for name, x in (("positives", positives), ("negatives", negatives)):
         if x.ndim != len(a_shape) + 1 or tuple(x.shape[:1]) + tuple(x.shape[2:]) != a_shape:
             raise ValueError(
-                f"{name} must have shape (B, K, *obs_shape) = ({a_shape[0]}, K, {', '.join(map(str, a_shape[1:]))}), "
-                f"got {tuple(x.shape)}"
+                f"{name} must have shape (B, K, *obs_shape) with B, obs_shape from anchors "
+                f"{a_shape}, got {tuple(x.shape)}"
             )
         if x.shape[1] < 1:
             raise ValueError(f"{name} needs K >= 1 examples per anchor")

@@ -154,7 +154,8 @@ def rollout_df(
             pos = venv.emit(rollout.clean_obs[idx], df_k, rng)  # (c, K, *obs_shape)
             if pos.shape[:2] != (idx.size, df_k) or tuple(pos.shape[2:]) != tuple(rollout.obs.shape[1:]):
                 raise ValueError(
-                    f"venv.emit returned shape {pos.shape}, expected {(idx.size, df_k, *rollout.obs.shape[1:])}"
+                    f"venv.emit returned shape {pos.shape}, "
+                    f"expected {(idx.size, df_k, *rollout.obs.shape[1:])}"
                 )
             fp = encode(encoder, pos.reshape(idx.size * df_k, *pos.shape[2:]), batch_size, device)
             acc.add_positives(fa_all[s : s + idx.size], fp.reshape(idx.size, df_k, -1))

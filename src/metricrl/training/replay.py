@@ -449,7 +449,11 @@ class ReplayBuffer:
         if kind == "frames":
             arrays = {"frames": self._frames[sl], "ep_pos": self._ep_pos[sl]}
         else:
-            arrays = {"actions": self._actions[sl], "rewards": self._rewards[sl], "obs_frame": self._obs_frame[sl]}
+            arrays = {
+                "actions": self._actions[sl],
+                "rewards": self._rewards[sl],
+                "obs_frame": self._obs_frame[sl],
+            }
         path = folder / f"{kind}-{seg:06d}.v{version}.npz"
         _atomic_write(path, lambda f: np.savez(f, **arrays))
 
