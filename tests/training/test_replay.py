@@ -382,3 +382,20 @@ def test_sigkill_during_save_leaves_a_loadable_checkpoint(tmp_path, mode):
     loaded.save(tmp_path)
     again = ReplayBuffer.from_checkpoint(tmp_path, segment_bytes=4096)
     _same(loaded, again)
+
+
+def test_sample_torch_cuda_matches_numpy():
+    torch = pytest.importorskip("torch")
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    rng = np.random.default_rng(0)
+    env = StackedStream(2, (3, 2, 2), 3, 5)
+    buf = ReplayBuffer(20, 2, (9, 2, 2), 2, frame_stack=3, obs_dtype=np.uint8)
+    run_stream(buf, env, 10, rng)
+    r_t, r_n = np.random.default_rng(3), np.random.default_rng(3)
+    for _ in range(3):  # alternating pinned buffers are reused safely
+        t = buf.sample_torch(8, r_t, "cuda")
+        n = buf.sample(8, r_n)
+        assert t["obs"].device.type == "cuda"
+        for k in n:
+            np.testing.assert_array_equal(t[k].cpu().numpy(), n[k])

@@ -250,6 +250,7 @@ class ReplayBuffer:
     def _write_frame(self, frame: np.ndarray, ep_pos: int) -> None:
         g = self._f_count
         overwritten = g - self._F  # absolute frame lost by this write (if >= 0)
+        self._lo = max(self._lo, self._t_count - self._T)  # slots older than T are reused anyway
         if overwritten >= 0:
             while self._lo < self._t_count and self._stack_start(self._lo) <= overwritten:
                 self._lo += 1
