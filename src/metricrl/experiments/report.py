@@ -842,7 +842,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     md.append("## Aggregates over tasks\n")
     for m in dict.fromkeys(agg.metric):
         d = agg[agg.metric == m]
-        piv = d.assign(cell=[_pm(a, (h - l) / 2) if np.isfinite(l) else _pm(a, math.nan)
+        dg = 3 if m.startswith("df") else 1
+        piv = d.assign(cell=[(f"{a:.{dg}f} [{l:.{dg}f}, {h:.{dg}f}]" if np.isfinite(l) else _pm(a, math.nan, dg))
                              for a, l, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
         table = piv.pivot(index="setting", columns="method", values="cell").reindex(
             columns=_order_methods(piv.method.unique())).fillna("").reset_index()
@@ -873,7 +874,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             d = per_task[(per_task.metric == m) & (per_task.setting == s)]
             if d.empty:
                 continue
-            piv = d.assign(cell=[_pm(a, b, 2 if m.startswith("df") else 1) for a, b in zip(d["mean"], d.ci)])
+            piv = d.assign(cell=[_pm(a, b, 3 if m.startswith("df") else 1) for a, b in zip(d["mean"], d.ci)])
             table = piv.pivot(index="task", columns="method", values="cell").reindex(
                 columns=_order_methods(piv.method.unique())).fillna("").reset_index()
             md.append(f"### {m}, {s}\n")

@@ -1,0 +1,185 @@
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from scipy import stats
+
+from metricrl.experiments import report as rp
+from metricrl.experiments.launch import launch_sweep
+from metricrl.experiments.sweeps import load_sweep
+
+from .conftest import TINY, TRAIN_CMD
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def make_run(d, task="cheetah/run", agent="sac", seed=1, steps=2_500_000, evals=(), status="finished",
+             obs="state", distraction="gaussian", **cfg):
+    """A hand-written run dir: evals = [(step, return_id, df_id), ...]."""
+    d.mkdir(parents=True, exist_ok=True)
+    config = {"agent": {"name": agent, "feature_dim": 50}, "task": task, "obs": obs, "distraction": distraction,
+              "noise_std": 1.0, "noise_dim": 32, "seed": seed, "steps": steps, **cfg}
+    (d / "config.yaml").write_text(yaml.safe_dump(config))
+    rows = [dict(step=s, frames=4 * s, grad_steps=s // 5, wall_time=0.0, return_id=r, return_ood="", df_id=f,
+                 df_ood="", pos_id=1, neg_id=2, pos_ood="", neg_ood="") for s, r, f in evals]
+    pd.DataFrame(rows, columns=["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id",
+                                "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"]).to_csv(d / "eval.csv", index=False)
+    if status is not None:
+        (d / "summary.json").write_text(json.dumps({"status": status, "step": evals[-1][0] if evals else 0,
+                                                    "budget": steps}))
+    return d
+
+
+def test_window_mean_and_fallback(tmp_path):
+    d = make_run(tmp_path / "a", evals=[(1_900_000, 1, 0.1), (1_950_000, 2, 0.2), (2_000_000, 3, 0.3),
+                                        (2_050_000, 4, 0.4), (2_100_000, 50, 0.5)])
+    rec, _ = rp.load_run(d)
+    assert rec.window == (1_950_000, 2_050_000) and rec.window_source.startswith("paper")
+    assert rec.scores["return_id"] == pytest.approx(3.0) and rec.scores["df_id"] == pytest.approx(0.3)
+    assert rec.n_points == 3 and not rec.fallback
+    assert math.isnan(rec.scores["return_ood"])
+    # short budget: last 5% of the budget
+    d = make_run(tmp_path / "b", steps=1000, evals=[(900, 1, 0), (950, 7, 0), (1000, 9, 0)])
+    rec, _ = rp.load_run(d)
+    assert rec.window == (950, 1000) and rec.scores["return_id"] == pytest.approx(8.0)
+    # a given window
+    rec, _ = rp.load_run(d, window=(900, 950))
+    assert rec.scores["return_id"] == pytest.approx(4.0) and rec.window_source == "given"
+    # nothing inside -> last point, flagged; unfinished flagged
+    d = make_run(tmp_path / "c", steps=1000, evals=[(100, 5, 0), (200, 6, 0)], status="running")
+    rec, _ = rp.load_run(d)
+    assert rec.fallback and rec.scores["return_id"] == 6
+    assert any("last point" in f for f in rec.flags) and any("unfinished" in f for f in rec.flags)
+
+
+def _synthetic(tmp_path):
+    """2 tasks x 2 methods x 3 seeds, constant returns inside the window."""
+    vals = {("cheetah/run", "sac"): [100, 130, 170], ("hopper/hop", "sac"): [10, 20, 60],
+            ("cheetah/run", "sac-ln"): [200, 260, 230], ("hopper/hop", "sac-ln"): [5, 5, 50]}
+    for (task, agent), vs in vals.items():
+        for seed, v in enumerate(vs, start=1):
+            make_run(tmp_path / "runs" / task.replace("/", "-") / agent / f"seed_{seed}", task=task, agent=agent,
+                     seed=seed, evals=[(1_960_000, v - 1, 0.5), (2_040_000, v + 1, 0.7)])
+    return vals
+
+
+def test_seed_mean_ci_and_aggregate(tmp_path):
+    vals = _synthetic(tmp_path)
+    records = [rp.load_run(d)[0] for d in rp.find_run_dirs([tmp_path / "runs"])]
+    assert len(records) == 12
+    rp._label_methods(records)
+    pt = rp.per_task_table(records, ["return_id"]).set_index(["task", "method"])
+    for (task, agent), vs in vals.items():
+        x = np.array(vs, float)
+        half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+        row = pt.loc[(task, agent)]
+        assert row["mean"] == pytest.approx(x.mean()) and row["ci"] == pytest.approx(half)
+        assert row.n_seeds == 3
+    agg = rp.aggregate_table(records, ["return_id"], "bootstrap", reps=4000).set_index("method")
+    for agent in ("sac", "sac-ln"):
+        tasks = [np.array(vals[(t, agent)], float) for t in ("cheetah/run", "hopper/hop")]
+        assert agg.loc[agent, "mean"] == pytest.approx(np.mean([t.mean() for t in tasks]))
+        # independent stratified bootstrap
+        rng = np.random.default_rng(123)
+        boots = [np.mean([rng.choice(t, len(t)).mean() for t in tasks]) for _ in range(4000)]
+        lo, hi = np.percentile(boots, [2.5, 97.5])
+        width = hi - lo
+        assert agg.loc[agent, "ci_lo"] == pytest.approx(lo, abs=0.1 * width)
+        assert agg.loc[agent, "ci_hi"] == pytest.approx(hi, abs=0.1 * width)
+    # seed-t: per-seed average over tasks, then t-interval
+    agg_t = rp.aggregate_table(records, ["return_id"], "seed-t").set_index("method")
+    per_seed = (np.array(vals[("cheetah/run", "sac")]) + np.array(vals[("hopper/hop", "sac")])) / 2
+    half = stats.t.ppf(0.975, 2) * per_seed.std(ddof=1) / np.sqrt(3)
+    assert agg_t.loc["sac", "ci_lo"] == pytest.approx(per_seed.mean() - half)
+    assert agg_t.loc["sac", "ci_hi"] == pytest.approx(per_seed.mean() + half)
+    # the LN table pairs sac with sac-ln and carries the paper's numbers
+    ln = rp.ln_table(rp.per_task_table(records, ["return_id"]))
+    row = ln[(ln.task == "hopper/hop") & (ln.method == "sac")].iloc[0]
+    assert row.R == pytest.approx(30) and row.R_ln == pytest.approx(20) and row["diff"] == pytest.approx(-10)
+    assert row.paper_R == 0.1 and row.paper_R_ln == 12.4
+
+
+def test_one_seed_flagged():
+    recs = [rp.RunRecord("p", "t", "state", "none", "s", {}, "sac", {}, 1, "finished", 1, 1, (0, 1), "", 1,
+                         False, {"return_id": 5.0}, method="sac")]
+    pt = rp.per_task_table(recs, ["return_id"])
+    assert math.isnan(pt.ci.iloc[0]) and "one seed" in pt["flags"].iloc[0]
+
+
+def _png_ok(path):
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(path)
+    assert img.size > 0 and img.ndim == 3
+    assert float(img[..., :3].std()) > 0, path
+
+
+def test_report_of_tiny_sweep(tmp_path, capsys):
+    f = tmp_path / "t.yaml"
+    f.write_text("""
+base: {obs: state, distraction: gaussian, noise_dim: 32}
+grid:
+  task: [cheetah/run, hopper/hop]
+  noise_std: [1, 2]
+  agent: [sac, sac-ln]
+seeds: [1, 2]
+include:
+  - {obs: pixels, distraction: video, task: walker/walk, agent: sac, seeds: [1, 2]}
+  - {obs: pixels, distraction: video, task: walker/walk, agent: rap, seeds: [1, 2]}
+  - {obs: pixels, distraction: video, task: walker/walk, agent: rap, seeds: [3], fake_fail: true}
+""")
+    sweep = load_sweep(str(f))
+    root = tmp_path / "runs"
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "t", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert s["failed"] == 1
+    ut = tmp_path / "ut.csv"
+    pd.DataFrame({"method": ["sac", "dbc", "sac", "simsr"], "obs": ["state", "state", "pixels", "pixels"],
+                  "ms": [2.0, 4.0, 10.0, 17.5]}).to_csv(ut, index=False)
+    out = tmp_path / "rep"
+    assert rp.main_report([str(root), "--out", str(out), "--update-times", str(ut), "--reps", "200"]) == 0
+    for name in ("report.md", "runs.csv", "per_task.csv", "aggregate.csv", "tables.tex", "ln_table.tex",
+                 "ln_table.csv", "task_levels.csv", "update_time.csv", "gap_id_ood.csv"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    pngs = sorted((out / "figures").glob("*.png"))
+    kinds = {p.name.split("_")[0] for p in pngs}
+    assert {"bars", "curves", "sensitivity", "gap", "ln"} <= kinds, kinds
+    for p in pngs:
+        _png_ok(p)
+    runs_df = pd.read_csv(out / "runs.csv")
+    assert len(runs_df) == len(runs)
+    failed = runs_df[runs_df.status != "finished"]
+    assert len(failed) == 1 and "unfinished" in failed["flags"].iloc[0]
+    md = (out / "report.md").read_text()
+    assert "unfinished" in md and "Runs needing attention" in md and "last 5% of budget" in md
+    assert "\\cellcolor" in (out / "ln_table.tex").read_text()
+    u = pd.read_csv(out / "update_time.csv").set_index(["obs", "method"])
+    assert u.loc[("state", "dbc"), "ratio"] == pytest.approx(2.0)
+    assert u.loc[("pixels", "simsr"), "ratio"] == pytest.approx(1.75)
+    assert u.loc[("pixels", "simsr"), "paper_ratio"] == pytest.approx(1.75)
+    lv = pd.read_csv(out / "task_levels.csv").set_index("task")
+    assert lv.loc["hopper/hop", "paper_avg"] == pytest.approx(64.7)
+    # the fake trainer's known values: return_id at the last point = 10*seed + base + 100
+    pt = pd.read_csv(out / "per_task.csv")
+    row = pt[(pt.task == "walker/walk") & (pt.method == "rap") & (pt.metric == "return_ood")]
+    assert len(row) == 1
+    # --finished-only drops the failed run from the scores, still lists it
+    out2 = tmp_path / "rep2"
+    assert rp.main_report([str(root), "--out", str(out2), "--finished-only", "--no-figures",
+                           "--metric", "return_id"]) == 0
+    r2 = pd.read_csv(out2 / "runs.csv")
+    assert len(r2) == len(runs) and (~r2.used).sum() == 1
+    # missing runs of a sweep
+    out3 = tmp_path / "rep3"
+    assert rp.main_report([str(root), "--out", str(out3), "--no-figures", "--sweep", "ablation_dbc_normed",
+                           "--root", str(root)]) == 0
+    assert (pd.read_csv(out3 / "runs.csv").status == "missing").sum() == 6 * 4 * 12
+    assert "report:" in capsys.readouterr().out
+
+
+def test_report_bad_args(tmp_path):
+    assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o"), "--update-times",
+                           str(tmp_path / "nope.csv")]) == 2
