@@ -166,8 +166,7 @@ class Agent:
     def _actor_features(self, h: torch.Tensor) -> torch.Tensor:
         if self.encoder.actor_detach == "before_head":        # pixel: actor's own fc+LN train on the actor loss
             return self.actor.head(h.detach())
-        with torch.no_grad():                                  # state: detached at the encoder output
-            return self.actor.head(h)
+        return self.actor.head(h.detach()).detach()           # state: detached at the encoder output
 
     @torch.no_grad()
     def act(self, obs, sample: bool = True) -> np.ndarray:
@@ -305,6 +304,43 @@ class Agent:
         for p, g in zip(params, grads):
             p.grad = g
 
+    def _critic_loss(self, h_next, zbar_next, z, action, reward):
+        s = self.spec
+        with torch.no_grad():
+            _, a_next, logp_next = self.actor.sample(self.actor.head(h_next))
+            q_next = self.critic_target(zbar_next, a_next).min(0).values
+            target_q = reward + s.discount * (q_next - self.log_alpha.exp() * logp_next)
+        q = self.critic(z, action)
+        critic_loss = (q - target_q).pow(2).mean(1).sum()     # MSE(Q1, y) + MSE(Q2, y)
+        return critic_loss, {"critic/loss": critic_loss.detach(), "critic/q1": q[0].detach().mean(),
+                             "critic/q2": q[1].detach().mean(), "critic/target_q": target_q.mean()}
+
+    def _actor_loss(self, h, z):
+        feat = self._actor_features(h)
+        _, pi, logp = self.actor.sample(feat)
+        q_pi = self.critic(z.detach(), pi).min(0).values
+        alpha = self.log_alpha.exp()
+        actor_loss = (alpha.detach() * logp - q_pi).mean()
+        alpha_loss = (alpha * (-logp - self.target_entropy).detach()).mean()
+        return actor_loss, alpha_loss, logp
+
+    def loss_graph(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """The update's losses with their graphs, without stepping anything (for tests and inspection):
+        {"critic", "actor", "alpha", "latent"} built by the same helpers as :meth:`update`."""
+        s = self.spec
+        obs, next_obs = self._obs(batch.obs), self._obs(batch.next_obs)
+        action, reward = self._tensor(batch.action), self._tensor(batch.reward).reshape(-1)
+        ordinary_latent = s.has_latent_losses and not s.isolated
+        h, z, h_next, z_next = self._encode_online(obs, next_obs, need_next=ordinary_latent and s.zp)
+        zbar, zbar_next = self._encode_target(self.encoder_target, obs, next_obs,
+                                              need_x=ordinary_latent and self.need_ema_x)
+        out = {"critic": self._critic_loss(h_next, zbar_next, z, action, reward)[0]}
+        if s.has_latent_losses:
+            bz, bz_next, bzbar, bzbar_next = self._branch_inputs(obs, next_obs, z, z_next, zbar, zbar_next)
+            out["latent"] = self._latent_losses(bz, bz_next, bzbar, bzbar_next, action, reward)[0]
+        out["actor"], out["alpha"], _ = self._actor_loss(h, z)
+        return out
+
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One gradient update. Returns a flat dict of detached scalar tensors (no host sync)."""
         s = self.spec
@@ -321,14 +357,8 @@ class Agent:
                                               need_x=ordinary_latent and self.need_ema_x)
 
         # ---- critic ------------------------------------------------------------------------------------
-        with torch.no_grad():
-            _, a_next, logp_next = self.actor.sample(self.actor.head(h_next))
-            q_next = self.critic_target(zbar_next, a_next).min(0).values
-            target_q = reward + s.discount * (q_next - self.log_alpha.exp() * logp_next)
-        q = self.critic(z, action)
-        critic_loss = (q - target_q).pow(2).mean(1).sum()
-        terms.update({"critic/loss": critic_loss.detach(), "critic/q1": q[0].detach().mean(),
-                      "critic/q2": q[1].detach().mean(), "critic/target_q": target_q.mean()})
+        critic_loss, ct = self._critic_loss(h_next, zbar_next, z, action, reward)
+        terms.update(ct)
 
         # ---- latent losses and optimizer steps --------------------------------------------------------
         for opt in self.optimizers.values():
@@ -377,12 +407,7 @@ class Agent:
                 with torch.no_grad():
                     h = self.encoder.trunk(obs)
                     z = self.encoder.head(h)
-            feat = self._actor_features(h)
-            _, pi, logp = self.actor.sample(feat)
-            q_pi = self.critic(z.detach(), pi).min(0).values
-            alpha = self.log_alpha.exp()
-            actor_loss = (alpha.detach() * logp - q_pi).mean()
-            alpha_loss = (alpha * (-logp - self.target_entropy).detach()).mean()
+            actor_loss, alpha_loss, logp = self._actor_loss(h, z)
             params = self._actor_params + [self.log_alpha]
             self._set_grads(params, torch.autograd.grad(actor_loss + alpha_loss, params, allow_unused=True))
             self.optimizers["actor"].step()

@@ -1,0 +1,63 @@
+import pytest
+
+from metricrl.agents import BENCHMARKED, MethodSpec, get_preset, list_presets, make_agent
+
+
+def test_replace_validates_field_names():
+    s = get_preset("dbc-normed").replace(lambda_M=0.3)
+    assert s.lambda_M == 0.3 and get_preset("dbc-normed").lambda_M == 0.5
+    with pytest.raises(ValueError, match="valid fields.*lambda_M"):
+        s.replace(lambda_m=0.3)
+
+
+def test_presets_listed_with_descriptions():
+    p = list_presets()
+    for name in BENCHMARKED + ("sac-ln", "dbc-normed-ln", "dbc-normed-huber", "dbc-normed-target",
+                               "dbc-normed-huber-target", "simsr-basic", "simsr-basic-nozp", "simsr-withrp",
+                               "isolated-zp", "isolated-deepmdp", "isolated-dbc-zp", "isolated-mico-ln",
+                               "isolated-simsr-zp-ln-nobaseln"):
+        assert name in p and isinstance(p[name], str) and p[name]
+    with pytest.raises(ValueError, match="valid presets"):
+        get_preset("dbc_normed")
+
+
+def test_all_fields_plain_types():
+    for name in list_presets():
+        for v in get_preset(name).to_dict().values():
+            assert v is None or isinstance(v, (str, int, float, bool))
+
+
+def test_paper_exceptions():
+    rap = get_preset("rap")
+    assert (rap.actor_lr, rap.critic_lr, rap.encoder_lr, rap.beta, rap.feature_dim) == (5e-4, 5e-4, 5e-4, 1e-6, 100)
+    assert (rap.lambda_ZP, rap.lambda_RP, rap.lambda_SR) == (1e-4, 1e-4, 0.5)
+    mico = get_preset("mico")
+    assert mico.beta == 0.1 and mico.target_trick and mico.metric_loss == "huber" and not mico.zp and mico.rp == "none"
+    simsr = get_preset("simsr")
+    assert simsr.encoder_post == "l2_norm" and simsr.zp and simsr.next_latent == "transition_sample"
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(d_R="rap", metric_loss="mse", transition="probabilistic"), "reward variance"),
+    (dict(reward_variance=True, lambda_SR=0.0), "reward signal"),
+    (dict(max_norm=True, c_T=1.0), "MaxNorm needs a bound"),
+    (dict(max_norm=True, max_norm_radius=-1.0), "positive"),
+    (dict(metric_loss="huber", d_psi="mico", d_T="psi", next_latent="ema_encoder", target_trick=True,
+          encoder_tau=0.0), "EMA encoder"),
+    (dict(metric_loss="mse", d_psi="nope"), "valid psi distances"),
+    (dict(metric_loss="mse", transition="none"), "needs a transition model"),
+    (dict(zp=True), "need a transition model"),
+    (dict(metric_loss="mse", transition="probabilistic", d_T="psi"), "next_latent"),
+    (dict(isolated=True), "nothing to learn"),
+    (dict(encoder_post="tanh"), "encoder_post"),
+    (dict(hidden_dim=1.5), "hidden_dim"),
+    (dict(target_trick=True), "without a metric loss"),
+])
+def test_impossible_combinations_fail_at_construction(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        MethodSpec(**kw)
+
+
+def test_bad_obs_shape():
+    with pytest.raises(ValueError, match="obs_shape"):
+        make_agent("sac", (3, 4), 2, 2)
