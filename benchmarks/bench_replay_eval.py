@@ -202,7 +202,14 @@ def main():
     ap.add_argument("--quick", action="store_true",
                     help="smaller replay runs, skip the multivariate_normal loop")
     ap.add_argument("--no-real-env", action="store_true")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--df-only", action="store_true", help="skip the replay part")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.df_only:
+        bench_df(quick=args.quick, real_env=not args.no_real_env)
+        return
     bench_replay("state", steps=3000 if args.quick else 20000, capacity=100_000)
     bench_replay("pixels", steps=300 if args.quick else 1500, capacity=10_000)
     px = ReplayBuffer.nbytes_for(1_000_000, 10, (9, 84, 84), 6, 3, np.uint8)
