@@ -183,3 +183,22 @@ include:
 def test_report_bad_args(tmp_path):
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o"), "--update-times",
                            str(tmp_path / "nope.csv")]) == 2
+
+
+def test_method_label_from_varying_agent_fields(tmp_path):
+    for seed in (1, 2):
+        for lam in (0.5, 0.3):
+            make_run(tmp_path / f"dbc-{lam}-{seed}", agent="dbc", seed=seed, evals=[(2_000_000, 1, 0)],
+                     task="walker/run")
+    # a field that differs only between tasks (resolved per task) does not split the method
+    for task, c in (("cheetah/run", 1.0), ("walker/walk", 2.0)):
+        d = make_run(tmp_path / f"sac-{task.replace('/', '-')}", task=task, evals=[(2_000_000, 1, 0)])
+        cfg = yaml.safe_load((d / "config.yaml").read_text())
+        cfg["agent"]["radius"] = c
+        (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    recs = [rp.load_run(d)[0] for d in rp.find_run_dirs([tmp_path])]
+    for r in recs:
+        if r.agent == "dbc":
+            r.agent_fields["lambda_M"] = 0.5 if "0.5" in r.path else 0.3
+    rp._label_methods(recs)
+    assert {r.method for r in recs} == {"dbc[lambda_M=0.5]", "dbc[lambda_M=0.3]", "sac"}

@@ -231,13 +231,19 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
 
 
 def _label_methods(records: list[RunRecord]) -> None:
-    """Method = agent preset name, plus the agent fields that differ between runs of that preset."""
+    """Method = agent preset name, plus the agent fields that differ between runs of that preset on the same
+    task and setting (fields resolved per task, e.g. from the action repeat, do not split a method)."""
     by_agent: dict[str, list[RunRecord]] = {}
     for r in records:
         by_agent.setdefault(r.agent, []).append(r)
     for agent, rs in by_agent.items():
         keys = sorted({k for r in rs for k in r.agent_fields})
-        varying = [k for k in keys if len({json.dumps(r.agent_fields.get(k), default=str) for r in rs}) > 1]
+        cells: dict[tuple, list[RunRecord]] = {}
+        for r in rs:
+            cells.setdefault((r.task, r.setting), []).append(r)
+        varying = [k for k in keys if any(
+            len({json.dumps(r.agent_fields.get(k), sort_keys=True, default=str) for r in c}) > 1
+            for c in cells.values())]
         for r in rs:
             extra = ",".join(f"{k}={r.agent_fields.get(k)}" for k in varying)
             r.method = f"{agent}[{extra}]" if extra else agent
