@@ -19,8 +19,10 @@ USAGE = __doc__
 
 
 def _setup_logging(quiet: bool = False) -> None:
-    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
-                        format="[%(asctime)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(level=logging.WARNING, format="[%(asctime)s %(levelname)s] %(message)s",
+                        datefmt="%H:%M:%S")
+    logging.getLogger("metricrl").setLevel(logging.WARNING if quiet else logging.INFO)
+    logging.getLogger("absl").setLevel(logging.ERROR)  # dm_control's model-compiler deprecation chatter
 
 
 def cmd_train(args: list[str]) -> int:

@@ -175,10 +175,17 @@ def resolve_agent_spec(cfg: TrainConfig):
     name = agent.pop("name", None)
     if not name:
         raise ConfigError("agent is missing: pass agent=<preset> (see `metricrl presets`)")
-    spec = get_preset(name)
-    agent = {k: v for k, v in agent.items() if k not in ("name",)}
+    try:
+        spec = get_preset(name)
+    except (KeyError, ValueError) as e:
+        from metricrl.agents import list_presets
+
+        raise ConfigError(f"agent={name!r}:{_suggest(name, list_presets())} {e}") from None
     if agent:
-        spec = spec.replace(**agent)
+        try:
+            spec = spec.replace(**agent)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"agent.{', agent.'.join(agent)}: {e}") from None
     return spec
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, load_yaml, resolve_agent_spec,
@@ -125,7 +126,8 @@ class Trainer:
         self.buffer = ReplayBuffer(
             capacity=min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size)), num_envs=cfg.num_envs,
             obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
-            frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32)
+            frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
+            min_episode_len=self.episode_len)
         self.rng = np.random.default_rng([cfg.seed, 1])  # warm-up actions and replay sampling
         self.eval_rng = np.random.default_rng([cfg.seed, 2])  # DF positives / negatives
         self.compute_df = cfg.df and cfg.distraction != "none"
@@ -147,6 +149,7 @@ class Trainer:
             "eval_ood": self.eval_ood.get_state() if self.eval_ood is not None else None,
             "train_episode_returns": list(self.recent_returns),
             "buffer": self.buffer.state_dict(),
+            "train_window": ({k: v.detach().cpu() for k, v in self._sums.items()}, self._count),
         }
 
     def save_checkpoint(self) -> None:
@@ -177,6 +180,8 @@ class Trainer:
         self.buffer.load(self.ckpt_dir / "replay")
         self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
+        sums, self._count = state["train_window"]
+        self._sums = {k: v.to(self.device) for k, v in sums.items()}
         # Rows written after the checkpoint are produced again: drop them so none is duplicated.
         self.eval_log.truncate(self.counters.eval_rows)
         self.train_log.truncate(self.counters.train_rows)
@@ -282,6 +287,8 @@ class Trainer:
         cfg = self.cfg
         self._build()
         self.recent_returns: list[float] = []
+        self._sums: dict[str, torch.Tensor] = {}
+        self._count = 0
         resumed = self._try_resume()
         self._write_summary("running")
         self._t0 = time.time()
@@ -297,8 +304,8 @@ class Trainer:
             obs, info = self.env.reset()
             first = True
             ep_return = np.zeros(cfg.num_envs)
-            sums: dict[str, torch.Tensor] = {}
-            count, finite = 0, torch.ones((), dtype=torch.bool, device=self.device)
+            sums, count = self._sums, self._count  # partial train.csv window (restored on resume)
+            finite = torch.ones((), dtype=torch.bool, device=self.device)
             next_log = (c.step // cfg.log_every + 1) * cfg.log_every
             t_window, steps_window = time.time(), 0
             while c.step < cfg.steps:
@@ -318,16 +325,18 @@ class Trainer:
                     c.deferred_updates += n
                     n = 0
                 for _ in range(n):
-                    batch = self.buffer.sample_torch(cfg.batch_size, self.rng, self.device)
-                    terms = self.agent.update(batch)
+                    b = self.buffer.sample_torch(cfg.batch_size, self.rng, self.device)
+                    terms = self.agent.update(Batch(b["obs"], b["action"], b["reward"], b["next_obs"]))
                     for k, v in terms.items():
                         sums[k] = sums[k] + v if k in sums else v.clone()
                         finite &= torch.isfinite(v)
                     count += 1
+                self._count = count
                 obs = next_obs
                 if c.step >= next_log:
                     self._log_train(sums, count, finite, time.time() - t_window, steps_window)
                     sums, count = {}, 0
+                    self._sums, self._count = sums, 0
                     t_window, steps_window = time.time(), 0
                     next_log += cfg.log_every
                 if not (np.any(truncated) or np.any(terminated)):
