@@ -41,7 +41,8 @@ class Batch(NamedTuple):
 
 
 def _adam(params, lr, beta1=0.9, weight_decay=0.0):
-    return torch.optim.Adam(list(params), lr=lr, betas=(beta1, 0.999), weight_decay=weight_decay, foreach=True)
+    # fused Adam: one kernel per parameter tensor (CPU and CUDA); same maths as the reference's torch.optim.Adam
+    return torch.optim.Adam(list(params), lr=lr, betas=(beta1, 0.999), weight_decay=weight_decay, fused=True)
 
 
 class Agent:
@@ -191,14 +192,9 @@ class Agent:
 
     def _encode_online(self, obs, next_obs, need_next: bool):
         """-> (h, z, h_next, z_next): z with gradient, h_next / z_next without."""
-        B = obs.shape[0]
-        if self.pixel:
-            h = self.encoder.trunk(obs)
-            with torch.no_grad():
-                h_next = self.encoder.trunk(next_obs)
-        else:
-            h_all = self.encoder.trunk(torch.cat([obs, next_obs]))
-            h, h_next = h_all[:B], h_all[B:].detach()
+        h = self.encoder.trunk(obs)
+        with torch.no_grad():
+            h_next = self.encoder.trunk(next_obs)
         z = self.encoder.head(h)
         z_next = None
         if need_next:
@@ -278,16 +274,11 @@ class Agent:
         s = self.spec
         if not s.isolated:
             return z, z_next, zbar, zbar_next
-        B = obs.shape[0]
-        if s.zp and not self.pixel:
-            out = self.metric_encoder(torch.cat([obs, next_obs]))   # one pass; the x' half only as a target
-            zt, zt_next = out[:B], out[B:].detach()
-        else:
-            zt = self.metric_encoder(obs)
-            zt_next = None
-            if s.zp:
-                with torch.no_grad():
-                    zt_next = self.metric_encoder(next_obs)
+        zt = self.metric_encoder(obs)
+        zt_next = None
+        if s.zp:
+            with torch.no_grad():
+                zt_next = self.metric_encoder(next_obs)
         ztbar = ztbar_next = None
         if self.need_ema_x or self.need_ema_next:
             with torch.no_grad():

@@ -122,7 +122,8 @@ class _PixelTrunk(nn.Module):
         self.convs = nn.ModuleList(convs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x.float() / 255.0
+        # channels_last: markedly faster conv backward on CPU (oneDNN); values and flatten order unchanged
+        h = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             h = torch.relu(conv(h))
         return h.flatten(1)
@@ -148,6 +149,7 @@ class PixelEncoder(nn.Module):
         self.trunk_dim = num_filters * oh * ow
         self.head = self._new_head()
         self.apply(weight_init)
+        self.trunk.to(memory_format=torch.channels_last)
 
     def _new_head(self) -> nn.Module:
         return nn.Sequential(nn.Linear(self.trunk_dim, self.feature_dim),

@@ -1,0 +1,106 @@
+"""ms per gradient update for every benchmarked preset, state and pixel, with ratios to SAC.
+
+    python benchmarks/bench_update.py                       # state + pixel
+    python benchmarks/bench_update.py --no-pixel --state-iters 300
+    python benchmarks/bench_update.py --sequential          # the reference's exact update order
+
+Setting: walker/walk, state obs 24 + 32 noise dims, |A| = 6, batch 128, action repeat 2; pixel 9x84x84, batch 128.
+Timings: presets are timed round-robin in one process (so background load hits all alike); each figure is the
+median over rounds of the mean wall-clock time of a block of consecutive updates, after warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from metricrl.agents import BENCHMARKED, Batch, get_preset, make_agent
+
+PAPER_RATIO = {
+    "state": {"sac": 1.0, "deepmdp": 1.42, "dbc": 1.76, "dbc-normed": 1.95, "mico": 1.39, "rap": 2.08, "simsr": 1.68},
+    "pixel": {"sac": 1.0, "deepmdp": 1.44, "dbc": 2.03, "dbc-normed": 2.12, "mico": 1.53, "rap": 2.20, "simsr": 1.75},
+}
+# the reference implementation's CPU times on this machine (state, ms per update)
+REFERENCE_MS = {"sac": 10.1, "deepmdp": 15.5, "dbc": 20.5, "dbc-normed": 21.7, "mico": 15.3, "rap": 28.4,
+                "simsr": 20.1}
+
+
+def _batch(pixel: bool, B: int, A: int, g: torch.Generator) -> Batch:
+    if pixel:
+        obs = torch.randint(0, 256, (B, 9, 84, 84), generator=g, dtype=torch.uint8)
+        nxt = torch.randint(0, 256, (B, 9, 84, 84), generator=g, dtype=torch.uint8)
+    else:
+        obs, nxt = torch.randn(B, 56, generator=g), torch.randn(B, 56, generator=g)
+    return Batch(obs, torch.rand(B, A, generator=g) * 2 - 1, torch.rand(B, generator=g) * 2, nxt)
+
+
+def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool):
+    torch.manual_seed(0)
+    spec = get_preset(name).replace(sequential_update=sequential)
+    agent = make_agent(spec, (9, 84, 84) if pixel else (56,), 6, action_repeat=2)
+    g = torch.Generator().manual_seed(0)
+    return agent, [_batch(pixel, batch_size, 6, g) for _ in range(2)]
+
+
+def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, sequential: bool) -> dict:
+    """Round-robin over presets (so that load from other processes hits all of them alike); per preset the
+    median over rounds of the mean time of ``iters`` consecutive updates."""
+    agents = {n: make_bench_agent(n, pixel, batch_size, sequential) for n in names}
+    for agent, batches in agents.values():                 # warm-up
+        for i in range(2 if pixel else 10):
+            agent.update(batches[i % 2])
+            if pixel:
+                break
+    times = {n: [] for n in names}
+    for _ in range(rounds):
+        for n, (agent, batches) in agents.items():
+            t0 = time.perf_counter()
+            for i in range(iters):
+                agent.update(batches[i % 2])
+            times[n].append((time.perf_counter() - t0) / iters * 1e3)
+    return {n: statistics.median(t) for n, t in times.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--state-iters", type=int, default=20, help="updates per timed block (state)")
+    ap.add_argument("--state-rounds", type=int, default=15)
+    ap.add_argument("--pixel-iters", type=int, default=1, help="updates per timed block (pixel)")
+    ap.add_argument("--pixel-rounds", type=int, default=3)
+    ap.add_argument("--batch-size", type=int, default=128)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    ap.add_argument("--no-pixel", action="store_true")
+    ap.add_argument("--no-state", action="store_true")
+    ap.add_argument("--sequential", action="store_true", help="sequential_update=True (reference order)")
+    ap.add_argument("--presets", nargs="*", default=list(BENCHMARKED))
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
+          f"sequential_update={args.sequential}")
+    for mode in ("state", "pixel"):
+        if (mode == "pixel" and args.no_pixel) or (mode == "state" and args.no_state):
+            continue
+        pixel = mode == "pixel"
+        iters = args.pixel_iters if pixel else args.state_iters
+        rounds = args.pixel_rounds if pixel else args.state_rounds
+        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, args.sequential)
+        sac = res.get("sac")
+        print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size})")
+        hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"
+        if not pixel:
+            hdr += f"{'ref ms':>9}{'ours/ref':>9}"
+        print(hdr)
+        for name, ms in res.items():
+            ratio = ms / sac if sac else float("nan")
+            line = f"{name:<12}{ms:>10.2f}{ratio:>8.2f}{PAPER_RATIO[mode].get(name, float('nan')):>8.2f}"
+            if not pixel and name in REFERENCE_MS:
+                line += f"{REFERENCE_MS[name]:>9.1f}{ms / REFERENCE_MS[name]:>9.2f}"
+            print(line)
+
+
+if __name__ == "__main__":
+    main()
