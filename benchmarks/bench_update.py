@@ -50,10 +50,8 @@ def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, s
     median over rounds of the mean time of ``iters`` consecutive updates."""
     agents = {n: make_bench_agent(n, pixel, batch_size, sequential) for n in names}
     for agent, batches in agents.values():                 # warm-up
-        for i in range(2 if pixel else 10):
+        for i in range(1 if pixel else 10):
             agent.update(batches[i % 2])
-            if pixel:
-                break
     times = {n: [] for n in names}
     for _ in range(rounds):
         for n, (agent, batches) in agents.items():

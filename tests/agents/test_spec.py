@@ -52,6 +52,7 @@ def test_paper_exceptions():
     (dict(encoder_post="tanh"), "encoder_post"),
     (dict(hidden_dim=1.5), "hidden_dim"),
     (dict(target_trick=True), "without a metric loss"),
+    (dict(metric_loss="mse", transition="probabilistic"), "nothing trains it"),
 ])
 def test_impossible_combinations_fail_at_construction(kw, msg):
     with pytest.raises(ValueError, match=msg):

@@ -175,8 +175,6 @@ class MethodSpec:
             bad("critic_tau and encoder_tau must lie in [0, 1]")
         if self.sigma_min <= 0 or self.sigma_max <= self.sigma_min:
             bad("need 0 < sigma_min < sigma_max")
-        if self.isolated and self.iso_max_norm is False and self.max_norm:
-            pass  # MaxNorm on the base agent encoder of an isolated agent is allowed
         if not self.isolated and (self.iso_layer_norm or self.iso_max_norm or self.iso_encoder_post != "auto"):
             bad("iso_* fields describe phi_tilde and need isolated=True")
 
@@ -198,12 +196,14 @@ class MethodSpec:
             if self.next_latent.startswith("transition") and self.transition == "none":
                 bad(f"the metric target uses next_latent={self.next_latent!r}, which needs a transition model, "
                     "but transition='none'")
+            if (self.next_latent.startswith("transition") and self.transition != "none"
+                    and not (self.zp or self.rp == "next_latent")):
+                bad(f"the metric target uses the transition model (next_latent={self.next_latent!r}) but nothing "
+                    "trains it: set zp=True or rp='next_latent'")
             if self.d_T != "psi":
                 if self.next_latent != "transition_gaussian":
                     bad(f"closed-form d_T={self.d_T!r} compares the transition model's Gaussians: it needs "
                         f"next_latent='transition_gaussian', got {self.next_latent!r} (or use d_T='psi')")
-                if self.transition == "deterministic" and not self.d_T.endswith("nostd") and self.d_T != "zero":
-                    pass  # std terms vanish for deterministic models (std = None)
             elif self.next_latent == "transition_gaussian":
                 bad("d_T='psi' compares next latents: choose next_latent from "
                     "'transition_mean', 'transition_sample', 'ema_encoder'")
