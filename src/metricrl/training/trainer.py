@@ -74,6 +74,7 @@ class Counters:
     eval_rows: int = 0
     train_rows: int = 0
     deferred_updates: int = 0
+    last_eval_step: int = -1
 
 
 class Trainer:
@@ -241,6 +242,7 @@ class Trainer:
         row["eval_seconds"] = time.time() - t
         row["wall_time"] = self._wall()
         self.eval_log.append(row)
+        self.counters.last_eval_step = self.counters.step
         self.sinks.log({f"eval/{k}": v for k, v in row.items() if k != "step"}, self.counters.step)
         self._last_eval = row
         return row
@@ -368,6 +370,8 @@ class Trainer:
                 first = True
             if count:
                 self._log_train(sums, count, finite, time.time() - t_window, steps_window)
+            if c.last_eval_step != c.step:  # the budget ended mid-episode
+                self.evaluate()
             self.save_checkpoint()
             self._write_summary("finished")
         except Preempted:
