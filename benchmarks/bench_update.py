@@ -2,7 +2,7 @@
 
     python benchmarks/bench_update.py                       # state + pixel
     python benchmarks/bench_update.py --no-pixel --state-iters 300
-    python benchmarks/bench_update.py --sequential          # the reference's exact update order
+    python benchmarks/bench_update.py --fused               # opt-in sequential_update=False (one step stale)
 
 Setting: walker/walk, state obs 24 + 32 noise dims, |A| = 6, batch 128, action repeat 2; pixel 9x84x84, batch 128.
 Timings: presets are timed round-robin in one process (so background load hits all alike); each figure is the
@@ -72,20 +72,21 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
     ap.add_argument("--no-pixel", action="store_true")
     ap.add_argument("--no-state", action="store_true")
-    ap.add_argument("--sequential", action="store_true", help="sequential_update=True (reference order)")
+    ap.add_argument("--fused", action="store_true",
+                    help="sequential_update=False (opt-in fused update; default: the reference order)")
     ap.add_argument("--presets", nargs="*", default=list(BENCHMARKED))
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
-          f"sequential_update={args.sequential}")
+          f"sequential_update={not args.fused}")
     for mode in ("state", "pixel"):
         if (mode == "pixel" and args.no_pixel) or (mode == "state" and args.no_state):
             continue
         pixel = mode == "pixel"
         iters = args.pixel_iters if pixel else args.state_iters
         rounds = args.pixel_rounds if pixel else args.state_rounds
-        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, args.sequential)
+        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused)
         sac = res.get("sac")
         print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size})")
         hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"

@@ -72,7 +72,9 @@ def test_mico_simsr_rap_targets_by_hand():
 
 def _agent_target(name, obs_dim=5, A=2):
     torch.manual_seed(0)
-    agent = make_agent(get_preset(name), (obs_dim,), A, action_repeat=2)
+    # critic_lr = 0: the latent losses see phi after the critic step (reference order), so a zero-lr critic step
+    # keeps the hand computation below, made at the initial parameters, valid
+    agent = make_agent(get_preset(name).replace(critic_lr=0.0), (obs_dim,), A, action_repeat=2)
     agent.permutation_fn = lambda n: PERM
     g = torch.Generator().manual_seed(1)
     batch = Batch(torch.randn(4, obs_dim, generator=g), torch.rand(4, A, generator=g), R, torch.randn(4, obs_dim,

@@ -60,10 +60,10 @@ def test_checkpoint_rejects_another_spec():
         c.load_checkpoint_state(a.checkpoint_state())
 
 
-def test_sequential_update_matches_reference_order_and_runs():
+def test_fused_update_opt_in_runs():
     b = state_batch()
     for name in ("dbc", "isolated-dbc"):
-        agent = make_agent(get_preset(name).replace(sequential_update=True), (56,), 6, 2)
+        agent = make_agent(get_preset(name).replace(sequential_update=False), (56,), 6, 2)
         for _ in range(3):
             t = agent.update(b)
         assert all(torch.isfinite(v) for v in t.values())

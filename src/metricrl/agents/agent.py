@@ -5,12 +5,13 @@ has one; an isolated encoder phi_tilde (with its own EMA target and latent model
 The latent losses (ZP, RP, SR, metric) act on the *latent branch* encoder: phi for ordinary agents,
 phi_tilde for isolated ones. Nothing here looks at the method's name.
 
-Data flow of one update (default, ``sequential_update=False``; see docs/agents.md "Deviations"):
-  h = trunk(x) and trunk(x') once (state: one pass over cat(x, x')), z = head(h), z' = head(h') no-grad;
-  EMA encoder once on x' (and x with the target trick) no-grad -> critic target, MICo next latents;
-  critic loss, latent losses from the same z; gradients of the critic loss (critic optimizer) and of the
-  summed latent losses (encoder + decoder optimizers) taken at the same parameters; steps; actor / alpha
-  on detached features; soft updates.
+Data flow of one update (default, ``sequential_update=True``: the reference's order, reference-facts §7):
+  h = trunk(x) with grad, trunk(x') and EMA phi_bar(x') (and phi_bar(x) with the target trick) no-grad;
+  critic target from actor(x') and Q_bar(phi_bar(x')); critic step (Q + encoder);
+  latent losses on a fresh phi(x) (and ZP target sg(phi(x'))) after the critic step; encoder + decoder steps;
+  actor / alpha on fresh, detached features; soft updates.
+``sequential_update=False`` is the opt-in fused variant (docs/agents.md "Deviations"): the latent losses and the
+actor reuse the features computed at the parameters the update started from (one optimizer step stale).
 """
 
 from __future__ import annotations

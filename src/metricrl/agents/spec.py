@@ -91,7 +91,8 @@ class MethodSpec:
     iso_lr: float = 1e-3
 
     # ---- update order -------------------------------------------------------------------------------
-    sequential_update: bool = False        # True: the reference's exact order (fresh forwards after each step)
+    sequential_update: bool = True         # the reference's exact order (fresh forwards after each step);
+                                           # False = the fused, one-step-stale opt-in speed switch (docs/agents.md)
 
     def __post_init__(self):
         self.validate()
