@@ -46,6 +46,48 @@ def _adam(params, lr, beta1=0.9, weight_decay=0.0):
     return torch.optim.Adam(list(params), lr=lr, betas=(beta1, 0.999), weight_decay=weight_decay, fused=True)
 
 
+class _AdamStep:
+    """Steps a fused ``torch.optim.Adam`` from a list of gradients without the optimizer's Python bookkeeping.
+
+    The first step (and any step whose set of present gradients differs from the cached one) goes through
+    ``opt.step()`` itself, which creates the state; later steps call the same ``torch._fused_adam_`` kernel on
+    the cached state lists, with the hyperparameters read from ``opt.param_groups[0]`` each time. Bit-identical
+    to ``opt.step()``; the optimizer (and its ``state_dict``) stays the source of truth. ``p.grad`` is never
+    left set. Call :meth:`reset` after ``opt.load_state_dict``.
+    """
+
+    def __init__(self, opt: torch.optim.Adam):
+        assert len(opt.param_groups) == 1 and opt.param_groups[0]["fused"]
+        self.opt = opt
+        self.params = list(opt.param_groups[0]["params"])
+        self._cache = None
+
+    def reset(self):
+        self._cache = None
+
+    def __call__(self, grads) -> None:
+        key = tuple(g is not None for g in grads)
+        c = self._cache
+        if c is None or c[0] != key:
+            for p, g in zip(self.params, grads):
+                p.grad = g
+            self.opt.step()
+            for p in self.params:
+                p.grad = None
+            live = [p for p, k in zip(self.params, key) if k]
+            st = [self.opt.state[p] for p in live]
+            self._cache = (key, live, [x["exp_avg"] for x in st], [x["exp_avg_sq"] for x in st],
+                           [x["step"] for x in st], all(key))
+            return
+        _, live, m, v, steps, full = c
+        g = self.opt.param_groups[0]
+        assert not g["amsgrad"] and not g["maximize"] and not g["decoupled_weight_decay"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(live, list(grads) if full else [x for x in grads if x is not None], m, v, [], steps,
+                           amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
+                           weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
+
+
 class Agent:
     """SAC + whatever latent losses the spec asks for. Build with :func:`make_agent`."""
 
@@ -143,6 +185,11 @@ class Agent:
                 self.optimizers["encoder"] = _adam(self._enc_params, s.encoder_lr)
         if self._model_params:
             self.optimizers["decoder"] = _adam(self._model_params, s.decoder_lr, weight_decay=s.decoder_weight_decay)
+
+        self._step = {k: _AdamStep(o) for k, o in self.optimizers.items()}
+        self._crit_all = self._enc_params + self._q_params
+        self._latent_all = self._enc_params + self._model_params
+        self._actor_all = self._actor_params + [self.log_alpha]
 
         # soft-update lists
         self._soft = [(list(self.critic_target.parameters()), self._q_params, s.critic_tau),
@@ -291,10 +338,12 @@ class Agent:
                     ztbar_next = self.metric_encoder_target(next_obs)
         return zt, zt_next, ztbar, ztbar_next
 
-    @staticmethod
-    def _set_grads(params, grads):
-        for p, g in zip(params, grads):
-            p.grad = g
+    def _latent_step(self, grads) -> None:
+        """Encoder and decoder steps from the gradients of the latent loss w.r.t. ``self._latent_all``."""
+        ne = len(self._enc_params)
+        self._step["encoder"](grads[:ne])
+        if "decoder" in self._step:
+            self._step["decoder"](grads[ne:])
 
     def _critic_loss(self, h_next, zbar_next, z, action, reward):
         s = self.spec
@@ -353,45 +402,39 @@ class Agent:
         terms.update(ct)
 
         # ---- latent losses and optimizer steps --------------------------------------------------------
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
+        crit_params = self._crit_all
+        step_ = self._step
         if not s.has_latent_losses:
-            self._set_grads(self._enc_params + self._q_params,
-                            torch.autograd.grad(critic_loss, self._enc_params + self._q_params))
-            self.optimizers["critic"].step()
+            step_["critic"](torch.autograd.grad(critic_loss, crit_params))
         elif s.isolated:
             bz, bz_next, bzbar, bzbar_next = self._branch_inputs(obs, next_obs, z, z_next, zbar, zbar_next)
             latent, lt = self._latent_losses(bz, bz_next, bzbar, bzbar_next, action, reward)
             terms.update(lt)
-            params = self._enc_params + self._q_params + self._branch_params + self._model_params
-            self._set_grads(params, torch.autograd.grad(critic_loss + latent, params, allow_unused=True))
-            for k in ("critic", "metric", "decoder"):
-                if k in self.optimizers:
-                    self.optimizers[k].step()
+            nc, nb = len(crit_params), len(self._branch_params)
+            g = torch.autograd.grad(critic_loss + latent, crit_params + self._branch_params + self._model_params,
+                                    allow_unused=True)
+            step_["critic"](g[:nc])
+            step_["metric"](g[nc:nc + nb])
+            if "decoder" in step_:
+                step_["decoder"](g[nc + nb:])
         elif s.sequential_update:
             # the reference's order: critic step, then fresh phi(x), phi(x') for the latent losses
-            self._set_grads(self._enc_params + self._q_params,
-                            torch.autograd.grad(critic_loss, self._enc_params + self._q_params))
-            self.optimizers["critic"].step()
-            h, z, _, z_next = self._encode_online(obs, next_obs, need_next=s.zp)
+            step_["critic"](torch.autograd.grad(critic_loss, crit_params))
+            z = self.encoder(obs)
+            z_next = None
+            if s.zp:
+                with torch.no_grad():
+                    z_next = self.encoder(next_obs)
             latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
             terms.update(lt)
-            params = self._enc_params + self._model_params
-            self._set_grads(params, torch.autograd.grad(latent, params, allow_unused=True))
-            for k in ("encoder", "decoder"):
-                if k in self.optimizers:
-                    self.optimizers[k].step()
+            self._latent_step(torch.autograd.grad(latent, self._latent_all, allow_unused=True))
         else:
             latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
             terms.update(lt)
-            g_critic = torch.autograd.grad(critic_loss, self._enc_params + self._q_params, retain_graph=True)
-            g_latent = torch.autograd.grad(latent, self._enc_params + self._model_params, allow_unused=True)
-            self._set_grads(self._enc_params + self._q_params, g_critic)
-            self.optimizers["critic"].step()
-            self._set_grads(self._enc_params + self._model_params, g_latent)
-            for k in ("encoder", "decoder"):
-                if k in self.optimizers:
-                    self.optimizers[k].step()
+            g_critic = torch.autograd.grad(critic_loss, crit_params, retain_graph=True)
+            g_latent = torch.autograd.grad(latent, self._latent_all, allow_unused=True)
+            step_["critic"](g_critic)
+            self._latent_step(g_latent)
 
         # ---- actor and temperature ---------------------------------------------------------------------
         if step % s.actor_update_freq == 0:
@@ -400,10 +443,9 @@ class Agent:
                     h = self.encoder.trunk(obs)
                     z = self.encoder.head(h)
             actor_loss, alpha_loss, logp = self._actor_loss(h, z)
-            params = self._actor_params + [self.log_alpha]
-            self._set_grads(params, torch.autograd.grad(actor_loss + alpha_loss, params, allow_unused=True))
-            self.optimizers["actor"].step()
-            self.optimizers["alpha"].step()
+            g = torch.autograd.grad(actor_loss + alpha_loss, self._actor_all, allow_unused=True)
+            step_["actor"](g[:-1])
+            step_["alpha"](g[-1:])
             terms.update({"actor/loss": actor_loss.detach(), "actor/entropy": -logp.detach().mean(),
                           "alpha/loss": alpha_loss.detach()})
         terms["alpha/value"] = self.log_alpha.detach().exp()
@@ -438,6 +480,7 @@ class Agent:
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
+            self._step[k].reset()
         self.grad_steps = int(state["grad_steps"])
 
 
