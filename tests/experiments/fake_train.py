@@ -8,13 +8,18 @@ a deterministic function of the config, so aggregation results are known:
     df_id = 0.5 + 0.01 * seed (empty for distraction=none); df_ood = df_id - 0.1 when OOD exists
 
 Knobs (extra keys the real trainer does not have): fake_fail=true (exit 1 after writing half of the
-eval points, summary status "failed"), fake_sleep=SECONDS. Re-running on a dir with a partial run
+eval points, summary status "failed"), fake_sleep=SECONDS, fake_noise=SCALE (realistic-looking runs:
+a per-run offset, a saturating curve and per-point noise, all seeded by the config; default 0 = the
+exact formulas above). Re-running on a dir with a partial run
 appends to resumes.txt (the real trainer resumes from its checkpoint).
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import math
+import random
 import json
 import sys
 import time
@@ -74,10 +79,16 @@ def main(argv: list[str]) -> int:
     fail = bool(cfg.get("fake_fail"))
     if fail:
         steps = steps[: len(steps) // 2]
+    noise = float(cfg.get("fake_noise") or 0)
+    rng = random.Random(hashlib.sha256(repr(sorted(map(str, cfg.items()))).encode()).hexdigest())
+    offset = rng.gauss(0, 1) * noise
     rows = []
     for i, step in enumerate(steps):
         r = base + 100.0 * step / budget
         df = 0.5 + 0.01 * seed
+        if noise:
+            r = (base + offset) * (1 - math.exp(-4 * step / budget)) + rng.gauss(0, 0.2) * noise
+            df = min(1.0, max(0.0, df + 0.1 * rng.gauss(0, 1) * noise / 100))
         rows.append({
             "step": step, "frames": step * 4, "grad_steps": step // 5, "wall_time": 0.1 * i,
             "return_id": r, "return_ood": r - 50 if has_ood else "",

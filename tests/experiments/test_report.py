@@ -78,17 +78,16 @@ def test_seed_mean_ci_and_aggregate(tmp_path):
         row = pt.loc[(task, agent)]
         assert row["mean"] == pytest.approx(x.mean()) and row["ci"] == pytest.approx(half)
         assert row.n_seeds == 3
-    agg = rp.aggregate_table(records, ["return_id"], "bootstrap", reps=4000).set_index("method")
+    agg = rp.aggregate_table(records, ["return_id"], "bootstrap", reps=2000).set_index("method")
     for agent in ("sac", "sac-ln"):
         tasks = [np.array(vals[(t, agent)], float) for t in ("cheetah/run", "hopper/hop")]
         assert agg.loc[agent, "mean"] == pytest.approx(np.mean([t.mean() for t in tasks]))
-        # independent stratified bootstrap
-        rng = np.random.default_rng(123)
-        boots = [np.mean([rng.choice(t, len(t)).mean() for t in tasks]) for _ in range(4000)]
-        lo, hi = np.percentile(boots, [2.5, 97.5])
-        width = hi - lo
-        assert agg.loc[agent, "ci_lo"] == pytest.approx(lo, abs=0.1 * width)
-        assert agg.loc[agent, "ci_hi"] == pytest.approx(hi, abs=0.1 * width)
+        assert agg.loc[agent, "iqm"] == pytest.approx(stats.trim_mean(np.concatenate(tasks), 0.25))
+        # rliable's CIs against an independent numpy stratified bootstrap (the oracle)
+        o = oracle_bootstrap(tasks, reps=4000)
+        for col, key in (("ci_lo", "lo"), ("ci_hi", "hi"), ("iqm_lo", "iqm_lo"), ("iqm_hi", "iqm_hi")):
+            width = o["hi" if "ci" in col else "iqm_hi"] - o["lo" if "ci" in col else "iqm_lo"]
+            assert agg.loc[agent, col] == pytest.approx(o[key], abs=0.1 * width + 1e-9), (agent, col)
     # seed-t: per-seed average over tasks, then t-interval
     agg_t = rp.aggregate_table(records, ["return_id"], "seed-t").set_index("method")
     per_seed = (np.array(vals[("cheetah/run", "sac")]) + np.array(vals[("hopper/hop", "sac")])) / 2
@@ -100,6 +99,56 @@ def test_seed_mean_ci_and_aggregate(tmp_path):
     row = ln[(ln.task == "hopper/hop") & (ln.method == "sac")].iloc[0]
     assert row.R == pytest.approx(30) and row.R_ln == pytest.approx(20) and row["diff"] == pytest.approx(-10)
     assert row.paper_R == 0.1 and row.paper_R_ln == 12.4
+
+
+def oracle_bootstrap(tasks, reps=4000, seed=123):
+    """Independent stratified bootstrap: each task's scores resampled with replacement, percentile CIs of the
+    mean of task means and of the IQM of all scores."""
+    rng = np.random.default_rng(seed)
+    means, iqms = [], []
+    for _ in range(reps):
+        s = [rng.choice(t, len(t)) for t in tasks]
+        means.append(np.mean([x.mean() for x in s]))
+        iqms.append(stats.trim_mean(np.concatenate(s), 0.25))
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    ilo, ihi = np.percentile(iqms, [2.5, 97.5])
+    return dict(lo=lo, hi=hi, iqm_lo=ilo, iqm_hi=ihi)
+
+
+def oracle_poi(x, y):
+    """P(X > Y) + P(X = Y) / 2 per task (columns), averaged over tasks."""
+    return float(np.mean([(np.greater.outer(x[:, j], y[:, j]) + 0.5 * np.equal.outer(x[:, j], y[:, j])).mean()
+                          for j in range(x.shape[1])]))
+
+
+def test_poi_and_unequal_seeds():
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(1, 1, (5, 3)), rng.normal(0, 1, (4, 3))
+    p, lo, hi = rp.rliable_poi(x, y, reps=300)
+    assert p == pytest.approx(oracle_poi(x, y)) and lo <= p <= hi and 0 <= lo and hi <= 1
+    # unequal seeds across tasks: the matrix keeps the seeds common to all tasks
+    mat, tasks, dropped = rp.score_matrix({"a": {1: 1.0, 2: 2.0, 3: 3.0}, "b": {1: 5.0, 2: 6.0}})
+    assert tasks == ["a", "b"] and dropped == 1 and mat.tolist() == [[1.0, 5.0], [2.0, 6.0]]
+    recs = [rp.RunRecord("p", t, "state", "none", "s", {}, a, {}, sd, "finished", 1, 1, (0, 1), "", 1, False,
+                         {"return_id": v + (10 if a == "simsr" else 0)}, method=a)
+            for a in ("sac", "simsr") for t, d in (("a", {1: 1.0, 2: 2.0, 3: 3.0}), ("b", {1: 5.0, 2: 6.0}))
+            for sd, v in d.items()]
+    agg = rp.aggregate_table(recs, ["return_id"], reps=200).set_index("method")
+    assert agg.loc["sac", "mean"] == pytest.approx((2.0 + 5.5) / 2) and "unequal seeds" in agg.loc["sac", "flags"]
+    poi = rp.poi_table(recs, ["return_id"], reps=100)
+    assert len(poi) == 1 and poi.baseline.iloc[0] == "sac" and poi.poi.iloc[0] == pytest.approx(1.0)
+
+
+def test_without_rliable(tmp_path, monkeypatch):
+    _synthetic(tmp_path)
+    monkeypatch.setitem(rp._RLIABLE, "mods", None)
+    monkeypatch.setitem(rp._RLIABLE, "error", "ImportError: test")
+    out = tmp_path / "rep"
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--metric", "return_id"]) == 0
+    md = (out / "report.md").read_text()
+    assert "rliable does not import" in md and not (out / "poi.csv").exists()
+    agg = pd.read_csv(out / "aggregate.csv")
+    assert agg["mean"].notna().all() and agg.ci_lo.isna().all()
 
 
 def test_one_seed_flagged():
@@ -155,6 +204,10 @@ include:
     assert len(failed) == 1 and "unfinished" in failed["flags"].iloc[0]
     md = (out / "report.md").read_text()
     assert "unfinished" in md and "Runs needing attention" in md and "last 5% of budget" in md
+    assert md.startswith("# metricrl report\n\n## Overview") and "Probability of improvement" in md
+    for p in pngs:  # every figure is linked from report.md
+        assert f"(figures/{p.name})" in md, p.name
+    assert (out / "poi.csv").is_file() and kinds >= {"intervals", "poi"}
     assert "\\cellcolor" in (out / "ln_table.tex").read_text()
     u = pd.read_csv(out / "update_time.csv").set_index(["obs", "method"])
     assert u.loc[("state", "dbc"), "ratio"] == pytest.approx(2.0)

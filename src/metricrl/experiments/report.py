@@ -20,6 +20,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -56,28 +57,81 @@ def iqm(x: np.ndarray) -> float:
     return float(stats.trim_mean(np.asarray(x, float), 0.25)) if len(x) else math.nan
 
 
-def stratified_bootstrap(per_task: Sequence[np.ndarray], reps: int = 2000, level: float = CI_LEVEL,
-                         seed: int = 0) -> dict[str, float]:
-    """Mean over tasks of per-task means and IQM of all scores, with percentile CIs from resampling the
-    scores of each task (with replacement) independently."""
-    rng = np.random.default_rng(seed)
-    tasks = [np.asarray(t, float) for t in per_task if len(t)]
-    if not tasks:
-        return dict(mean=math.nan, lo=math.nan, hi=math.nan, iqm=math.nan, iqm_lo=math.nan, iqm_hi=math.nan)
-    point = float(np.mean([t.mean() for t in tasks]))
-    point_iqm = iqm(np.concatenate(tasks))
-    if all(len(t) < 2 for t in tasks) or reps <= 0:
-        return dict(mean=point, lo=math.nan, hi=math.nan, iqm=point_iqm, iqm_lo=math.nan, iqm_hi=math.nan)
-    means = np.zeros(reps)
-    iqms = np.zeros(reps)
-    for b in range(reps):
-        samples = [t[rng.integers(0, len(t), len(t))] for t in tasks]
-        means[b] = np.mean([s.mean() for s in samples])
-        iqms[b] = iqm(np.concatenate(samples))
-    a = (1 - level) / 2 * 100
-    lo, hi = np.percentile(means, [a, 100 - a])
-    ilo, ihi = np.percentile(iqms, [a, 100 - a])
-    return dict(mean=point, lo=float(lo), hi=float(hi), iqm=point_iqm, iqm_lo=float(ilo), iqm_hi=float(ihi))
+_RLIABLE: dict[str, Any] = {}
+
+
+def rliable_modules() -> tuple[Any, Any] | None:
+    """(rliable.library, rliable.metrics), or None (with a warning, once) if rliable does not import."""
+    if "mods" not in _RLIABLE:
+        try:
+            import rliable.library as rly
+            from rliable import metrics as rmetrics
+
+            _RLIABLE["mods"], _RLIABLE["error"] = (rly, rmetrics), ""
+        except Exception as e:  # noqa: BLE001 - any import failure (e.g. arch vs pandas) degrades the report
+            _RLIABLE["mods"], _RLIABLE["error"] = None, f"{type(e).__name__}: {e}"
+            warnings.warn(f"rliable does not import ({_RLIABLE['error']}): aggregates have no bootstrap CIs "
+                          "and no probability of improvement", RuntimeWarning, stacklevel=2)
+    return _RLIABLE["mods"]
+
+
+def rliable_error() -> str:
+    rliable_modules()
+    return _RLIABLE["error"]
+
+
+def score_matrix(per_task: dict[str, dict[int, float]]) -> tuple[np.ndarray, list[str], int]:
+    """rliable's (runs x tasks) matrix from task -> {seed: score}: the seeds present in every task (or, when
+    no seed is common to all, the first n of each task's seeds, n = the smallest count). Returns the matrix,
+    its task order and the number of runs left out."""
+    tasks = sorted(per_task)
+    common = sorted(set.intersection(*(set(per_task[t]) for t in tasks))) if tasks else []
+    if common:
+        cols = [[per_task[t][s] for s in common] for t in tasks]
+    else:
+        n = min(len(per_task[t]) for t in tasks)
+        cols = [[per_task[t][s] for s in sorted(per_task[t])[:n]] for t in tasks]
+    mat = np.array(cols, float).T.reshape(-1, len(tasks))
+    return mat, tasks, int(sum(len(per_task[t]) for t in tasks) - mat.size)
+
+
+def rliable_aggregate(mat: np.ndarray, reps: int = 2000, level: float = CI_LEVEL, seed: int = 0
+                      ) -> dict[str, float]:
+    """Mean (over tasks of per-task means) and IQM of a (runs x tasks) matrix with rliable's
+    stratified-bootstrap percentile CIs (runs resampled within each task). CIs are NaN with one run per
+    task, reps <= 0, or without rliable."""
+    out = dict(mean=float(np.mean(mat.mean(axis=0))) if mat.size else math.nan,
+               iqm=iqm(mat.ravel()), lo=math.nan, hi=math.nan, iqm_lo=math.nan, iqm_hi=math.nan)
+    mods = rliable_modules()
+    if mods is None or mat.shape[0] < 2 or reps <= 0:
+        return out
+    rly, rmetrics = mods
+    func = lambda x: np.array([rmetrics.aggregate_mean(x), rmetrics.aggregate_iqm(x)])  # noqa: E731
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator
+        point, ci = rly.get_interval_estimates({"m": mat}, func, reps=reps, confidence_interval_size=level,
+                                               random_state=np.random.RandomState(seed))
+    out.update(mean=float(point["m"][0]), iqm=float(point["m"][1]), lo=float(ci["m"][0, 0]),
+               hi=float(ci["m"][1, 0]), iqm_lo=float(ci["m"][0, 1]), iqm_hi=float(ci["m"][1, 1]))
+    return out
+
+
+def rliable_poi(x: np.ndarray, y: np.ndarray, reps: int = 2000, level: float = CI_LEVEL, seed: int = 0
+                ) -> tuple[float, float, float]:
+    """rliable's probability of improvement P(X > Y) (Mann-Whitney per task, averaged over tasks) of two
+    (runs x tasks) matrices over the same tasks, with its stratified independent bootstrap CI."""
+    mods = rliable_modules()
+    if mods is None:
+        return math.nan, math.nan, math.nan
+    rly, rmetrics = mods
+    point = float(rmetrics.probability_of_improvement(x, y))
+    if reps <= 0 or (x.shape[0] < 2 and y.shape[0] < 2):
+        return point, math.nan, math.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        _, ci = rly.get_interval_estimates({"p": [x, y]}, rmetrics.probability_of_improvement, reps=reps,
+                                           confidence_interval_size=level, random_state=np.random.RandomState(seed))
+    return point, float(np.ravel(ci["p"])[0]), float(np.ravel(ci["p"])[1])
 
 
 def seed_t_aggregate(per_task_by_seed: Sequence[dict[int, float]], level: float = CI_LEVEL) -> dict[str, float]:
@@ -292,20 +346,79 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
             per_task = {t: d for t, d in per_task.items() if d}
             if not per_task:
                 continue
-            arrays = [np.array(list(d.values())) for d in per_task.values()]
-            boot = stratified_bootstrap(arrays, reps=reps)
+            mat, _, dropped = score_matrix(per_task)
+            boot = rliable_aggregate(mat, reps=reps)
+            n_runs = int(sum(len(d) for d in per_task.values()))
+            if dropped:  # the exact mean of task means over every run; CIs and IQM from the matrix
+                boot["mean"] = float(np.mean([np.mean(list(d.values())) for d in per_task.values()]))
             if method == "seed-t":
                 st = seed_t_aggregate(list(per_task.values()))
                 lo, hi = st["lo"], st["hi"]
             else:
                 lo, hi = boot["lo"], boot["hi"]
             missing = sorted(all_tasks[setting] - set(per_task))
+            flags = []
+            if missing:
+                flags.append("missing tasks: " + ",".join(missing))
+            if dropped:
+                flags.append(f"unequal seeds across tasks: IQM and bootstrap CIs use {mat.shape[0]} seed(s) per "
+                             f"task ({dropped} run(s) left out)")
+            if mat.shape[0] < 2:
+                flags.append("one seed per task: no CI")
             rows.append(dict(setting=setting, method=meth, metric=m, n_tasks=len(per_task),
-                             n_runs=int(sum(len(a) for a in arrays)), mean=boot["mean"], ci_lo=lo, ci_hi=hi,
+                             n_runs=n_runs, mean=boot["mean"], ci_lo=lo, ci_hi=hi,
                              ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],
-                             flags=("missing tasks: " + ",".join(missing)) if missing else ""))
+                             flags="; ".join(flags)))
     return pd.DataFrame(rows, columns=["setting", "method", "metric", "n_tasks", "n_runs", "mean", "ci_lo",
                                        "ci_hi", "ci_method", "iqm", "iqm_lo", "iqm_hi", "flags"])
+
+
+def _task_seed_scores(records: list[RunRecord], metric: str) -> dict[tuple, dict[str, dict[int, float]]]:
+    """(setting, method) -> task -> {seed: finite score}."""
+    out: dict[tuple, dict[str, dict[int, float]]] = {}
+    for r in records:
+        v = r.scores.get(metric, math.nan)
+        if np.isfinite(v):
+            out.setdefault((r.setting, r.method), {}).setdefault(r.task, {})[r.seed] = v
+    return out
+
+
+def pick_baseline(methods: Iterable[str], baseline: str = "sac") -> str | None:
+    ms = _order_methods(methods)
+    return baseline if baseline in ms else (ms[0] if ms else None)
+
+
+def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = "sac", reps: int = 2000
+              ) -> pd.DataFrame:
+    """Per setting x metric: rliable's probability of improvement P(method > baseline) over the tasks both
+    have, with a 95% stratified bootstrap CI. The baseline is ``baseline`` where it ran, else the first
+    method in the paper's order."""
+    rows = []
+    for m in metrics:
+        scores = _task_seed_scores(records, m)
+        for setting in sorted({k[0] for k in scores}):
+            methods = [k[1] for k in scores if k[0] == setting]
+            base = pick_baseline(methods, baseline)
+            for meth in _order_methods(methods):
+                if meth == base:
+                    continue
+                x, y = scores[(setting, meth)], scores[(setting, base)]
+                tasks = sorted(set(x) & set(y))
+                if not tasks:
+                    continue
+                mx, _, dx = score_matrix({t: x[t] for t in tasks})
+                my, _, dy = score_matrix({t: y[t] for t in tasks})
+                p, lo, hi = rliable_poi(mx, my, reps=reps)
+                flags = []
+                if set(x) != set(y):
+                    flags.append(f"tasks in common only ({len(tasks)})")
+                if dx or dy:
+                    flags.append(f"unequal seeds across tasks: {dx + dy} run(s) left out")
+                rows.append(dict(setting=setting, metric=m, method=meth, baseline=base, n_tasks=len(tasks),
+                                 n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
+                                 flags="; ".join(flags)))
+    return pd.DataFrame(rows, columns=["setting", "metric", "method", "baseline", "n_tasks", "n_runs",
+                                       "n_runs_baseline", "poi", "poi_lo", "poi_hi", "flags"])
 
 
 def gap_records(records: list[RunRecord]) -> list[RunRecord]:
@@ -521,6 +634,17 @@ def _slug(s: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in s).strip("_")
 
 
+def _steps_formatter():
+    from matplotlib.ticker import FuncFormatter
+
+    def f(x, _pos):
+        if abs(x) >= 1e6:
+            return f"{x / 1e6:g}M"
+        return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
+
+    return FuncFormatter(f)
+
+
 def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path) -> None:
     """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI)."""
     plt = _plt()
@@ -537,6 +661,9 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
         hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
         err = np.nan_to_num(np.array([lo, hi], float))
         ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
+        for x, v in zip(xs, means):
+            if not np.isfinite(v):
+                ax.text(x, 0, "n/a", ha="center", va="bottom", fontsize=6, color="gray", rotation=90)
         ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
         ax.set_title(s.split("/", 1)[-1], fontsize=8)
         ax.grid(axis="y", alpha=0.3)
@@ -578,17 +705,29 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             drew = True
         ax.set_title(task, fontsize=8)
         ax.tick_params(labelsize=6)
+        ax.xaxis.set_major_formatter(_steps_formatter())
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
+    for i, ax in enumerate(axes.flat):
+        if i >= len(tasks):
+            ax.axis("off")
+            continue
+        if i % ncol == 0:
+            ax.set_ylabel(metric, fontsize=7)
+        if i >= len(tasks) - ncol:
+            ax.set_xlabel("env steps", fontsize=7)
     if not drew:
         plt.close(fig)
         return False
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(7, len(labels)), fontsize=7)
-    fig.suptitle(f"{setting}: {metric} (mean over seeds, 95% CI)", fontsize=9)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
-    fig.savefig(path, dpi=100)
+    handles, labels = {}, {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    order = [m for m in methods if m in handles]
+    fig.suptitle(f"{setting}: {metric} (mean over seeds, 95% t-band)", fontsize=9)
+    fig.tight_layout()
+    fig.legend([handles[m] for m in order], order, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7,
+               frameon=False)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return True
 
@@ -608,12 +747,99 @@ def fig_sensitivity(agg: pd.DataFrame, params: dict[str, dict], metric: str, fam
         ax.fill_between(dm.x, dm.ci_lo.fillna(dm["mean"]), dm.ci_hi.fillna(dm["mean"]), color=colors[m],
                         alpha=0.15, lw=0)
     ax.set_xscale("log", base=2)
+    xs = sorted(set(d.x))
+    ax.set_xticks(xs, [_fmt_num(x) for x in xs])
+    ax.minorticks_off()
     ax.set_xlabel({"noise_std": "noise std σ", "noise_dim": "noise dim m"}.get(param, param))
     ax.set_ylabel(metric)
-    ax.set_title(f"{family} ({', '.join(f'{k}={_fmt_num(v)}' for k, v in fixed)})", fontsize=8)
+    ax.set_title(f"{family}: {metric} vs {param} ({', '.join(f'{k}={_fmt_num(v)}' for k, v in fixed)}), "
+                 "mean over tasks, 95% CI", fontsize=8)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
     fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path) -> None:
+    """rliable-style interval estimates: one row of panels per setting, columns IQM and mean over tasks, a
+    horizontal 95% stratified-bootstrap CI bar per method with its point estimate."""
+    plt = _plt()
+    d = agg[(agg.metric == metric) & agg.setting.isin(settings)]
+    methods = _order_methods(d.method.unique())
+    colors = _colors(methods)
+    settings = [s for s in settings if (d.setting == s).any()]
+    fig, axes = plt.subplots(len(settings), 2, figsize=(8.0, 0.8 + (0.22 * len(methods) + 0.55) * len(settings)),
+                             squeeze=False, sharex="col", layout="constrained")
+    for i, s in enumerate(settings):
+        ds = d[d.setting == s].set_index("method")
+        for j, (col, lo, hi, name) in enumerate((("iqm", "iqm_lo", "iqm_hi", "IQM"),
+                                                  ("mean", "ci_lo", "ci_hi", "Mean"))):
+            ax = axes[i][j]
+            for k, m in enumerate(methods):
+                if m not in ds.index or not np.isfinite(ds.loc[m, col]):
+                    ax.text(0.01, k, "n/a", transform=ax.get_yaxis_transform(), va="center", fontsize=6,
+                            color="gray")
+                    continue
+                a, b = ds.loc[m, lo], ds.loc[m, hi]
+                if np.isfinite(a) and np.isfinite(b):
+                    ax.barh(k, b - a, left=a, height=0.6, color=colors[m], alpha=0.75)
+                ax.plot([ds.loc[m, col]] * 2, [k - 0.3, k + 0.3], color="black", lw=1.2)
+            ax.set_yticks(range(len(methods)), methods, fontsize=7)
+            if j:
+                ax.tick_params(labelleft=False)
+            ax.set_ylim(len(methods) - 0.5, -0.5)
+            ax.tick_params(axis="x", labelsize=7)
+            ax.grid(axis="x", alpha=0.3)
+            ax.set_title(f"{name}, {s}", fontsize=8)
+        axes[-1][0].set_xlabel(metric, fontsize=8)
+        axes[-1][1].set_xlabel(metric, fontsize=8)
+    fig.suptitle(f"{family}: {metric} over tasks, 95% stratified-bootstrap CIs (rliable); black = point estimate",
+                 fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path) -> None:
+    """rliable's probability of improvement P(method > baseline), one panel per setting, 95% CI bars."""
+    plt = _plt()
+    d = poi[(poi.metric == metric) & poi.setting.isin(settings)]
+    settings = [s for s in settings if (d.setting == s).any()]
+    methods = _order_methods(d.method.unique())
+    colors = _colors(_order_methods(set(methods) | set(d.baseline)))
+    ncol = min(3, len(settings))
+    nrow = math.ceil(len(settings) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 0.9 + (0.24 * len(methods) + 0.6) * nrow),
+                             squeeze=False, sharex=True, layout="constrained")
+    for i, ax in enumerate(axes.flat):
+        if i >= len(settings):
+            ax.axis("off")
+            continue
+        s = settings[i]
+        ds = d[d.setting == s].set_index("method")
+        for k, m in enumerate(methods):
+            if m not in ds.index:
+                ax.text(0.02, k, "n/a", va="center", fontsize=6, color="gray")
+                continue
+            a, b, p = ds.loc[m, "poi_lo"], ds.loc[m, "poi_hi"], ds.loc[m, "poi"]
+            if np.isfinite(a) and np.isfinite(b):
+                ax.barh(k, b - a, left=a, height=0.6, color=colors[m], alpha=0.75)
+            ax.plot([p], [k], "o", color="black", ms=3)
+        ax.axvline(0.5, color="gray", ls="--", lw=0.8)
+        ax.set_xlim(0, 1)
+        ax.set_yticks(range(len(methods)), methods, fontsize=7)
+        if i % ncol:
+            ax.tick_params(labelleft=False)
+        ax.set_ylim(len(methods) - 0.5, -0.5)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
+        base = ", ".join(sorted(set(ds.baseline)))
+        ax.set_title(f"{s}", fontsize=8)
+        if i >= len(settings) - ncol:
+            ax.set_xlabel(f"P(method > {base})", fontsize=8)
+    fig.suptitle(f"{family}: probability of improvement on {metric} (rliable; dot: estimate, bar: 95% CI); "
+                 "0.5 = no difference",
+                 fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -636,19 +862,23 @@ def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
     panels = [("reproduction", mat)] + ([("paper", pmat)] if has_paper else [])
     vmax = np.nanmax(np.abs(np.concatenate([p.ravel() for _, p in panels]))) if np.isfinite(mat).any() else 1.0
     vmax = vmax if np.isfinite(vmax) and vmax > 0 else 1.0
-    fig, axes = plt.subplots(1, len(panels), figsize=(1.1 * len(methods) * len(panels) + 2, 0.5 * len(tasks) + 1.8),
-                             squeeze=False)
-    for ax, (name, m) in zip(axes[0], panels):
-        im = ax.imshow(m, cmap="bwr", vmin=-vmax, vmax=vmax, aspect="auto")
+    fig, axes = plt.subplots(1, len(panels), figsize=(0.9 * len(methods) * len(panels) + 3, 0.45 * len(tasks) + 1.8),
+                             squeeze=False, sharey=True, layout="constrained")
+    cmap = plt.get_cmap("bwr").with_extremes(bad="#dddddd")
+    for k, (ax, (name, m)) in enumerate(zip(axes[0], panels)):
+        im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, vmin=-vmax, vmax=vmax, aspect="auto")
         for i in range(m.shape[0]):
             for j in range(m.shape[1]):
-                if np.isfinite(m[i, j]):
-                    ax.text(j, i, f"{m[i, j]:+.0f}", ha="center", va="center", fontsize=6)
+                ax.text(j, i, f"{m[i, j]:+.0f}" if np.isfinite(m[i, j]) else "n/a", ha="center", va="center",
+                        fontsize=7, color="black" if np.isfinite(m[i, j]) else "gray")
         ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
-        ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
+        if k == 0:
+            ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
+        else:
+            ax.tick_params(labelleft=False)
         ax.set_title(f"R' - R ({name})", fontsize=8)
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
-    fig.suptitle(f"LayerNorm effect, {setting}", fontsize=9)
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="R' - R (red: LN helps)")
+    fig.suptitle(f"LayerNorm effect, {setting} (grey: no number)", fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
@@ -671,7 +901,8 @@ class Report:
 def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
-                 finished_only: bool = False, expected: Sequence[str | Path] = ()) -> Report:
+                 finished_only: bool = False, expected: Sequence[str | Path] = (), baseline: str = "sac",
+                 poi_reps: int = 500) -> Report:
     """Read every run under ``dirs`` and write the report files into ``out``."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -701,6 +932,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     agg = aggregate_table(used, present, agg_ci, reps)
     gaps = gap_records(used)
     agg_gap = aggregate_table(gaps, ["gap_id_ood"], agg_ci, reps) if gaps else pd.DataFrame()
+    poi = poi_table(used, present, baseline, poi_reps) if rliable_modules() is not None else pd.DataFrame()
     files: list[Path] = []
 
     def write(name: str, text: str) -> Path:
@@ -724,6 +956,9 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     per_task.to_csv(out / "per_task.csv", index=False)
     agg.to_csv(out / "aggregate.csv", index=False)
     files += [out / "per_task.csv", out / "aggregate.csv"]
+    if not poi.empty:
+        poi.to_csv(out / "poi.csv", index=False)
+        files.append(out / "poi.csv")
     if not agg_gap.empty:
         agg_gap.to_csv(out / "gap_id_ood.csv", index=False)
         files.append(out / "gap_id_ood.csv")
@@ -756,17 +991,22 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
 
     # figures
     figs: list[Path] = []
+    fig_error = ""
     if figures and records:
-        figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures")
+        try:
+            figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi)
+        except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
+            warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
+            fig_error = f"{type(e).__name__}: {e}"
         files += figs
 
     # markdown
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
-                                 window, agg_ci, bad, missing, finished_only))
+                                 window, agg_ci, bad, missing, finished_only, poi, fig_error, files))
     return Report(records, per_task, agg, files)
 
 
-def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path) -> list[Path]:
+def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) -> list[Path]:
     figs: list[Path] = []
     params = {r.setting: r.params for r in used}
     fams: dict[str, list[str]] = {}
@@ -780,6 +1020,14 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path) -> list[Pa
             if (agg.setting.isin(settings) & (agg.metric == m)).any():
                 p = fdir / f"bars_{_slug(fam)}_{m}.png"
                 fig_bars(agg, m, fam, settings, p)
+                figs.append(p)
+                if agg[agg.setting.isin(settings) & (agg.metric == m)].iqm.notna().any():
+                    p = fdir / f"intervals_{_slug(fam)}_{m}.png"
+                    fig_intervals(agg, m, fam, settings, p)
+                    figs.append(p)
+            if poi is not None and not poi.empty and (poi.setting.isin(settings) & (poi.metric == m)).any():
+                p = fdir / f"poi_{_slug(fam)}_{m}.png"
+                fig_poi(poi, m, fam, settings, p)
                 figs.append(p)
         # sensitivity to sigma / m with the other parameter fixed
         for param in ("noise_std", "noise_dim"):
@@ -822,29 +1070,74 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path) -> list[Pa
     return figs
 
 
+def _common_root(paths: Sequence[str]) -> str:
+    try:
+        return os.path.commonpath([str(Path(p).parent) for p in paths]) if paths else ""
+    except ValueError:
+        return ""
+
+
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
-              missing, finished_only) -> str:
+              missing, finished_only, poi=None, fig_error="", files=()) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
-    md.append(f"{len(records)} runs read: {n_fin} finished, {len(records) - n_fin} unfinished"
-              + (f", {len(bad)} unreadable" if bad else "") + (f", {len(missing)} missing" if missing else "")
-              + (" (unfinished runs excluded: --finished-only)" if finished_only else
-                 " (unfinished runs are included in scores and flagged)") + ".\n")
+    root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
+    md.append("## Overview\n")
+    md.append(f"- **Runs found**: {len(records)} under `{root or '.'}`: {n_fin} finished, "
+              f"{len(records) - n_fin} unfinished"
+              + (f", {len(bad)} unreadable" if bad else "") + (f", {len(missing)} missing (expected by the sweep)"
+                                                                if missing else "")
+              + (" (unfinished runs excluded from scores: --finished-only)" if finished_only else
+                 " (unfinished runs are included in scores and flagged)") + ".")
+    if records:
+        md.append(f"- **Coverage**: {len({r.task for r in records})} tasks, {len({r.setting for r in records})} "
+                  f"settings, {len({r.method for r in records})} methods "
+                  f"({', '.join(_order_methods({r.method for r in records}))}), seeds "
+                  f"{', '.join(map(str, sorted({r.seed for r in records})))}.")
+        for setting in sorted({r.setting for r in records}):
+            rs = [r for r in records if r.setting == setting]
+            md.append(f"  - `{setting}`: {len({r.task for r in rs})} tasks × {len({r.method for r in rs})} methods, "
+                      f"{len(rs)} runs")
     wins = runs_df.dropna(subset=["window_lo"]) if "window_lo" in runs_df else runs_df.iloc[0:0]
     if not wins.empty:
-        md.append("Reporting windows used: " + "; ".join(
-            f"[{_fmt_num(lo)}, {_fmt_num(hi)}] ({src}) x{len(g)}"
-            for (lo, hi, src), g in wins.groupby(["window_lo", "window_hi", "window_source"])) + ".\n")
-    md.append("Run score = mean of the eval points inside the window (last point if none, flagged); per task: "
-              "mean over seeds, 95% Student-t CI over seeds; across tasks: mean of task means, 95% CI by "
-              + ("stratified bootstrap over seeds within tasks" if agg_ci == "bootstrap" else
-                 "t-interval over per-seed task averages") + "; IQM of all run scores alongside.\n")
+        md.append("- **Reporting windows**: " + "; ".join(
+            f"[{_fmt_num(lo)}, {_fmt_num(hi)}] steps ({src}, {len(g)} runs)"
+            for (lo, hi, src), g in wins.groupby(["window_lo", "window_hi", "window_source"])) + ".")
+    n_partial = int(sum(r.fallback for r in records))
+    md.append(f"- **Partial / missing**: {len(records) - n_fin} unfinished, {n_partial} scored from their last "
+              f"eval point (none inside the window), {len(bad)} unreadable, {len(missing)} missing; see "
+              "[Runs needing attention](#runs-needing-attention).")
+    err = rliable_error()
+    md.append("- **Statistics**: run score = mean of the eval points inside the window; per task: mean over seeds, "
+              "95% Student-t CI; across tasks: mean of task means and IQM, 95% CI by "
+              + ("rliable's stratified bootstrap (seeds resampled within each task)" if agg_ci == "bootstrap" else
+                 "a t-interval over per-seed task averages (IQM CIs: rliable's stratified bootstrap)")
+              + "; probability of improvement over the baseline with rliable.")
+    if err:
+        md.append(f"- **Warning**: rliable does not import (`{err}`): aggregates have point estimates only "
+                  "(no bootstrap CIs) and there is no probability of improvement.")
+    if fig_error:
+        md.append(f"- **Warning**: figures failed (`{fig_error}`); the tables are complete.")
+    if figs:
+        md.append("- **Figures**: " + ", ".join(f"[{p.stem}]({p.relative_to(out).as_posix()})" for p in figs) + ".")
+    md.append("- **Files**: " + ", ".join(f"`{Path(f).relative_to(out).as_posix()}`" for f in files
+                                         if Path(f).suffix != ".png") + ", `report.md`.\n")
     flagged = runs_df[(runs_df.get("flags", "").astype(str) != "")] if "flags" in runs_df else runs_df.iloc[0:0]
     md.append("## Runs needing attention\n")
-    md.append(markdown_table(flagged[[c for c in ("path", "status", "window_source", "n_points", "flags")
-                                      if c in flagged]]) if not flagged.empty else "All runs finished and scored "
-              "inside their window.\n")
+    if not flagged.empty:
+        shown = flagged.assign(run=[os.path.relpath(p, root) if root else p for p in flagged.path])
+        md.append((f"Paths relative to `{root}`.\n\n" if root else "")
+                  + markdown_table(shown[[c for c in ("run", "status", "last_step", "n_points", "flags")
+                                          if c in shown]], digits=0))
+    else:
+        md.append("All runs finished and scored inside their window.\n")
     md.append("\nAll runs with status and window: `runs.csv`.\n")
+
+    def figlinks(prefix: str, metric: str | None = None) -> None:
+        sel = [p for p in figs if p.name.startswith(prefix) and (metric is None or p.stem.endswith("_" + metric))]
+        for p in sel:
+            md.append(f"![{p.stem}]({p.relative_to(out).as_posix()})\n")
+
     md.append("## Aggregates over tasks\n")
     for m in dict.fromkeys(agg.metric):
         d = agg[agg.metric == m]
@@ -853,12 +1146,38 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                              for a, l, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
         table = piv.pivot(index="setting", columns="method", values="cell").reindex(
             columns=_order_methods(piv.method.unique())).fillna("").reset_index()
+        iqm_cells = [(f"{a:.{dg}f} [{l:.{dg}f}, {h:.{dg}f}]" if np.isfinite(l) else _pm(a, math.nan, dg))
+                     for a, l, h in zip(d["iqm"], d.iqm_lo, d.iqm_hi)]
+        itable = d.assign(cell=iqm_cells).pivot(index="setting", columns="method", values="cell").reindex(
+            columns=_order_methods(d.method.unique())).fillna("").reset_index()
         md.append(f"### {m}\n")
+        md.append("Mean over tasks [95% CI]:\n")
         md.append(markdown_table(table))
+        md.append("\nIQM [95% CI]:\n")
+        md.append(markdown_table(itable))
         md.append("\n")
+        figlinks("bars_", m)
+        figlinks("intervals_", m)
+        figlinks("sensitivity_", m)
+    if poi is not None and not poi.empty:
+        md.append("## Probability of improvement over the baseline (rliable)\n")
+        md.append("P(method > baseline) averaged over the tasks both ran (0.5 = no difference), 95% stratified "
+                  "bootstrap CI. `poi.csv`.\n")
+        for m in dict.fromkeys(poi.metric):
+            d = poi[poi.metric == m]
+            table = d.assign(cell=[f"{p:.2f} [{a:.2f}, {b:.2f}]" if np.isfinite(a) else f"{p:.2f}"
+                                   for p, a, b in zip(d.poi, d.poi_lo, d.poi_hi)]).pivot(
+                index="setting", columns="method", values="cell").reindex(
+                columns=_order_methods(d.method.unique())).fillna("").reset_index()
+            table.insert(1, "baseline", [", ".join(sorted(set(d[d.setting == s].baseline))) for s in table.setting])
+            md.append(f"### {m}\n")
+            md.append(markdown_table(table))
+            md.append("\n")
+            figlinks("poi_", m)
     if agg_gap is not None and not agg_gap.empty:
         md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
         md.append(markdown_table(agg_gap[["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi"]]))
+        figlinks("gap_")
     if ln is not None and not ln.empty:
         md.append("## LayerNorm table (tab:5.2ln): R, R' and the paper's\n")
         show = ln.assign(R=[_pm(a, b) for a, b in zip(ln.R, ln.R_ci)],
@@ -867,7 +1186,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                          paper_R_ln=[_pm(a, b) for a, b in zip(ln.paper_R_ln, ln.paper_R_ln_ci)])
         md.append(markdown_table(show[["setting", "task", "method", "R", "R_ln", "diff", "paper_R", "paper_R_ln",
                                        "paper_diff"]]))
-        md.append("\nLaTeX with \\cellcolor shading: `ln_table.tex`; heatmap: `figures/ln_heatmap_*.png`.\n")
+        md.append("\nLaTeX with \\cellcolor shading: `ln_table.tex`.\n")
+        figlinks("ln_heatmap_")
     if levels is not None and not levels.empty:
         md.append("## Task difficulty (tab:state_levels / tab:pixel_levels) vs the paper\n")
         md.append(markdown_table(levels))
@@ -886,14 +1206,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             md.append(f"### {m}, {s}\n")
             md.append(markdown_table(table))
             md.append("\n")
-    if figs:
-        md.append("## Figures\n")
-        for p in figs:
-            rel = p.relative_to(out)
-            md.append(f"![{p.stem}]({rel})\n")
-    md.append("\nFiles: runs.csv, per_task.csv, aggregate.csv, tables.tex" + (", ln_table.tex/csv" if not ln.empty else "")
-              + (", task_levels.csv" if not levels.empty else "") + (", update_time.csv" if not ut.empty else "")
-              + ", figures/*.png\n")
+            figlinks(f"curves_{_slug(s)}_", m)
     return "\n".join(md)
 
 
@@ -912,6 +1225,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--agg-ci", choices=("bootstrap", "seed-t"), default="bootstrap",
                    help="CI across tasks: stratified bootstrap (default) or t over per-seed task averages")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--baseline", default="sac",
+                   help="baseline of the probability of improvement (default sac; else the first method)")
+    p.add_argument("--poi-reps", type=int, default=500,
+                   help="bootstrap resamples of the probability of improvement (default 500; 0: no CI)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--finished-only", action="store_true", help="score only finished runs (others still listed)")
     p.add_argument("--sweep", help="a sweep name or file: list its runs missing under --root as 'missing'")
@@ -930,7 +1247,7 @@ def main_report(argv: list[str]) -> int:
             expected = [str(r.run_dir) for r in load_sweep(args.sweep).runs(args.root)]
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
-                           expected)
+                           expected, args.baseline, args.poi_reps)
     except (ValueError, OSError) as e:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
@@ -946,6 +1263,6 @@ if __name__ == "__main__":  # pragma: no cover
 
 __all__ = [
     "build_report", "main_report", "load_run", "find_run_dirs", "score_run", "window_for", "t_interval",
-    "stratified_bootstrap", "seed_t_aggregate", "per_task_table", "aggregate_table", "ln_table",
+    "rliable_aggregate", "rliable_poi", "score_matrix", "poi_table", "seed_t_aggregate", "per_task_table", "aggregate_table", "ln_table",
     "task_levels_table", "update_time_table", "RunRecord", "Report", "METRICS",
 ]
