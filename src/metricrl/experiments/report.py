@@ -7,10 +7,11 @@ Scoring (documented in docs/experiments.md):
   the budget, [0.95 * budget, budget]. No eval point inside -> the last eval point (flagged).
 * per task x setting x method: mean over seeds, 95% CI = Student-t interval over seeds
   (mean +- t_{0.975, n-1} * sd / sqrt(n), sd with ddof=1); one seed -> CI NaN (flagged).
-* across tasks (per setting x method): the mean over tasks of the per-task means; 95% CI by a stratified
-  bootstrap (seeds resampled with replacement within each task, percentile interval; the rliable
-  recipe) or, with ``--agg-ci seed-t``, a t-interval over seeds of the per-seed average over tasks.
-  IQM (interquartile mean of all run scores) with its stratified-bootstrap CI is reported alongside.
+* across tasks (per setting x method), with rliable: the mean over tasks of the per-task means and the IQM
+  of all run scores, 95% CIs by rliable's stratified bootstrap (``rly.get_interval_estimates``; seeds
+  resampled within each task, percentile interval) or, for the mean with ``--agg-ci seed-t``, a
+  t-interval over seeds of the per-seed average over tasks; and rliable's probability of improvement
+  over a baseline method. Without rliable: point estimates only, with a warning.
 """
 
 from __future__ import annotations
@@ -448,8 +449,8 @@ def task_levels_table(per_task: pd.DataFrame) -> pd.DataFrame:
                              n_methods=len(by_method), paper_avg=ref.get("avg", math.nan),
                              paper_max=ref.get("max", math.nan), paper_min=ref.get("min", math.nan),
                              paper_level=ref.get("level", "")))
-    out = pd.DataFrame(rows, columns=["obs", "task", "avg", "max", "min", "n_settings", "n_methods",
-                                      "paper_avg", "paper_max", "paper_min", "paper_level"])
+    out = pd.DataFrame(rows, columns=["obs", "task", "avg", "paper_avg", "max", "paper_max", "min", "paper_min",
+                                      "paper_level", "n_settings", "n_methods"])
     return out.sort_values(["obs", "paper_avg"], ascending=[True, False], na_position="last")
 
 
@@ -652,7 +653,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
     n = len(settings)
-    fig, axes = plt.subplots(1, n, figsize=(max(3.0, 2.6 * n), 3.2), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, n, figsize=(max(5.0, 2.6 * n), 3.2), squeeze=False, sharey=True)
     for ax, s in zip(axes[0], settings):
         ds = d[d.setting == s].set_index("method")
         xs = np.arange(len(methods))
@@ -668,9 +669,9 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
         ax.set_title(s.split("/", 1)[-1], fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel(metric)
-    fig.suptitle(f"{family}: {metric} aggregated over tasks (95% CI)", fontsize=9)
+    fig.suptitle(f"{family}: {metric}, mean over tasks (95% CI)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -794,9 +795,9 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
             ax.set_title(f"{name}, {s}", fontsize=8)
         axes[-1][0].set_xlabel(metric, fontsize=8)
         axes[-1][1].set_xlabel(metric, fontsize=8)
-    fig.suptitle(f"{family}: {metric} over tasks, 95% stratified-bootstrap CIs (rliable); black = point estimate",
+    fig.suptitle(f"{family}: {metric} over tasks\n(rliable 95% stratified-bootstrap CIs; black: point estimate)",
                  fontsize=9)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -809,7 +810,7 @@ def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], pa
     colors = _colors(_order_methods(set(methods) | set(d.baseline)))
     ncol = min(3, len(settings))
     nrow = math.ceil(len(settings) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 0.9 + (0.24 * len(methods) + 0.6) * nrow),
+    fig, axes = plt.subplots(nrow, ncol, figsize=(max(6.0, 3.3 * ncol), 0.9 + (0.24 * len(methods) + 0.6) * nrow),
                              squeeze=False, sharex=True, layout="constrained")
     for i, ax in enumerate(axes.flat):
         if i >= len(settings):
@@ -837,10 +838,9 @@ def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], pa
         ax.set_title(f"{s}", fontsize=8)
         if i >= len(settings) - ncol:
             ax.set_xlabel(f"P(method > {base})", fontsize=8)
-    fig.suptitle(f"{family}: probability of improvement on {metric} (rliable; dot: estimate, bar: 95% CI); "
-                 "0.5 = no difference",
-                 fontsize=9)
-    fig.savefig(path, dpi=110)
+    fig.suptitle(f"{family}: probability of improvement on {metric}\n(rliable; dot: estimate, bar: 95% CI; "
+                 "0.5 = no difference)", fontsize=9)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -1155,6 +1155,11 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append(markdown_table(table))
         md.append("\nIQM [95% CI]:\n")
         md.append(markdown_table(itable))
+        notes = d[d["flags"].fillna("").astype(str) != ""]
+        if not notes.empty:
+            md.append("\nNotes: " + "; ".join(f"{meth} on `{st}`: {fl}" for meth, st, fl in
+                                              zip(notes.method, notes.setting, notes["flags"]))
+                      + ".\n")
         md.append("\n")
         figlinks("bars_", m)
         figlinks("intervals_", m)
