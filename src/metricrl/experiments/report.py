@@ -701,7 +701,7 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             mci = [t_interval(v) for v in stats]
             mean = np.array([a for a, _, _ in mci])
             half = np.nan_to_num(np.array([b for _, b, _ in mci]))
-            ax.plot(steps, mean, color=colors[m], label=m, lw=1.2)
+            ax.plot(steps, mean, color=colors[m], label=m, lw=1.2, marker="o" if len(steps) <= 12 else None, ms=2.5)
             ax.fill_between(steps, mean - half, mean + half, color=colors[m], alpha=0.2, lw=0)
             drew = True
         ax.set_title(task, fontsize=8)
@@ -1002,7 +1002,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
 
     # markdown
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
-                                 window, agg_ci, bad, missing, finished_only, poi, fig_error, files))
+                                 window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs))
     return Report(records, per_task, agg, files)
 
 
@@ -1070,6 +1070,10 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
     return figs
 
 
+def _n(k: int, word: str) -> str:
+    return f"{k} {word}{'' if k == 1 else 's'}"
+
+
 def _common_root(paths: Sequence[str]) -> str:
     try:
         return os.path.commonpath([str(Path(p).parent) for p in paths]) if paths else ""
@@ -1078,11 +1082,16 @@ def _common_root(paths: Sequence[str]) -> str:
 
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
-              missing, finished_only, poi=None, fig_error="", files=()) -> str:
+              missing, finished_only, poi=None, fig_error="", files=(), dirs=()) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
     md.append("## Overview\n")
+    if not records:
+        absent = [str(d) for d in dirs if not Path(d).exists()]
+        md.append("- **No runs found**: no folder with a `config.yaml` under "
+                  + ", ".join(f"`{d}`" for d in dirs) + (f" (does not exist: {', '.join(absent)})" if absent else "")
+                  + ".")
     md.append(f"- **Runs found**: {len(records)} under `{root or '.'}`: {n_fin} finished, "
               f"{len(records) - n_fin} unfinished"
               + (f", {len(bad)} unreadable" if bad else "") + (f", {len(missing)} missing (expected by the sweep)"
@@ -1090,14 +1099,19 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
               + (" (unfinished runs excluded from scores: --finished-only)" if finished_only else
                  " (unfinished runs are included in scores and flagged)") + ".")
     if records:
-        md.append(f"- **Coverage**: {len({r.task for r in records})} tasks, {len({r.setting for r in records})} "
-                  f"settings, {len({r.method for r in records})} methods "
+        md.append(f"- **Coverage**: {_n(len({r.task for r in records}), 'task')}, "
+                  f"{_n(len({r.setting for r in records}), 'setting')}, {_n(len({r.method for r in records}), 'method')} "
                   f"({', '.join(_order_methods({r.method for r in records}))}), seeds "
                   f"{', '.join(map(str, sorted({r.seed for r in records})))}.")
         for setting in sorted({r.setting for r in records}):
             rs = [r for r in records if r.setting == setting]
-            md.append(f"  - `{setting}`: {len({r.task for r in rs})} tasks × {len({r.method for r in rs})} methods, "
-                      f"{len(rs)} runs")
+            md.append(f"  - `{setting}`: {_n(len({r.task for r in rs}), 'task')} × "
+                      f"{_n(len({r.method for r in rs}), 'method')}, {_n(len(rs), 'run')}")
+        split = sorted({r.method for r in records if "[" in r.method})
+        if split:
+            md.append("- **Methods split by agent fields** that differ between runs of one preset on the same task "
+                      "and setting (check this is intended, e.g. not code changed between seeds): "
+                      + ", ".join(f"`{m}`" for m in split) + ".")
     wins = runs_df.dropna(subset=["window_lo"]) if "window_lo" in runs_df else runs_df.iloc[0:0]
     if not wins.empty:
         md.append("- **Reporting windows**: " + "; ".join(
@@ -1257,6 +1271,9 @@ def main_report(argv: list[str]) -> int:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
     n_unf = sum(r.status != "finished" for r in rep.records)
+    if not rep.records:
+        print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}",
+              file=sys.stderr)
     print(f"report: {len(rep.records)} runs ({n_unf} unfinished) -> {args.out}/report.md "
           f"({len(rep.files)} files)")
     return 0
