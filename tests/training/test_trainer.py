@@ -204,3 +204,13 @@ def test_rerun_with_other_config_in_same_dir_is_refused(tmp_path):
 
     with pytest.raises(ConfigError, match="different configuration"):
         _run(tmp_path, "agent=sac", "task=cheetah/run", "noise_std=2.0")
+
+
+def test_rerunning_a_finished_run_does_nothing_and_more_steps_extend_it(tmp_path):
+    run = _run(tmp_path, "agent=sac", "task=cheetah/run")
+    mtime = (run / "eval.csv").stat().st_mtime_ns
+    _run(tmp_path, "agent=sac", "task=cheetah/run")
+    assert (run / "eval.csv").stat().st_mtime_ns == mtime
+    _run(tmp_path, "agent=sac", "task=cheetah/run", "steps=120")  # a larger budget continues the run
+    assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80", "120"]
+    assert json.loads((run / "summary.json").read_text())["step"] == 120

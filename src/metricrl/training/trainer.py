@@ -124,8 +124,18 @@ class Trainer:
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                 action_repeat=self.action_repeat, device=str(self.device))
         pixels = cfg.obs == "pixels"
+        # Short runs get a buffer no larger than their budget; a resumed run keeps its buffer's capacity
+        # (raising `steps` later then evicts the oldest transitions beyond the original budget).
+        capacity = min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))
+        manifest = self.ckpt_dir / "replay" / "manifest.json"
+        if manifest.exists() and (self.ckpt_dir / "state.pt").exists():
+            old = json.loads(manifest.read_text())["config"]["capacity"]
+            if old != capacity:
+                log.warning("resuming with the checkpoint's replay capacity %d (this budget would use %d)",
+                            old, capacity)
+                capacity = old
         self.buffer = ReplayBuffer(
-            capacity=min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size)), num_envs=cfg.num_envs,
+            capacity=capacity, num_envs=cfg.num_envs,
             obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
             frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
             min_episode_len=self.episode_len)
@@ -287,6 +297,12 @@ class Trainer:
         from tqdm import tqdm
 
         cfg = self.cfg
+        done = self.run_dir / "summary.json"
+        if done.exists():
+            prev = json.loads(done.read_text())
+            if prev.get("status") == "finished" and prev.get("step", 0) >= cfg.steps:
+                log.info("%s already finished at step %d; nothing to do", self.run_dir, prev["step"])
+                return self.run_dir
         self._build()
         self.recent_returns: list[float] = []
         self._sums: dict[str, torch.Tensor] = {}
