@@ -121,6 +121,11 @@ class Trainer:
                                         seed=cfg.seed + 20_000, num_envs=cfg.eval_episodes, split="eval", **ood)
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
+        per_episode = cfg.num_envs * self.episode_len
+        if self.eval_every % per_episode:
+            log.warning("evaluations happen at episode boundaries (every %d transitions with %d envs); "
+                        "eval_every=%d is rounded up to the next boundary", per_episode, cfg.num_envs,
+                        self.eval_every)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                 action_repeat=self.action_repeat, device=str(self.device))
         pixels = cfg.obs == "pixels"
