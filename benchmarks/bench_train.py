@@ -45,19 +45,22 @@ def main():
     p.add_argument("--steps", type=int, default=12_000)
     p.add_argument("--pixel-steps", type=int, default=3_000)
     p.add_argument("--no-pixel", action="store_true")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: the runner's default)")
     a = p.parse_args()
     print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         for agent in a.agents.split(","):
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
-                      f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}"]
+                      f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}",
+                      f"threads={a.threads}"]
             s, tps, ev, frac = run(common, Path(tmp) / agent)
             ref = REFERENCE.get(agent)
             print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f}",
                   flush=True)
         if not a.no_pixel:
             common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video",
-                      f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}"]
+                      f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}",
+                      f"threads={a.threads}"]
             s, tps, ev, frac = run(common, Path(tmp) / "pixel")
             print(f"{'sac':<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f}")
     print("eval s: one evaluation (10 ID episodes + DF; pixels also 10 OOD episodes + DF).")
