@@ -40,6 +40,7 @@ def test_video_compositing_and_advance(video_env):
     obs, info = env.reset()
     loc = info["bg_index"]
     locs = [loc]
+    prev = obs
     for t in range(14):        # more than N=10 steps: wraps
         obs, _, _, trunc, info = env.step(np.zeros(6))
         locs.append(info["bg_index"])

@@ -3,7 +3,7 @@ import importlib
 import pytest
 
 from metricrl.experiments import sweeps as sw
-from metricrl.experiments.sweeps import Sweep, SweepError, load_sweep, main_sweep, named_sweeps
+from metricrl.experiments.sweeps import SweepError, load_sweep, main_sweep, named_sweeps
 
 
 def test_task_lists():

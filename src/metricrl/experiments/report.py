@@ -719,7 +719,7 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     if not drew:
         plt.close(fig)
         return False
-    handles, labels = {}, {}
+    handles = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
