@@ -1156,12 +1156,12 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     for m in dict.fromkeys(agg.metric):
         d = agg[agg.metric == m]
         dg = 3 if m.startswith("df") else 1
-        piv = d.assign(cell=[(f"{a:.{dg}f} [{l:.{dg}f}, {h:.{dg}f}]" if np.isfinite(l) else _pm(a, math.nan, dg))
-                             for a, l, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
+        piv = d.assign(cell=[(f"{a:.{dg}f} [{lo:.{dg}f}, {h:.{dg}f}]" if np.isfinite(lo) else _pm(a, math.nan, dg))
+                             for a, lo, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
         table = piv.pivot(index="setting", columns="method", values="cell").reindex(
             columns=_order_methods(piv.method.unique())).fillna("").reset_index()
-        iqm_cells = [(f"{a:.{dg}f} [{l:.{dg}f}, {h:.{dg}f}]" if np.isfinite(l) else _pm(a, math.nan, dg))
-                     for a, l, h in zip(d["iqm"], d.iqm_lo, d.iqm_hi)]
+        iqm_cells = [(f"{a:.{dg}f} [{lo:.{dg}f}, {h:.{dg}f}]" if np.isfinite(lo) else _pm(a, math.nan, dg))
+                     for a, lo, h in zip(d["iqm"], d.iqm_lo, d.iqm_hi)]
         itable = d.assign(cell=iqm_cells).pivot(index="setting", columns="method", values="cell").reindex(
             columns=_order_methods(d.method.unique())).fillna("").reset_index()
         md.append(f"### {m}\n")
