@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2", agents="sac,simsr", out="demo_out")
+DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2,3", agents="sac,simsr", out="demo_out")
 
 
 def main(argv: list[str] | None = None) -> int:

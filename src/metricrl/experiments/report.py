@@ -37,7 +37,12 @@ PAPER_WINDOW = paper.REPORT_WINDOW
 CI_LEVEL = 0.95
 
 
+# Possible values: DMC episode returns lie in [0, 1000]; DF = (neg - pos)/(neg + pos) in [-1, 1].
+_METRIC_RANGE = {"return": (0.0, 1000.0), "df": (-1.0, 1.0)}
+
+
 # ----------------------------------------------------------------------------- statistics
+
 def t_interval(values: Iterable[float], level: float = CI_LEVEL) -> tuple[float, float, int]:
     """(mean, half-width, n) of the Student-t interval; half-width NaN with fewer than 2 values."""
     from scipy import stats
@@ -702,7 +707,10 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             mean = np.array([a for a, _, _ in mci])
             half = np.nan_to_num(np.array([b for _, b, _ in mci]))
             ax.plot(steps, mean, color=colors[m], label=m, lw=1.2, marker="o" if len(steps) <= 12 else None, ms=2.5)
-            ax.fill_between(steps, mean - half, mean + half, color=colors[m], alpha=0.2, lw=0)
+            lo, hi = _METRIC_RANGE.get(metric.split("_")[0], (-np.inf, np.inf))
+            # a t-band over few seeds can be wide: clip it to the metric's possible range
+            ax.fill_between(steps, np.clip(mean - half, lo, hi), np.clip(mean + half, lo, hi), color=colors[m],
+                            alpha=0.2, lw=0)
             drew = True
         ax.set_title(task, fontsize=8)
         ax.tick_params(labelsize=6)
