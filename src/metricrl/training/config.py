@@ -267,11 +267,11 @@ def env_settings(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def to_dict(cfg: TrainConfig, spec=None) -> dict[str, Any]:
+    """The config as plain data; with `spec`, `agent` holds the preset name and every resolved spec field."""
     d = dataclasses.asdict(cfg)
     if spec is not None:
-        d["agent"] = {"name": cfg.agent["name"], **dataclasses.asdict(spec)}
-        d["agent"].pop("name", None)
-        d["agent"] = {"name": cfg.agent["name"], **d["agent"]}
+        fields_ = {k: v for k, v in dataclasses.asdict(spec).items() if k != "name"}
+        d["agent"] = {"name": cfg.agent["name"], **fields_}
     return d
 
 
