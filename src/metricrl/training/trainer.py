@@ -308,7 +308,10 @@ class Trainer:
             if prev.get("status") == "finished" and prev.get("step", 0) >= cfg.steps:
                 log.info("%s already finished at step %d; nothing to do", self.run_dir, prev["step"])
                 return self.run_dir
-        self._build()
+        try:
+            self._build()
+        except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible spec, ...: say what
+            raise ConfigError(str(e)) from e
         self.recent_returns: list[float] = []
         self._sums: dict[str, torch.Tensor] = {}
         self._count = 0
