@@ -19,9 +19,21 @@ if [ "$need_gl" = 1 ]; then
   fi
 fi
 
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
+  || { echo "[setup] metricrl needs Python >= 3.11 (found $("$PY" --version 2>&1)); set PYTHON=python3.11" >&2; exit 1; }
 if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating .venv"
-  "$PY" -m venv .venv
+  if ! "$PY" -m venv .venv 2>/dev/null; then
+    rm -rf .venv
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+      echo "[setup] installing python3-venv"
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv >/dev/null
+      "$PY" -m venv .venv
+    else
+      echo "[setup] cannot create a virtual environment: install python3-venv (apt-get install python3-venv)" >&2
+      exit 1
+    fi
+  fi
 fi
 stamp=.venv/.metricrl-installed
 if [ ! -f "$stamp" ] || [ requirements/lock.txt -nt "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
