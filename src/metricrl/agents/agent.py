@@ -76,13 +76,19 @@ class _AdamStep:
                 p.grad = None
             live = [p for p, k in zip(self.params, key) if k]
             st = [self.opt.state[p] for p in live]
+            # each parameter keeps its own 0-dim step tensor, but as a view of one buffer, so that the step
+            # count is one add_ (CPU has no fast _foreach_add_: one scalar add with its scalar-to-tensor
+            # conversion per parameter); same values, and opt.step() still increments each view once
+            buf = torch.stack([x["step"] for x in st])
+            for i, x in enumerate(st):
+                x["step"] = buf[i]
             self._cache = (key, live, [x["exp_avg"] for x in st], [x["exp_avg_sq"] for x in st],
-                           [x["step"] for x in st], all(key))
+                           [x["step"] for x in st], all(key), buf)
             return
-        _, live, m, v, steps, full = c
+        _, live, m, v, steps, full, buf = c
         g = self.opt.param_groups[0]
         assert not g["amsgrad"] and not g["maximize"] and not g["decoupled_weight_decay"]
-        torch._foreach_add_(steps, 1)
+        buf.add_(1)
         torch._fused_adam_(live, list(grads) if full else [x for x in grads if x is not None], m, v, [], steps,
                            amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
                            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
@@ -347,18 +353,20 @@ class Agent:
 
     def _critic_loss(self, h_next, zbar_next, z, action, reward):
         s = self.spec
-        with torch.no_grad():
-            _, a_next, logp_next = self.actor.sample(self.actor.head(h_next))
+        # inference mode (no autograd bookkeeping at all): target_q only enters q - target_q, which saves nothing
+        with torch.inference_mode():
+            a_next, logp_next = self.actor.sample_pi(self.actor.head(h_next))
             q_next = self.critic_target(zbar_next, a_next).min(0).values
             target_q = reward + s.discount * (q_next - self.log_alpha.exp() * logp_next)
         q = self.critic(z, action)
         critic_loss = (q - target_q).pow(2).mean(1).sum()     # MSE(Q1, y) + MSE(Q2, y)
-        return critic_loss, {"critic/loss": critic_loss.detach(), "critic/q1": q[0].detach().mean(),
-                             "critic/q2": q[1].detach().mean(), "critic/target_q": target_q.mean()}
+        q1, q2 = q.detach().mean(1).unbind()                   # one reduction (same values as q[i].mean())
+        return critic_loss, {"critic/loss": critic_loss.detach(), "critic/q1": q1, "critic/q2": q2,
+                             "critic/target_q": target_q.mean()}
 
     def _actor_loss(self, h, z):
         feat = self._actor_features(h)
-        _, pi, logp = self.actor.sample(feat)
+        pi, logp = self.actor.sample_pi(feat)
         q_pi = self.critic(z.detach(), pi).min(0).values
         alpha = self.log_alpha.exp()
         actor_loss = (alpha.detach() * logp - q_pi).mean()

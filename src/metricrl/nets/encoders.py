@@ -27,6 +27,47 @@ def max_norm(z: torch.Tensor, p: float, radius: float) -> torch.Tensor:
     return z / torch.clamp(norm / radius, min=1.0)
 
 
+class FastSequential(nn.Sequential):
+    """nn.Sequential of Linear / ReLU / LeakyReLU / LayerNorm (or nested FastSequential) layers whose forward
+    calls the layers' functional ops directly, skipping each layer's ``Module.__call__`` (≈ 2 µs of Python per
+    layer and call). Same ops on the same parameters, so the same values and state_dict keys; forward hooks
+    registered on the individual layers are not run. Do not append layers after construction."""
+
+    def __init__(self, *layers: nn.Module):
+        super().__init__(*layers)
+        plan = []
+        for m in self:
+            if type(m) is nn.Linear:
+                plan.append((0, m))
+            elif type(m) is nn.ReLU:
+                plan.append((1, m))
+            elif type(m) is nn.LeakyReLU:
+                plan.append((2, m))
+            elif type(m) is nn.LayerNorm:
+                plan.append((3, m))
+            elif type(m) is FastSequential:
+                plan.append((4, m))
+            else:
+                plan.append((5, m))
+        self._plan = plan
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for kind, m in self._plan:
+            if kind == 0:
+                x = F.linear(x, m.weight, m.bias)
+            elif kind == 1:
+                x = F.relu(x, m.inplace)
+            elif kind == 2:
+                x = F.leaky_relu(x, m.negative_slope, m.inplace)
+            elif kind == 3:
+                x = F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
+            elif kind == 4:
+                x = m.forward(x)
+            else:
+                x = m(x)
+        return x
+
+
 def parse_post(post: str) -> tuple[str, ...]:
     """'none' | 'layer_norm' | 'l2_norm' | 'l2_norm+layer_norm' | '...+max_norm' -> tuple of tokens (in order)."""
     if post in ("", "none"):
@@ -99,9 +140,9 @@ class StateEncoder(nn.Module):
         super().__init__()
         self.obs_dim, self.feature_dim = obs_dim, feature_dim
         self._post_args = (post, max_norm_p, max_norm_radius)
-        self.trunk = nn.Sequential(
-            nn.Linear(obs_dim, width), nn.LeakyReLU(0.01),
-            nn.Linear(width, width), nn.LeakyReLU(0.01),
+        self.trunk = FastSequential(
+            nn.Linear(obs_dim, width), nn.LeakyReLU(0.01, inplace=True),
+            nn.Linear(width, width), nn.LeakyReLU(0.01, inplace=True),
             nn.Linear(width, feature_dim),
         )
         self.head = PostProcess(feature_dim, *self._post_args)
@@ -125,7 +166,7 @@ class _PixelTrunk(nn.Module):
         # channels_last: markedly faster conv backward on CPU (oneDNN); values and flatten order unchanged
         h = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
-            h = torch.relu(conv(h))
+            h = torch.relu_(conv(h))        # in-place: conv backward needs its input, not its output
         return h.flatten(1)
 
 
@@ -174,5 +215,5 @@ def make_encoder(obs_shape: tuple[int, ...], feature_dim: int, post: str, max_no
     raise ValueError(f"obs_shape must be (n,) for state or (C, H, W) for pixels, got {obs_shape}")
 
 
-__all__ = ["PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init", "make_encoder", "max_norm",
-           "parse_post", "weight_init"]
+__all__ = ["FastSequential", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init", "make_encoder",
+           "max_norm", "parse_post", "weight_init"]

@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from metricrl.nets.encoders import max_norm
+from metricrl.nets.encoders import FastSequential, max_norm
 
 
 class Prediction(NamedTuple):
@@ -17,7 +17,7 @@ class Prediction(NamedTuple):
 
 
 def _trunk(in_dim: int, hidden: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU())
+    return FastSequential(nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(inplace=True))
 
 
 class TransitionModel(nn.Module):
@@ -116,7 +116,7 @@ class RewardDecoder(nn.Module):
 
     def __init__(self, in_dim: int, hidden_dim: int = 512):
         super().__init__()
-        self.net = nn.Sequential(_trunk(in_dim, hidden_dim), nn.Linear(hidden_dim, 1))
+        self.net = FastSequential(_trunk(in_dim, hidden_dim), nn.Linear(hidden_dim, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).squeeze(-1)
@@ -127,7 +127,7 @@ class StateRewardVarianceDecoder(nn.Module):
 
     def __init__(self, feature_dim: int, hidden_dim: int = 512, sigma_min: float = 1e-4, sigma_max: float = 1.0):
         super().__init__()
-        self.net = nn.Sequential(_trunk(feature_dim, hidden_dim), nn.Linear(hidden_dim, 2))
+        self.net = FastSequential(_trunk(feature_dim, hidden_dim), nn.Linear(hidden_dim, 2))
         self.sigma_min, self.sigma_max = sigma_min, sigma_max
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

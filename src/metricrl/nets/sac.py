@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from metricrl.nets.encoders import weight_init
+from metricrl.nets.encoders import FastSequential, weight_init
 
 
 class Actor(nn.Module):
@@ -20,9 +20,9 @@ class Actor(nn.Module):
                  log_std_min: float = -10.0, log_std_max: float = 2.0):
         super().__init__()
         self.head = head
-        self.mlp = nn.Sequential(
-            nn.Linear(feature_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+        self.mlp = FastSequential(
+            nn.Linear(feature_dim, hidden_dim), nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
             nn.Linear(hidden_dim, 2 * action_dim),
         )
         self.mlp.apply(weight_init)
@@ -36,11 +36,19 @@ class Actor(nn.Module):
 
     def sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> (tanh(mu), squashed sample pi, log_pi (B,))."""
+        mu, pi, log_pi = self._sample(feat)
+        return torch.tanh(mu), pi, log_pi
+
+    def sample_pi(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (pi, log_pi): :meth:`sample` without the unused tanh(mu) (same values, same RNG draw)."""
+        return self._sample(feat)[1:]
+
+    def _sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         mu, log_std = self.dist(feat)
         eps = torch.randn_like(mu)
         pi = mu + eps * log_std.exp()
         log_pi = (-0.5 * eps.pow(2) - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * self.action_dim
-        mu, pi = torch.tanh(mu), torch.tanh(pi)
+        pi = torch.tanh(pi)
         log_pi = log_pi - torch.log(torch.relu(1.0 - pi.pow(2)) + 1e-6).sum(-1)
         return mu, pi, log_pi
 
@@ -72,7 +80,8 @@ class TwinQ(nn.Module):
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         x = torch.cat([z, a], dim=-1)
-        h = torch.relu(torch.addmm(self.b1, x, self.w1))                     # (B, n*H)
+        # in-place ReLUs: addmm / baddbmm backward needs their inputs, not their outputs (same values)
+        h = torch.relu_(torch.addmm(self.b1, x, self.w1))                    # (B, n*H)
         h = h.view(x.shape[0], self.n, self.hidden_dim).transpose(0, 1)     # (n, B, H)
-        h = torch.relu(torch.baddbmm(self.b2, h, self.w2))
+        h = torch.relu_(torch.baddbmm(self.b2, h, self.w2))
         return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)               # (n, B)
