@@ -25,6 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.variable import Variable
 
 from metricrl.agents.spec import MethodSpec
 from metricrl.metrics.distances import metric_bound
@@ -92,6 +93,13 @@ class _AdamStep:
         torch._fused_adam_(live, list(grads) if full else [x for x in grads if x is not None], m, v, [], steps,
                            amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
                            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
+
+
+def _grad(loss: torch.Tensor, inputs: tuple, allow_unused: bool = False, retain_graph: bool = False):
+    """``torch.autograd.grad(loss, inputs, ...)`` for a scalar loss without its Python argument handling: the same
+    engine call with the same ones_like seed gradient (same values); ``inputs`` must be a tuple."""
+    return Variable._execution_engine.run_backward((loss,), (torch.ones_like(loss),), retain_graph, False, inputs,
+                                                   allow_unused, False)
 
 
 class Agent:
@@ -193,9 +201,10 @@ class Agent:
             self.optimizers["decoder"] = _adam(self._model_params, s.decoder_lr, weight_decay=s.decoder_weight_decay)
 
         self._step = {k: _AdamStep(o) for k, o in self.optimizers.items()}
-        self._crit_all = self._enc_params + self._q_params
-        self._latent_all = self._enc_params + self._model_params
-        self._actor_all = self._actor_params + [self.log_alpha]
+        self._crit_all = tuple(self._enc_params + self._q_params)
+        self._latent_all = tuple(self._enc_params + self._model_params)
+        self._actor_all = tuple(self._actor_params + [self.log_alpha])
+        self._iso_all = self._crit_all + tuple(self._branch_params + self._model_params)
 
         # soft-update lists
         self._soft = [(list(self.critic_target.parameters()), self._q_params, s.critic_tau),
@@ -413,21 +422,20 @@ class Agent:
         crit_params = self._crit_all
         step_ = self._step
         if not s.has_latent_losses:
-            step_["critic"](torch.autograd.grad(critic_loss, crit_params))
+            step_["critic"](_grad(critic_loss, crit_params))
         elif s.isolated:
             bz, bz_next, bzbar, bzbar_next = self._branch_inputs(obs, next_obs, z, z_next, zbar, zbar_next)
             latent, lt = self._latent_losses(bz, bz_next, bzbar, bzbar_next, action, reward)
             terms.update(lt)
             nc, nb = len(crit_params), len(self._branch_params)
-            g = torch.autograd.grad(critic_loss + latent, crit_params + self._branch_params + self._model_params,
-                                    allow_unused=True)
+            g = _grad(critic_loss + latent, self._iso_all, allow_unused=True)
             step_["critic"](g[:nc])
             step_["metric"](g[nc:nc + nb])
             if "decoder" in step_:
                 step_["decoder"](g[nc + nb:])
         elif s.sequential_update:
             # the reference's order: critic step, then fresh phi(x), phi(x') for the latent losses
-            step_["critic"](torch.autograd.grad(critic_loss, crit_params))
+            step_["critic"](_grad(critic_loss, crit_params))
             z = self.encoder(obs)
             z_next = None
             if s.zp:
@@ -435,12 +443,12 @@ class Agent:
                     z_next = self.encoder(next_obs)
             latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
             terms.update(lt)
-            self._latent_step(torch.autograd.grad(latent, self._latent_all, allow_unused=True))
+            self._latent_step(_grad(latent, self._latent_all, allow_unused=True))
         else:
             latent, lt = self._latent_losses(z, z_next, zbar, zbar_next, action, reward)
             terms.update(lt)
-            g_critic = torch.autograd.grad(critic_loss, crit_params, retain_graph=True)
-            g_latent = torch.autograd.grad(latent, self._latent_all, allow_unused=True)
+            g_critic = _grad(critic_loss, crit_params, retain_graph=True)
+            g_latent = _grad(latent, self._latent_all, allow_unused=True)
             step_["critic"](g_critic)
             self._latent_step(g_latent)
 
@@ -451,7 +459,7 @@ class Agent:
                     h = self.encoder.trunk(obs)
                     z = self.encoder.head(h)
             actor_loss, alpha_loss, logp = self._actor_loss(h, z)
-            g = torch.autograd.grad(actor_loss + alpha_loss, self._actor_all, allow_unused=True)
+            g = _grad(actor_loss + alpha_loss, self._actor_all, allow_unused=True)
             step_["actor"](g[:-1])
             step_["alpha"](g[-1:])
             terms.update({"actor/loss": actor_loss.detach(), "actor/entropy": -logp.detach().mean(),
