@@ -96,10 +96,10 @@ class _AdamStep:
 
 
 def _grad(loss: torch.Tensor, inputs: tuple, allow_unused: bool = False, retain_graph: bool = False):
-    """``torch.autograd.grad(loss, inputs, ...)`` for a scalar loss without its Python argument handling: the same
-    engine call with the same ones_like seed gradient (same values); ``inputs`` must be a tuple."""
-    return Variable._execution_engine.run_backward((loss,), (torch.ones_like(loss),), retain_graph, False, inputs,
-                                                   allow_unused, False)
+    """``torch.autograd.grad(loss, inputs, ...)`` for a scalar loss without its Python argument handling:
+    the same engine call with the same ones_like seed gradient (same values); ``inputs`` must be a tuple."""
+    return Variable._execution_engine.run_backward((loss,), (torch.ones_like(loss),), retain_graph, False,
+                                                   inputs, allow_unused, False)
 
 
 class Agent:

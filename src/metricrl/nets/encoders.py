@@ -215,5 +215,5 @@ def make_encoder(obs_shape: tuple[int, ...], feature_dim: int, post: str, max_no
     raise ValueError(f"obs_shape must be (n,) for state or (C, H, W) for pixels, got {obs_shape}")
 
 
-__all__ = ["FastSequential", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init", "make_encoder",
-           "max_norm", "parse_post", "weight_init"]
+__all__ = ["FastSequential", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init",
+           "make_encoder", "max_norm", "parse_post", "weight_init"]
