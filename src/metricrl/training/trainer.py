@@ -259,7 +259,6 @@ class Trainer:
         self.eval_log.append(row)
         self.counters.last_eval_step = self.counters.step
         self.sinks.log({f"eval/{k}": v for k, v in row.items() if k != "step"}, self.counters.step)
-        self._last_eval = row
         return row
 
     # ------------------------------------------------------------------ main loop
