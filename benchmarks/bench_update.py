@@ -45,12 +45,13 @@ def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool):
     return agent, [_batch(pixel, batch_size, 6, g) for _ in range(2)]
 
 
-def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, sequential: bool) -> dict:
+def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, sequential: bool,
+                 warm: int | None = None) -> dict:
     """Round-robin over presets (so that load from other processes hits all of them alike); per preset the
-    median over rounds of the mean time of ``iters`` consecutive updates."""
+    median over rounds of the mean time of ``iters`` consecutive updates, after ``warm`` untimed updates."""
     agents = {n: make_bench_agent(n, pixel, batch_size, sequential) for n in names}
     for agent, batches in agents.values():                 # warm-up
-        for i in range(1 if pixel else 10):
+        for i in range(warm if warm is not None else 1 if pixel else 10):
             agent.update(batches[i % 2])
     times = {n: [] for n in names}
     for _ in range(rounds):
@@ -75,18 +76,24 @@ def main(argv=None):
     ap.add_argument("--fused", action="store_true",
                     help="sequential_update=False (opt-in fused update; default: the reference order)")
     ap.add_argument("--presets", nargs="*", default=list(BENCHMARKED))
+    ap.add_argument("--warm", type=int, default=None,
+                    help="untimed updates per preset before timing (default 10 state, 1 pixel); ~1000 shows the "
+                         "steady state of a run, where Adam moments reach the denormal range")
+    ap.add_argument("--no-flush-denormal", action="store_true",
+                    help="keep float32 denormals (the runner flushes them: flush_denormal=true)")
     args = ap.parse_args(argv)
+    torch.set_flush_denormal(not args.no_flush_denormal)  # before the first parallel op, like the runner
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
-          f"sequential_update={not args.fused}")
+          f"sequential_update={not args.fused}, flush_denormal={not args.no_flush_denormal}")
     for mode in ("state", "pixel"):
         if (mode == "pixel" and args.no_pixel) or (mode == "state" and args.no_state):
             continue
         pixel = mode == "pixel"
         iters = args.pixel_iters if pixel else args.state_iters
         rounds = args.pixel_rounds if pixel else args.state_rounds
-        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused)
+        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm)
         sac = res.get("sac")
         print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size})")
         hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"

@@ -24,7 +24,7 @@ DEVICES = ("auto", "cpu", "cuda")
 # Keys that may differ between the original command and a resume of the same run directory.
 RUNTIME_KEYS = frozenset(
     {"steps", "out", "device", "threads", "quiet", "tensorboard", "wandb", "wandb_project",
-     "checkpoint_minutes", "log_every", "progress"}
+     "checkpoint_minutes", "log_every", "progress", "flush_denormal"}
 )
 
 
@@ -68,6 +68,9 @@ class TrainConfig:
     out: str | None = None
     device: str = "auto"
     threads: int = 0  # 0: auto
+    # FTZ/DAZ: Adam's first moment of ReLU weights that see zero gradients decays into the float32 denormal
+    # range after ~800 updates, which makes the CPU Adam step ~8x slower; flushing changes only values < 1.2e-38
+    flush_denormal: bool = True
     checkpoint_minutes: float = 30.0
     log_every: int = 5000  # transitions between train.csv rows
     quiet: bool = False

@@ -12,6 +12,8 @@ import math
 import os
 import queue
 import threading
+
+import torch
 from pathlib import Path
 
 log = logging.getLogger("metricrl")
@@ -155,3 +157,59 @@ class Sinks:
                 s.close()
             except Exception:
                 pass
+
+
+class LossWindow:
+    """Running sums of the update's loss terms over one train.csv row, kept on the device.
+
+    One stacked add per update instead of one add and one ``isfinite`` per term (the update returns 8-20
+    scalars; on CPU each tiny op costs a few microseconds). Updates that return different term sets (an
+    actor step every second update) are summed in separate groups, so every term is averaged over the
+    updates that produced it. A NaN or inf in any term makes its sum non-finite, which :meth:`finite`
+    checks with one host sync.
+    """
+
+    def __init__(self):
+        self.groups: dict[tuple[str, ...], list] = {}  # term names -> [sums (stacked), count]
+
+    def add(self, terms: dict) -> None:
+        keys = tuple(terms)
+        vals = torch.stack(tuple(terms.values()))
+        g = self.groups.get(keys)
+        if g is None:
+            self.groups[keys] = [vals, 1]
+        else:
+            g[0] += vals
+            g[1] += 1
+
+    @property
+    def count(self) -> int:
+        return sum(c for _, c in self.groups.values())
+
+    def finite(self) -> bool:
+        return all(bool(torch.isfinite(s).all()) for s, _ in self.groups.values())
+
+    def nonfinite_terms(self) -> list[str]:
+        bad = set()
+        for keys, (s, _) in self.groups.items():
+            bad.update(k for k, ok in zip(keys, torch.isfinite(s).tolist()) if not ok)
+        return sorted(bad)
+
+    def means(self) -> dict[str, float]:
+        """Per-term means (one host sync per group)."""
+        sums: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        for keys, (s, c) in self.groups.items():
+            for k, v in zip(keys, s.tolist()):
+                sums[k] = sums.get(k, 0.0) + v
+                counts[k] = counts.get(k, 0) + c
+        return {k: sums[k] / counts[k] for k in sums}
+
+    def clear(self) -> None:
+        self.groups = {}
+
+    def state_dict(self) -> list:
+        return [(list(k), s.detach().cpu(), c) for k, (s, c) in self.groups.items()]
+
+    def load_state_dict(self, state, device) -> None:
+        self.groups = {tuple(k): [s.to(device), c] for k, s, c in state}

@@ -26,7 +26,7 @@ from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, load_yaml, resolve_agent_spec,
     save_yaml, to_dict,
 )
-from metricrl.training.logging import CsvLog, Sinks
+from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
 log = logging.getLogger("metricrl")
 
@@ -102,6 +102,8 @@ class Trainer:
         from metricrl.training.replay import ReplayBuffer
 
         cfg = self.cfg
+        # before any parallel op of this process starts torch's worker threads: they inherit the FP mode
+        torch.set_flush_denormal(cfg.flush_denormal)
         torch.set_num_threads(cfg.threads or default_threads())
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
@@ -165,7 +167,7 @@ class Trainer:
             "eval_ood": self.eval_ood.get_state() if self.eval_ood is not None else None,
             "train_episode_returns": list(self.recent_returns),
             "buffer": self.buffer.state_dict(),
-            "train_window": ({k: v.detach().cpu() for k, v in self._sums.items()}, self._count),
+            "train_window": self.window.state_dict(),
         }
 
     def save_checkpoint(self) -> None:
@@ -196,8 +198,7 @@ class Trainer:
         self.buffer.load(self.ckpt_dir / "replay")
         self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
-        sums, self._count = state["train_window"]
-        self._sums = {k: v.to(self.device) for k, v in sums.items()}
+        self.window.load_state_dict(state["train_window"], self.device)
         # Rows written after the checkpoint are produced again: drop them so none is duplicated.
         self.eval_log.truncate(self.counters.eval_rows)
         self.train_log.truncate(self.counters.train_rows)
@@ -277,9 +278,10 @@ class Trainer:
         c.update_acc -= n
         return n
 
-    def _log_train(self, sums: dict, count: int, finite: torch.Tensor, t_window: float, steps_window: int):
-        if count and not bool(finite):
-            bad = [k for k, v in sums.items() if not torch.isfinite(v)]
+    def _log_train(self, t_window: float, steps_window: int):
+        w = self.window
+        if w.groups and not w.finite():
+            bad = w.nonfinite_terms()
             raise DivergenceError(
                 f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
                 f"the last checkpoint in {self.ckpt_dir} is from before the divergence. Lower the learning "
@@ -288,9 +290,8 @@ class Trainer:
                "steps_per_s": steps_window / max(t_window, 1e-9)}
         if self.recent_returns:
             row["episode_return"] = float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
-        if count:
-            vals = torch.stack(list(sums.values())).div_(count).tolist()  # one host sync per row
-            row.update(dict(zip(sums.keys(), vals)))
+        row.update(w.means())  # one host sync per row
+        w.clear()
         if self.train_log.columns is not None:
             row = {k: row.get(k) for k in self.train_log.columns}
         self.train_log.append(row)
@@ -312,8 +313,7 @@ class Trainer:
         except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible spec, ...: say what
             raise ConfigError(str(e)) from e
         self.recent_returns: list[float] = []
-        self._sums: dict[str, torch.Tensor] = {}
-        self._count = 0
+        self.window = LossWindow()  # partial train.csv row (restored on resume)
         resumed = self._try_resume()
         self._write_summary("running")
         self._t0 = time.time()
@@ -329,8 +329,6 @@ class Trainer:
             obs, info = self.env.reset()
             first = True
             ep_return = np.zeros(cfg.num_envs)
-            sums, count = self._sums, self._count  # partial train.csv window (restored on resume)
-            finite = torch.ones((), dtype=torch.bool, device=self.device)
             next_log = (c.step // cfg.log_every + 1) * cfg.log_every
             t_window, steps_window = time.time(), 0
             while c.step < cfg.steps:
@@ -351,24 +349,17 @@ class Trainer:
                     n = 0
                 for _ in range(n):
                     b = self.buffer.sample_torch(cfg.batch_size, self.rng, self.device)
-                    terms = self.agent.update(Batch(b["obs"], b["action"], b["reward"], b["next_obs"]))
-                    for k, v in terms.items():
-                        sums[k] = sums[k] + v if k in sums else v.clone()
-                        finite &= torch.isfinite(v)
-                    count += 1
-                self._count = count
+                    self.window.add(self.agent.update(Batch(b["obs"], b["action"], b["reward"], b["next_obs"])))
                 obs = next_obs
                 if c.step >= next_log:
-                    self._log_train(sums, count, finite, time.time() - t_window, steps_window)
-                    sums, count = {}, 0
-                    self._sums, self._count = sums, 0
+                    self._log_train(time.time() - t_window, steps_window)
                     t_window, steps_window = time.time(), 0
                     next_log += cfg.log_every
                 if not (np.any(truncated) or np.any(terminated)):
                     continue
                 # ---- episode boundary: every env truncates together
-                if count and not bool(finite):
-                    self._log_train(sums, count, finite, 1.0, 0)
+                if self.window.groups and not self.window.finite():
+                    self._log_train(1.0, 0)  # raises DivergenceError before any checkpoint
                 c.episodes += cfg.num_envs
                 self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
                 ep_return[:] = 0
@@ -391,8 +382,8 @@ class Trainer:
                     self.save_checkpoint()
                 obs, info = self.env.reset()
                 first = True
-            if count:
-                self._log_train(sums, count, finite, time.time() - t_window, steps_window)
+            if self.window.groups:
+                self._log_train(time.time() - t_window, steps_window)
             if c.last_eval_step != c.step:  # the budget ended mid-episode
                 self.evaluate()
             self.save_checkpoint()
