@@ -30,7 +30,7 @@ from torch.autograd.variable import Variable
 from metricrl.agents.spec import MethodSpec
 from metricrl.metrics.distances import metric_bound
 from metricrl.metrics.metric_loss import MetricConfig, metric_loss, sample_permutation
-from metricrl.nets.encoders import make_encoder
+from metricrl.nets.encoders import make_encoder, pixels_to_float
 from metricrl.nets.models import RewardDecoder, StateRewardVarianceDecoder, make_transition_model
 from metricrl.nets.sac import Actor, TwinQ
 
@@ -225,7 +225,9 @@ class Agent:
 
     def _obs(self, x) -> torch.Tensor:
         t = torch.as_tensor(x, device=self.device)
-        return t if self.pixel else (t if t.dtype == torch.float32 else t.float())
+        if self.pixel:  # scaled once here, not in each of the update's 4-6 encoder passes
+            return pixels_to_float(t) if t.dtype == torch.uint8 else t
+        return t if t.dtype == torch.float32 else t.float()
 
     def _actor_features(self, h: torch.Tensor) -> torch.Tensor:
         if self.encoder.actor_detach == "before_head":        # pixel: actor's own fc+LN train on the actor loss

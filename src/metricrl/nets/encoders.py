@@ -155,6 +155,14 @@ class StateEncoder(nn.Module):
         return PostProcess(self.feature_dim, *self._post_args)
 
 
+def pixels_to_float(x: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, C, H, W) in 0..255 -> float32 / 255 in channels_last (the encoder's input scaling, §4.1).
+
+    The layout change runs on uint8 (4x fewer bytes) and the division in place: one third of the memory
+    traffic of ``(x.float() / 255).contiguous(channels_last)``, with the same values."""
+    return x.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+
+
 class _PixelTrunk(nn.Module):
     def __init__(self, in_channels: int, num_filters: int, num_layers: int):
         super().__init__()
@@ -163,15 +171,19 @@ class _PixelTrunk(nn.Module):
         self.convs = nn.ModuleList(convs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # channels_last: markedly faster conv backward on CPU (oneDNN); values and flatten order unchanged
-        h = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        # uint8 pixels, or floats already scaled by pixels_to_float (the agent converts a batch once per update)
+        # channels_last: markedly faster conv backward on CPU (oneDNN), same conv values
+        h = pixels_to_float(x) if x.dtype == torch.uint8 else x.contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             h = torch.relu_(conv(h))        # in-place: conv backward needs its input, not its output
-        return h.flatten(1)
+        # flattened in (H, W, C) order, a view of the channels_last output (the reference's (C, H, W) order
+        # costs a copy each way): the fc layer sees a fixed permutation of its inputs, an equivalent model
+        # under its orthogonal initialisation
+        return h.permute(0, 2, 3, 1).flatten(1)
 
 
 class PixelEncoder(nn.Module):
-    """uint8 (C,84,84) /255 -> Conv(C->32, s2) + 3x Conv(32->32, s1), ReLU, no padding -> fc -> post (§4.1)."""
+    """uint8 (C,84,84) /255 (or floats already scaled, see pixels_to_float) -> Conv(C->32, s2) + 3x Conv(32->32, s1), ReLU, no padding -> fc -> post (§4.1)."""
 
     actor_detach = "before_head"
 
@@ -216,4 +228,4 @@ def make_encoder(obs_shape: tuple[int, ...], feature_dim: int, post: str, max_no
 
 
 __all__ = ["FastSequential", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init",
-           "make_encoder", "max_norm", "parse_post", "weight_init"]
+           "make_encoder", "max_norm", "parse_post", "pixels_to_float", "weight_init"]
