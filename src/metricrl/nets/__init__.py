@@ -7,6 +7,7 @@ from metricrl.nets.encoders import (
     delta_orthogonal_init,
     make_encoder,
     max_norm,
+    pixels_to_float,
     weight_init,
 )
 from metricrl.nets.models import (
@@ -30,6 +31,7 @@ __all__ = [
     "TwinQ",
     "delta_orthogonal_init",
     "make_encoder",
+    "pixels_to_float",
     "make_transition_model",
     "max_norm",
     "weight_init",
