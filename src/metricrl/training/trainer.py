@@ -278,6 +278,20 @@ class Trainer:
         c.update_acc -= n
         return n
 
+    def _updates(self, n: int) -> None:
+        """n gradient updates; on CPU their batches come from one draw and one gather (i.i.d. uniform either
+        way), at most ~64 MB of batch at a time."""
+        B = self.cfg.batch_size
+        per_batch = 2 * B * int(np.prod(self.env.obs_shape)) * (1 if self.cfg.obs == "pixels" else 4)
+        chunk = 1 if self.device.type == "cuda" else max(1, min(n, (64 << 20) // per_batch))
+        for i0 in range(0, n, chunk):
+            m = min(chunk, n - i0)
+            b = self.buffer.sample_torch(m * B, self.rng, self.device)
+            for j in range(m):
+                sl = slice(j * B, (j + 1) * B)
+                terms = self.agent.update(Batch(b["obs"][sl], b["action"][sl], b["reward"][sl], b["next_obs"][sl]))
+                self.window.add(terms)
+
     def _log_train(self, t_window: float, steps_window: int):
         w = self.window
         if w.groups and not w.finite():
@@ -347,9 +361,7 @@ class Trainer:
                 if self._signal is not None:  # pre-empted: finish the episode fast, owe the updates
                     c.deferred_updates += n
                     n = 0
-                for _ in range(n):
-                    b = self.buffer.sample_torch(cfg.batch_size, self.rng, self.device)
-                    self.window.add(self.agent.update(Batch(b["obs"], b["action"], b["reward"], b["next_obs"])))
+                self._updates(n)
                 obs = next_obs
                 if c.step >= next_log:
                     self._log_train(time.time() - t_window, steps_window)
