@@ -263,3 +263,12 @@ def test_real_state_env_integration():
                      lambda x: x[:, m:].float(), venv, np.random.default_rng(0))
     assert noisy.df.df < 0.1
     venv.close()
+
+
+def test_auto_batch_size_caps_the_float_input_bytes():
+    from metricrl.evaluation.df import auto_batch_size
+
+    assert auto_batch_size((56,)) == 2048  # state: capped by max_batch
+    assert auto_batch_size((9, 84, 84)) == 128  # 32 MiB // (4 * 63504) = 132 -> power of two below
+    assert auto_batch_size((3, 84, 84)) == 256
+    assert auto_batch_size((10**8,)) == 1  # larger than the cap: one at a time, never 0

@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-__all__ = ["DFResult", "DFAccumulator", "denoising_factor", "encode", "eval_mode"]
+__all__ = ["DFResult", "DFAccumulator", "auto_batch_size", "denoising_factor", "encode", "eval_mode"]
 
 
 @dataclass(frozen=True)
@@ -103,20 +103,31 @@ def _as_tensor(x: Any) -> torch.Tensor:
     return t
 
 
+def auto_batch_size(obs_shape, max_bytes: int = 32 << 20, max_batch: int = 2048) -> int:
+    """Observations per encoder forward: at most ``max_bytes`` of float32 input (pixels 9x84x84: 128, where
+    a CPU conv encoder runs ~1.7x faster per image than at 2048, whose activations overflow the caches)."""
+    per = 4 * int(np.prod(tuple(obs_shape), dtype=np.int64))
+    n = max(1, min(max_batch, max_bytes // max(per, 1)))
+    return 1 << (n.bit_length() - 1)  # a power of two
+
+
 def encode(
     encoder: Callable[[torch.Tensor], torch.Tensor],
     x: Any,
-    batch_size: int = 2048,
+    batch_size: int | None = None,
     device: Any = None,
 ) -> torch.Tensor:
     """Features ``(M, d)`` of raw observations ``x`` ``(M, *obs_shape)``, on ``device``.
 
-    Call inside :func:`eval_mode` and ``torch.no_grad`` (``denoising_factor`` does both).
+    ``batch_size`` None: :func:`auto_batch_size`. Call inside :func:`eval_mode` and ``torch.no_grad``
+    (``denoising_factor`` does both).
     """
+    t = _as_tensor(x)
+    if batch_size is None:
+        batch_size = auto_batch_size(t.shape[1:])
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     dev = _resolve_device(encoder, device)
-    t = _as_tensor(x)
     pin = dev.type == "cuda" and t.device.type == "cpu"
     out = []
     for i in range(0, t.shape[0], batch_size):
@@ -135,7 +146,7 @@ def denoising_factor(
     anchors: Any,
     positives: Any,
     negatives: Any,
-    batch_size: int = 2048,
+    batch_size: int | None = None,
     device: Any = None,
 ) -> DFResult:
     """DF of ``encoder`` (paper Def. DF with d = L2).
@@ -145,7 +156,7 @@ def denoising_factor(
             does its own scaling) of shape ``(b, *obs_shape)`` to features ``(b, d)``.
         anchors: ``(B, *obs_shape)``; positives: ``(B, K, *obs_shape)``; negatives: ``(B, K', *obs_shape)``
             (numpy arrays or tensors). Positive ``[i, j]`` and negative ``[i, j]`` pair with anchor ``i``.
-        batch_size: observations per encoder forward (results do not depend on it).
+        batch_size: observations per encoder forward (results do not depend on it); None: auto_batch_size.
         device: where to encode; default: the encoder's parameter device (CPU if it has none).
     """
     a_shape = tuple(anchors.shape)

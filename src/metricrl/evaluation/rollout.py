@@ -13,7 +13,8 @@ Protocol (reference-facts.md §10; decisions.md #12):
   (possibly the anchor itself, as in the reference).
 * Batched: every rollout observation is encoded once; anchors and negatives reuse those features (a
   negative *is* a rollout observation); positives are emitted, encoded and scored ``chunk_size`` anchors
-  at a time and accumulated, so pixel memory stays bounded (250 x 16 x 9x84x84 uint8 = 254 MB a chunk).
+  at a time and accumulated; by default a chunk is one encoder batch of positives (pixels: 8 anchors x 16
+  = 128 stacks, 8 MB), which keeps the emitted images in the caches and memory bounded.
 
 Random draws, in this order, all from ``rng``: the anchor subset (only with ``max_anchors``), all
 negative indices ``(num_anchors, df_k)``, then the positives chunk by chunk.
@@ -27,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .df import DFAccumulator, DFResult, encode, eval_mode
+from .df import DFAccumulator, DFResult, auto_batch_size, encode, eval_mode
 
 __all__ = ["Rollout", "EvalResult", "collect_rollout", "rollout_df", "evaluate"]
 
@@ -120,8 +121,8 @@ def rollout_df(
     rng: np.random.Generator,
     df_k: int = 16,
     max_anchors: int | None = None,
-    chunk_size: int = 250,
-    batch_size: int = 2048,
+    chunk_size: int | None = None,
+    batch_size: int | None = None,
     device: Any = None,
 ) -> tuple[DFResult, int]:
     """DF over a rollout's anchors (see module docstring); returns ``(DFResult, num_anchors)``.
@@ -131,6 +132,8 @@ def rollout_df(
     """
     if df_k < 1:
         raise ValueError(f"df_k must be >= 1, got {df_k}")
+    if chunk_size is None:  # one encoder batch of positives per chunk: emitted pixels stay in the caches
+        chunk_size = max(1, (batch_size or auto_batch_size(rollout.obs.shape[1:])) // df_k)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     m = rollout.obs.shape[0]
@@ -172,8 +175,8 @@ def evaluate(
     compute_df: bool = True,
     max_anchors: int | None = None,
     device: Any = None,
-    chunk_size: int = 250,
-    batch_size: int = 2048,
+    chunk_size: int | None = None,
+    batch_size: int | None = None,
 ) -> EvalResult:
     """Return and (optionally) DF of one eval vector env; see the module docstring for the protocol.
 
