@@ -31,12 +31,18 @@ def run(args: list[str], out: Path):
     startup = time.time() - t0
     tr.run()  # builds again (cheap: media and models are cached/small) and trains
     rows = list(csv.DictReader(open(out / "train.csv")))
-    steady = [float(r["steps_per_s"]) for r in rows[1:]] or [float(rows[-1]["steps_per_s"])]
+    # steady state: rows whose window starts after the warm-up burst (which runs at step init_steps = 1000)
+    steady = [float(r["steps_per_s"]) for prev, r in zip(rows, rows[1:]) if int(prev["step"]) >= 1000]
+    steady = steady or [float(rows[-1]["steps_per_s"])]
     ev = list(csv.DictReader(open(out / "eval.csv")))
     eval_s = float(ev[-1]["eval_seconds"]) if ev else float("nan")
     wall = float(rows[-1]["wall_time"])
     total_eval = sum(float(r["eval_seconds"]) for r in ev)
     return startup, sum(steady) / len(steady), eval_s, total_eval / max(wall, 1e-9)
+
+
+def eval_share(eval_s: float, trans_per_s: float, every: int = 12_500) -> float:
+    return 100 * eval_s / (eval_s + every / trans_per_s)
 
 
 def main():
@@ -47,7 +53,8 @@ def main():
     p.add_argument("--no-pixel", action="store_true")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: the runner's default)")
     a = p.parse_args()
-    print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7}")
+    print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7} "
+          f"{'eval %':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         for agent in a.agents.split(","):
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
@@ -55,15 +62,17 @@ def main():
                       f"threads={a.threads}"]
             s, tps, ev, frac = run(common, Path(tmp) / agent)
             ref = REFERENCE.get(agent)
-            print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f}",
-                  flush=True)
+            print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
+                  f"{eval_share(ev, tps):>6.1f}%", flush=True)
         if not a.no_pixel:
             common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video",
                       f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}",
                       f"threads={a.threads}"]
             s, tps, ev, frac = run(common, Path(tmp) / "pixel")
-            print(f"{'sac':<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f}")
-    print("eval s: one evaluation (10 ID episodes + DF; pixels also 10 OOD episodes + DF).")
+            print(f"{'sac':<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f} "
+                  f"{eval_share(ev, tps):>6.1f}%")
+    print("eval s: one evaluation (10 ID episodes + DF; pixels also 10 OOD episodes + DF). eval %: its share of a")
+    print("run's wall time at this speed, with the paper's cadence (one evaluation per 12,500 transitions).")
     print("In a full 2.5M-step run there are 200 evaluations (every 12,500 transitions at action repeat 4).")
 
 

@@ -56,23 +56,22 @@ class Actor(nn.Module):
 class TwinQ(nn.Module):
     """n Q-functions Linear(feat+|A|, H) -> ReLU -> Linear(H, H) -> ReLU -> Linear(H, 1), as stacked weights.
 
-    ``forward(z, a)`` returns (n, B): all members in one pass (one matmul + two batched matmuls).
+    ``forward(z, a)`` returns (n, B): all members in one pass (three batched matmuls).
     Each member is initialised like an nn.Linear stack with orthogonal weights and zero biases.
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, n: int = 2):
         super().__init__()
         self.n, self.hidden_dim = n, hidden_dim
-        self.w1 = nn.Parameter(torch.empty(in_dim, n * hidden_dim))
-        self.b1 = nn.Parameter(torch.zeros(n * hidden_dim))
+        self.w1 = nn.Parameter(torch.empty(n, in_dim, hidden_dim))
+        self.b1 = nn.Parameter(torch.zeros(n, 1, hidden_dim))
         self.w2 = nn.Parameter(torch.empty(n, hidden_dim, hidden_dim))
         self.b2 = nn.Parameter(torch.zeros(n, 1, hidden_dim))
         self.w3 = nn.Parameter(torch.empty(n, hidden_dim, 1))
         self.b3 = nn.Parameter(torch.zeros(n, 1, 1))
         with torch.no_grad():
             for i in range(n):
-                sl = slice(i * hidden_dim, (i + 1) * hidden_dim)
-                for w, shape in ((self.w1[:, sl], (hidden_dim, in_dim)), (self.w2[i], (hidden_dim, hidden_dim)),
+                for w, shape in ((self.w1[i], (hidden_dim, in_dim)), (self.w2[i], (hidden_dim, hidden_dim)),
                                  (self.w3[i], (1, hidden_dim))):
                     tmp = torch.empty(shape)
                     nn.init.orthogonal_(tmp)
@@ -80,8 +79,8 @@ class TwinQ(nn.Module):
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         x = torch.cat([z, a], dim=-1)
-        # in-place ReLUs: addmm / baddbmm backward needs their inputs, not their outputs (same values)
-        h = torch.relu_(torch.addmm(self.b1, x, self.w1))                    # (B, n*H)
-        h = h.view(x.shape[0], self.n, self.hidden_dim).transpose(0, 1)     # (n, B, H)
+        # in-place ReLUs: baddbmm backward needs its inputs, not its outputs (same values). The first layer as
+        # a batched matmul on the expanded input gives (n, B, H) directly: no transposed copies either way
+        h = torch.relu_(torch.baddbmm(self.b1, x.expand(self.n, *x.shape), self.w1))   # (n, B, H)
         h = torch.relu_(torch.baddbmm(self.b2, h, self.w2))
         return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)               # (n, B)
