@@ -65,7 +65,8 @@ def main():
             print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
                   f"{eval_share(ev, tps):>6.1f}%", flush=True)
         if not a.no_pixel:
-            common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video",
+            # the steady state excludes the warm-up burst, so the pixel run shortens it (1,000 updates: ~7 min)
+            common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video", "init_updates=50",
                       f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}",
                       f"threads={a.threads}"]
             s, tps, ev, frac = run(common, Path(tmp) / "pixel")
