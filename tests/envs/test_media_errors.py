@@ -72,3 +72,14 @@ def test_image_folder_and_sequence_clip(tmp_path):
     assert env.background.bank.shape == (4, 3, 84, 84)
     env = make("cheetah/run", obs="pixels", distraction="images", media_dir=str(tmp_path))
     assert env.background.image.shape == (3, 84, 84)
+
+
+def test_upstream_settotalmass_note_is_not_logged(caplog):
+    """dm_control's cheetah XML triggers a MuJoCo deprecation note per env built; metricrl drops it."""
+    import logging
+
+    from metricrl.envs import make
+
+    with caplog.at_level(logging.WARNING):
+        make("cheetah/run", obs="state", distraction="gaussian", seed=0).close()
+    assert not [r for r in caplog.records if "settotalmass" in r.getMessage()]

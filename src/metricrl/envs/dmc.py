@@ -17,6 +17,17 @@ __all__ = ["DistractingDMCEnv", "make", "resolve_settings", "COMMON_SETTINGS", "
 
 log = logging.getLogger(__name__)
 
+
+class _UpstreamNoise(logging.Filter):
+    """Drops MuJoCo's deprecation note on the 'settotalmass' attribute of dm_control's own model XMLs (cheetah,
+    ...): harmless, not the user's to fix, and logged once per env built (30 times per run)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "settotalmass" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_UpstreamNoise())
+
 FRAME_STACK = 3
 IMAGE_SIZE = 84
 
