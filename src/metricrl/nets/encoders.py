@@ -183,7 +183,8 @@ class _PixelTrunk(nn.Module):
 
 
 class PixelEncoder(nn.Module):
-    """uint8 (C,84,84) /255 (or floats already scaled, see pixels_to_float) -> Conv(C->32, s2) + 3x Conv(32->32, s1), ReLU, no padding -> fc -> post (§4.1)."""
+    """uint8 (C,84,84) /255 (or floats already scaled, see pixels_to_float) -> Conv(C->32, s2) + 3x
+    Conv(32->32, s1), ReLU, no padding -> fc -> post (§4.1)."""
 
     actor_detach = "before_head"
 
