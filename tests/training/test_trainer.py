@@ -214,3 +214,18 @@ def test_rerunning_a_finished_run_does_nothing_and_more_steps_extend_it(tmp_path
     _run(tmp_path, "agent=sac", "task=cheetah/run", "steps=120")  # a larger budget continues the run
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80", "120"]
     assert json.loads((run / "summary.json").read_text())["step"] == 120
+
+
+def test_checkpoint_of_incompatible_networks_is_refused_clearly(tmp_path):
+    from metricrl.training.config import ConfigError
+
+    args = ("agent=sac", "task=cartpole/balance", "obs=state", "distraction=gaussian")
+    run = _run(tmp_path, *args)
+    path = run / "checkpoint" / "state.pt"
+    state = torch.load(path, weights_only=False)
+    nets = state["agent"]["nets"]
+    key = next(k for k in nets if k.endswith("w1"))
+    nets[key] = nets[key].reshape(-1)  # a parameter of another shape, as an older version wrote it
+    torch.save(state, path)
+    with pytest.raises(ConfigError, match="incompatible metricrl version"):
+        _run(tmp_path, *args, "steps=120")

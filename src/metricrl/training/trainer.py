@@ -187,7 +187,12 @@ class Trainer:
             return False
         state = ckpt.load(path)
         self.counters = Counters(**state["counters"])
-        self.agent.load_checkpoint_state(state["agent"])
+        try:
+            self.agent.load_checkpoint_state(state["agent"])
+        except (RuntimeError, KeyError) as e:  # parameter shapes / names of another metricrl version
+            raise ConfigError(
+                f"the checkpoint in {self.ckpt_dir} does not fit this version's networks ({str(e).splitlines()[0]}); "
+                "it was written by an incompatible metricrl version: pass a new out=<dir> to start over") from e
         ckpt.set_generator_state(self.rng, state["rng"])
         ckpt.set_generator_state(self.eval_rng, state["eval_rng"])
         ckpt.set_global_rng_state(state["global_rng"])
