@@ -3,6 +3,7 @@
     python benchmarks/bench_update.py                       # state + pixel
     python benchmarks/bench_update.py --no-pixel --state-iters 300
     python benchmarks/bench_update.py --fused               # opt-in sequential_update=False (one step stale)
+    python benchmarks/bench_update.py --no-pixel --warm 1000  # steady state of a run (after 1,000 updates)
 
 Setting: walker/walk, state obs 24 + 32 noise dims, |A| = 6, batch 128, action repeat 2; pixel 9x84x84, batch 128.
 Timings: presets are timed round-robin in one process (so background load hits all alike); each figure is the
