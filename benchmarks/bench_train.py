@@ -52,6 +52,8 @@ def main():
     p.add_argument("--pixel-steps", type=int, default=3_000)
     p.add_argument("--no-pixel", action="store_true")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: the runner's default)")
+    p.add_argument("--fused", action="store_true",
+                   help="agent.sequential_update=false (the opt-in fused update; default: the reference order)")
     a = p.parse_args()
     print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7} "
           f"{'eval %':>7}")
@@ -59,7 +61,7 @@ def main():
         for agent in a.agents.split(","):
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
                       f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}",
-                      f"threads={a.threads}"]
+                      f"threads={a.threads}"] + (["agent.sequential_update=false"] if a.fused else [])
             s, tps, ev, frac = run(common, Path(tmp) / agent)
             ref = REFERENCE.get(agent)
             print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
