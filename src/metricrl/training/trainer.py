@@ -146,6 +146,9 @@ class Trainer:
             obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
             frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
             min_episode_len=self.episode_len)
+        # batches per replay draw on CPU (~64 MB at most); CUDA keeps its pinned per-batch double buffer
+        per_batch = 2 * cfg.batch_size * int(np.prod(self.env.obs_shape)) * (1 if pixels else 4)
+        self._batches_per_draw = 1 if self.device.type == "cuda" else max(1, (64 << 20) // per_batch)
         self.rng = np.random.default_rng([cfg.seed, 1])  # warm-up actions and replay sampling
         self.eval_rng = np.random.default_rng([cfg.seed, 2])  # DF positives / negatives
         self.compute_df = cfg.df and cfg.distraction != "none"
@@ -286,9 +289,7 @@ class Trainer:
     def _updates(self, n: int) -> None:
         """n gradient updates; on CPU their batches come from one draw and one gather (i.i.d. uniform either
         way), at most ~64 MB of batch at a time."""
-        B = self.cfg.batch_size
-        per_batch = 2 * B * int(np.prod(self.env.obs_shape)) * (1 if self.cfg.obs == "pixels" else 4)
-        chunk = 1 if self.device.type == "cuda" else max(1, min(n, (64 << 20) // per_batch))
+        B, chunk = self.cfg.batch_size, self._batches_per_draw
         for i0 in range(0, n, chunk):
             m = min(chunk, n - i0)
             b = self.buffer.sample_torch(m * B, self.rng, self.device)
@@ -297,7 +298,7 @@ class Trainer:
                 terms = self.agent.update(Batch(b["obs"][sl], b["action"][sl], b["reward"][sl], b["next_obs"][sl]))
                 self.window.add(terms)
 
-    def _log_train(self, t_window: float, steps_window: int):
+    def _raise_if_diverged(self) -> None:
         w = self.window
         if w.groups and not w.finite():
             bad = w.nonfinite_terms()
@@ -305,12 +306,15 @@ class Trainer:
                 f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
                 f"the last checkpoint in {self.ckpt_dir} is from before the divergence. Lower the learning "
                 "rates or check the inputs, then rerun with a new out=")
+
+    def _log_train(self, t_window: float, steps_window: int):
+        self._raise_if_diverged()
         row = {"step": self.counters.step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
                "steps_per_s": steps_window / max(t_window, 1e-9)}
         if self.recent_returns:
             row["episode_return"] = float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
-        row.update(w.means())  # one host sync per row
-        w.clear()
+        row.update(self.window.means())  # one host sync per row
+        self.window.clear()
         if self.train_log.columns is not None:
             row = {k: row.get(k) for k in self.train_log.columns}
         self.train_log.append(row)
@@ -375,8 +379,7 @@ class Trainer:
                 if not (np.any(truncated) or np.any(terminated)):
                     continue
                 # ---- episode boundary: every env truncates together
-                if self.window.groups and not self.window.finite():
-                    self._log_train(1.0, 0)  # raises DivergenceError before any checkpoint
+                self._raise_if_diverged()  # before this boundary's checkpoint
                 c.episodes += cfg.num_envs
                 self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
                 ep_return[:] = 0
