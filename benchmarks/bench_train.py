@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_train.py                 # all benchmarked agents, state + pixel SAC
     .venv/bin/python benchmarks/bench_train.py --agents sac,simsr --steps 8000
+    .venv/bin/python benchmarks/bench_train.py --agents none --precision fp32,bf16   # pixel SAC only, both
 
 State: cheetah/run, Gaussian m = 32, sigma = 1, action repeat 4, 10 envs, paper protocol (0.2 updates per
 transition). Steady state = transitions/s over the train.csv rows after the warm-up burst. The reference
@@ -54,11 +55,14 @@ def main():
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: the runner's default)")
     p.add_argument("--fused", action="store_true",
                    help="agent.sequential_update=false (the opt-in fused update; default: the reference order)")
+    p.add_argument("--precision", default="fp32",
+                   help="pixel run precision(s), comma-separated: fp32, bf16 (precision=bf16: mixed-precision "
+                        "pixel encoder)")
     a = p.parse_args()
     print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7} "
           f"{'eval %':>7}")
     with tempfile.TemporaryDirectory() as tmp:
-        for agent in a.agents.split(","):
+        for agent in [x for x in a.agents.split(",") if x not in ("", "none")]:
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
                       f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}",
                       f"threads={a.threads}"] + (["agent.sequential_update=false"] if a.fused else [])
@@ -66,14 +70,14 @@ def main():
             ref = REFERENCE.get(agent)
             print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
                   f"{eval_share(ev, tps):>6.1f}%", flush=True)
-        if not a.no_pixel:
+        for prec in [] if a.no_pixel else a.precision.split(","):
             # the steady state excludes the warm-up burst, so the pixel run shortens it (1,000 updates: ~7 min)
             common = ["agent=sac", "task=cheetah/run", "obs=pixels", "distraction=video", "init_updates=50",
                       f"steps={a.pixel_steps}", f"eval_every={a.pixel_steps}", f"log_every={a.pixel_steps // 3}",
-                      f"threads={a.threads}"]
-            s, tps, ev, frac = run(common, Path(tmp) / "pixel")
-            print(f"{'sac':<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f} "
-                  f"{eval_share(ev, tps):>6.1f}%")
+                      f"threads={a.threads}", f"precision={prec}"]
+            s, tps, ev, frac = run(common, Path(tmp) / f"pixel-{prec}")
+            print(f"{'sac ' + prec:<12} {'pixels':<7} {s:>9.2f} {tps:>8.1f} {5.7:>6} {tps / 5.7:>6.2f} {ev:>7.2f} "
+                  f"{eval_share(ev, tps):>6.1f}%", flush=True)
     print("eval s: one evaluation (10 ID episodes + DF; pixels also 10 OOD episodes + DF). eval %: its share of a")
     print("run's wall time at this speed, with the paper's cadence (one evaluation per 12,500 transitions).")
     print("In a full 2.5M-step run there are 200 evaluations (every 12,500 transitions at action repeat 4).")

@@ -4,6 +4,7 @@
     python benchmarks/bench_update.py --no-pixel --state-iters 300
     python benchmarks/bench_update.py --fused               # opt-in sequential_update=False (one step stale)
     python benchmarks/bench_update.py --no-pixel --warm 1000  # steady state of a run (after 1,000 updates)
+    python benchmarks/bench_update.py --no-state --precision fp32,bf16   # pixel: fp32 vs bf16 encoder, A/B
 
 Setting: walker/walk, state obs 24 + 32 noise dims, |A| = 6, batch 128, action repeat 2; pixel 9x84x84, batch 128.
 Timings: presets are timed round-robin in one process (so background load hits all alike); each figure is the
@@ -38,23 +39,25 @@ def _batch(pixel: bool, B: int, A: int, g: torch.Generator) -> Batch:
     return Batch(obs, torch.rand(B, A, generator=g) * 2 - 1, torch.rand(B, generator=g) * 2, nxt)
 
 
-def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool):
+def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool, precision: str = "fp32"):
     torch.manual_seed(0)
     spec = get_preset(name).replace(sequential_update=sequential)
-    agent = make_agent(spec, (9, 84, 84) if pixel else (56,), 6, action_repeat=2)
+    agent = make_agent(spec, (9, 84, 84) if pixel else (56,), 6, action_repeat=2, precision=precision)
     g = torch.Generator().manual_seed(0)
     return agent, [_batch(pixel, batch_size, 6, g) for _ in range(2)]
 
 
 def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, sequential: bool,
-                 warm: int | None = None) -> dict:
+                 warm: int | None = None, precisions=("fp32",)) -> dict:
     """Round-robin over presets (so that load from other processes hits all of them alike); per preset the
-    median over rounds of the mean time of ``iters`` consecutive updates, after ``warm`` untimed updates."""
-    agents = {n: make_bench_agent(n, pixel, batch_size, sequential) for n in names}
+    median over rounds of the mean time of ``iters`` consecutive updates, after ``warm`` untimed updates.
+    Keys: the preset name, or (name, precision) when several precisions are timed."""
+    agents = {(n if len(precisions) == 1 else (n, p)): make_bench_agent(n, pixel, batch_size, sequential, p)
+              for n in names for p in precisions}
     for agent, batches in agents.values():                 # warm-up
         for i in range(warm if warm is not None else 1 if pixel else 10):
             agent.update(batches[i % 2])
-    times = {n: [] for n in names}
+    times = {n: [] for n in agents}
     for _ in range(rounds):
         for n, (agent, batches) in agents.items():
             t0 = time.perf_counter()
@@ -80,6 +83,8 @@ def main(argv=None):
     ap.add_argument("--warm", type=int, default=None,
                     help="untimed updates per preset before timing (default 10 state, 1 pixel); ~1000 shows the "
                          "steady state of a run, where Adam moments reach the denormal range")
+    ap.add_argument("--precision", default="fp32",
+                    help="pixel encoder precision(s), comma-separated: fp32, bf16 (state always runs fp32)")
     ap.add_argument("--no-flush-denormal", action="store_true",
                     help="keep float32 denormals (the runner flushes them: flush_denormal=true)")
     args = ap.parse_args(argv)
@@ -94,19 +99,29 @@ def main(argv=None):
         pixel = mode == "pixel"
         iters = args.pixel_iters if pixel else args.state_iters
         rounds = args.pixel_rounds if pixel else args.state_rounds
-        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm)
-        sac = res.get("sac")
-        print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size})")
-        hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"
-        if not pixel:
-            hdr += f"{'ref ms':>9}{'ours/ref':>9}"
-        print(hdr)
-        for name, ms in res.items():
-            ratio = ms / sac if sac else float("nan")
-            line = f"{name:<12}{ms:>10.2f}{ratio:>8.2f}{PAPER_RATIO[mode].get(name, float('nan')):>8.2f}"
-            if not pixel and name in REFERENCE_MS:
-                line += f"{REFERENCE_MS[name]:>9.1f}{ms / REFERENCE_MS[name]:>9.2f}"
-            print(line)
+        precisions = args.precision.split(",") if pixel else ["fp32"]
+        res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm,
+                           precisions)
+        for prec in precisions:
+            sub = {n: ms for n, ms in res.items()} if len(precisions) == 1 else \
+                {k[0]: ms for k, ms in res.items() if k[1] == prec}
+            sac = sub.get("sac")
+            print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size}"
+                  f"{', precision ' + prec if pixel else ''})")
+            hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"
+            if not pixel:
+                hdr += f"{'ref ms':>9}{'ours/ref':>9}"
+            elif len(precisions) > 1 and prec != precisions[0]:
+                hdr += f"{'vs ' + precisions[0]:>9}"
+            print(hdr)
+            for name, ms in sub.items():
+                ratio = ms / sac if sac else float("nan")
+                line = f"{name:<12}{ms:>10.2f}{ratio:>8.2f}{PAPER_RATIO[mode].get(name, float('nan')):>8.2f}"
+                if not pixel and name in REFERENCE_MS:
+                    line += f"{REFERENCE_MS[name]:>9.1f}{ms / REFERENCE_MS[name]:>9.2f}"
+                elif pixel and len(precisions) > 1 and prec != precisions[0]:
+                    line += f"{ms / res[(name, precisions[0])]:>9.2f}"
+                print(line)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,8 @@ def test_overrides_are_typed_and_win_over_presets():
     (["media_dir=/no/such/folder"], "media_dir.*not a folder"),
     (["device=cuda"], "CUDA"),
     (["window=[10,5]"], "window"),
+    (["obs=pixels", "distraction=clean", "precision=fp16"], "precision='fp16'.*fp32, bf16"),
+    (["precision=bf16"], "precision=bf16 applies to the pixel encoder only"),
 ])
 def test_bad_input_fails_with_a_message_naming_the_key(args, match):
     import torch

@@ -71,6 +71,19 @@ def test_pixel_run_writes_id_and_ood(tmp_path, agent):
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
 
 
+def test_pixel_run_in_bf16_then_resumed_in_fp32(tmp_path):
+    """precision is a runtime key: a bf16 run continues in fp32 from its (float32) checkpoint."""
+    pix = ["agent=sac", "task=cartpole/balance", "obs=pixels", "distraction=video", "num_frames=30",
+           "eval_every=60", "batch_size=8", "init_steps=40"]
+    run = _run(tmp_path, *pix, "steps=60", "precision=bf16")
+    assert "precision: bf16" in (run / "config.yaml").read_text()
+    row = _rows(run / "eval.csv")[0]
+    assert all(math.isfinite(float(row[k])) for k in ("return_id", "df_id", "df_ood"))
+    run = _run(tmp_path, *pix, "steps=120", "precision=fp32")
+    assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [60, 120]
+    assert json.loads((run / "summary.json").read_text())["step"] == 120
+
+
 def test_no_df_for_clean_setting(tmp_path):
     run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
     rows = _rows(run / "eval.csv")

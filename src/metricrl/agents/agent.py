@@ -30,7 +30,7 @@ from torch.autograd.variable import Variable
 from metricrl.agents.spec import MethodSpec
 from metricrl.metrics.distances import metric_bound
 from metricrl.metrics.metric_loss import MetricConfig, metric_loss, sample_permutation
-from metricrl.nets.encoders import make_encoder, pixels_to_float
+from metricrl.nets.encoders import PRECISIONS, PixelEncoder, make_encoder, pixels_to_float
 from metricrl.nets.models import RewardDecoder, StateRewardVarianceDecoder, make_transition_model
 from metricrl.nets.sac import Actor, TwinQ
 
@@ -106,13 +106,19 @@ class Agent:
     """SAC + whatever latent losses the spec asks for. Build with :func:`make_agent`."""
 
     def __init__(self, spec: MethodSpec, obs_shape: tuple[int, ...], action_dim: int, action_repeat: float,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", precision: str = "fp32"):
         spec.validate()
         self.spec = spec
         self.obs_shape = tuple(int(s) for s in obs_shape)
         if len(self.obs_shape) not in (1, 3):
             raise ValueError(f"obs_shape must be (n,) (state) or (C, H, W) (pixels), got {obs_shape}")
         self.pixel = len(self.obs_shape) == 3
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+        if precision != "fp32" and not self.pixel:
+            raise ValueError(f"precision={precision!r} applies to the pixel encoder only; state agents run in "
+                             "fp32 (their 256-wide matmuls gain nothing from bf16 on CPU)")
+        self.precision = precision
         self.action_dim = int(action_dim)
         self.action_repeat = float(action_repeat)
         self.device = torch.device(device)
@@ -168,6 +174,10 @@ class Agent:
             self.reward_var_decoder = StateRewardVarianceDecoder(branch_dim, s.model_hidden_dim)
             nets["reward_var_decoder"] = self.reward_var_decoder
         self.nets = nn.ModuleDict(nets).to(self.device)
+        for m in self.nets.modules():
+            if isinstance(m, PixelEncoder):
+                m.set_precision(precision)
+        self._pixel_dtype = PRECISIONS[precision]
         self.log_alpha = self.log_alpha.detach().to(self.device).requires_grad_(True)
 
         self.metric_cfg = None
@@ -226,7 +236,7 @@ class Agent:
     def _obs(self, x) -> torch.Tensor:
         t = torch.as_tensor(x, device=self.device)
         if self.pixel:  # scaled once here, not in each of the update's 4-6 encoder passes
-            return pixels_to_float(t) if t.dtype == torch.uint8 else t
+            return pixels_to_float(t, self._pixel_dtype) if t.dtype == torch.uint8 else t
         return t if t.dtype == torch.float32 else t.float()
 
     def _actor_features(self, h: torch.Tensor) -> torch.Tensor:
@@ -503,11 +513,14 @@ class Agent:
 
 
 def make_agent(spec_or_name: MethodSpec | str, obs_shape, action_dim: int, action_repeat: float,
-               device: str | torch.device = "cpu") -> Agent:
-    """Build the agent of a MethodSpec (or a preset name). Pixel iff len(obs_shape) == 3."""
+               device: str | torch.device = "cpu", precision: str = "fp32") -> Agent:
+    """Build the agent of a MethodSpec (or a preset name). Pixel iff len(obs_shape) == 3.
+
+    ``precision="bf16"`` (pixel only): the encoder's convolutions and fc compute in bfloat16 on float32
+    parameters (about 2x faster on CPUs with AMX and on recent GPUs; docs/agents.md "Precision")."""
     from metricrl.agents.presets import get_preset
 
     spec = get_preset(spec_or_name) if isinstance(spec_or_name, str) else spec_or_name
     if not isinstance(spec, MethodSpec):
         raise ValueError(f"make_agent needs a MethodSpec or a preset name, got {type(spec_or_name).__name__}")
-    return Agent(spec, obs_shape, action_dim, action_repeat, device)
+    return Agent(spec, obs_shape, action_dim, action_repeat, device, precision)

@@ -155,12 +155,15 @@ class StateEncoder(nn.Module):
         return PostProcess(self.feature_dim, *self._post_args)
 
 
-def pixels_to_float(x: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, C, H, W) in 0..255 -> float32 / 255 in channels_last (the encoder's input scaling, §4.1).
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def pixels_to_float(x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """uint8 (B, C, H, W) in 0..255 -> ``dtype`` / 255 in channels_last (the encoder's input scaling, §4.1).
 
     The layout change runs on uint8 (4x fewer bytes) and the division in place: one third of the memory
     traffic of ``(x.float() / 255).contiguous(channels_last)``, with the same values."""
-    return x.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+    return x.contiguous(memory_format=torch.channels_last).to(dtype).div_(255.0)
 
 
 class _PixelTrunk(nn.Module):
@@ -169,17 +172,36 @@ class _PixelTrunk(nn.Module):
         convs = [nn.Conv2d(in_channels, num_filters, 3, stride=2)]
         convs += [nn.Conv2d(num_filters, num_filters, 3, stride=1) for _ in range(num_layers - 1)]
         self.convs = nn.ModuleList(convs)
+        self.compute_dtype = torch.float32      # PixelEncoder.set_precision
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # uint8 pixels, or floats already scaled by pixels_to_float (the agent converts a batch once per update)
         # channels_last: markedly faster conv backward on CPU (oneDNN), same conv values
-        h = pixels_to_float(x) if x.dtype == torch.uint8 else x.contiguous(memory_format=torch.channels_last)
+        dt = self.compute_dtype
+        if x.dtype == torch.uint8:
+            h = pixels_to_float(x, dt)
+        else:
+            h = x.to(dt).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
-            h = torch.relu_(conv(h))        # in-place: conv backward needs its input, not its output
+            if dt == torch.float32:
+                h = torch.relu_(conv(h))    # in-place: conv backward needs its input, not its output
+            else:                           # mixed precision: float32 parameters cast per call (autograd-tracked)
+                h = torch.relu(F.conv2d(h, conv.weight.to(dt), conv.bias.to(dt), conv.stride))
         # flattened in (H, W, C) order, a view of the channels_last output (the reference's (C, H, W) order
         # costs a copy each way): the fc layer sees a fixed permutation of its inputs, an equivalent model
         # under its orthogonal initialisation
         return h.permute(0, 2, 3, 1).flatten(1)
+
+
+class _PixelHead(nn.Sequential):
+    """fc -> post-processing. The fc computes in the dtype of its input (the trunk's compute dtype) and always
+    returns float32 features, so everything after the encoder is float32 whatever the precision."""
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        fc, post = self[0], self[1]
+        if h.dtype == torch.float32:
+            return post(fc(h))
+        return post(F.linear(h, fc.weight.to(h.dtype), fc.bias.to(h.dtype)).float())
 
 
 class PixelEncoder(nn.Module):
@@ -206,11 +228,22 @@ class PixelEncoder(nn.Module):
         self.trunk.to(memory_format=torch.channels_last)
 
     def _new_head(self) -> nn.Module:
-        return nn.Sequential(nn.Linear(self.trunk_dim, self.feature_dim),
-                             PostProcess(self.feature_dim, *self._post_args))
+        return _PixelHead(nn.Linear(self.trunk_dim, self.feature_dim), PostProcess(self.feature_dim, *self._post_args))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.trunk(x))
+
+    @property
+    def precision(self) -> str:
+        return next(k for k, v in PRECISIONS.items() if v == self.trunk.compute_dtype)
+
+    def set_precision(self, precision: str) -> "PixelEncoder":
+        """'fp32' (default) or 'bf16': mixed precision for the convolutions and the fc (bfloat16 compute on
+        float32 parameters, gradients and optimizer state; float32 features out). Parameters are unchanged."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+        self.trunk.compute_dtype = PRECISIONS[precision]
+        return self
 
     def make_actor_head(self) -> nn.Module:
         head = self._new_head()
@@ -228,5 +261,5 @@ def make_encoder(obs_shape: tuple[int, ...], feature_dim: int, post: str, max_no
     raise ValueError(f"obs_shape must be (n,) for state or (C, H, W) for pixels, got {obs_shape}")
 
 
-__all__ = ["FastSequential", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init",
+__all__ = ["FastSequential", "PRECISIONS", "PixelEncoder", "PostProcess", "StateEncoder", "delta_orthogonal_init",
            "make_encoder", "max_norm", "parse_post", "pixels_to_float", "weight_init"]

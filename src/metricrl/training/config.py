@@ -20,11 +20,12 @@ import yaml
 
 OBS_TYPES = ("state", "pixels")
 DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("fp32", "bf16")
 
 # Keys that may differ between the original command and a resume of the same run directory.
 RUNTIME_KEYS = frozenset(
     {"steps", "out", "device", "threads", "quiet", "tensorboard", "wandb", "wandb_project",
-     "checkpoint_minutes", "log_every", "progress", "flush_denormal"}
+     "checkpoint_minutes", "log_every", "progress", "flush_denormal", "precision"}
 )
 
 
@@ -71,6 +72,9 @@ class TrainConfig:
     # FTZ/DAZ: Adam's first moment of ReLU weights that see zero gradients decays into the float32 denormal
     # range after ~800 updates, which makes the CPU Adam step ~8x slower; flushing changes only values < 1.2e-38
     flush_denormal: bool = True
+    # pixel encoder compute precision: bf16 = convolutions + fc in bfloat16 on float32 parameters and optimizer
+    # state (mixed precision, ~2.4x faster pixel updates on CPUs with AMX); fp32 = the reference's numerics
+    precision: str = "fp32"
     checkpoint_minutes: float = 30.0
     log_every: int = 5000  # transitions between train.csv rows
     quiet: bool = False
@@ -200,6 +204,11 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"obs={cfg.obs!r} is not valid; choose one of {', '.join(OBS_TYPES)}")
     if cfg.device not in DEVICES and not cfg.device.startswith("cuda:"):
         raise ConfigError(f"device={cfg.device!r} is not valid; choose one of {', '.join(DEVICES)}")
+    if cfg.precision not in PRECISIONS:
+        raise ConfigError(f"precision={cfg.precision!r} is not valid; choose one of {', '.join(PRECISIONS)}")
+    if cfg.precision != "fp32" and cfg.obs != "pixels":
+        raise ConfigError(f"precision={cfg.precision} applies to the pixel encoder only; use precision=fp32 "
+                          "with obs=state")
     if cfg.device.startswith("cuda"):
         import torch
 

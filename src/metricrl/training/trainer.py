@@ -58,6 +58,13 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def _cpu_has_bf16() -> bool:
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # older torch: assume yes rather than warn wrongly
+        return True
+
+
 def default_threads() -> int:
     """Small machines: torch gets at most 2 threads (tiny matmuls lose to thread hand-off beyond that)."""
     return max(1, min(2, os.cpu_count() or 1))
@@ -129,7 +136,10 @@ class Trainer:
                         "eval_every=%d is rounded up to the next boundary", per_episode, cfg.num_envs,
                         self.eval_every)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
-                                action_repeat=self.action_repeat, device=str(self.device))
+                                action_repeat=self.action_repeat, device=str(self.device), precision=cfg.precision)
+        if cfg.precision == "bf16" and self.device.type == "cpu" and not _cpu_has_bf16():
+            log.warning("precision=bf16 on a CPU without AVX512-BF16 / AMX: bfloat16 convolutions are emulated "
+                        "and slower than fp32 here; use precision=fp32")
         pixels = cfg.obs == "pixels"
         # Short runs get a buffer no larger than their budget; a resumed run keeps its buffer's capacity
         # (raising `steps` later then evicts the oldest transitions beyond the original budget).
