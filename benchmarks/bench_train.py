@@ -62,11 +62,12 @@ def main():
     print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7} "
           f"{'eval %':>7}")
     with tempfile.TemporaryDirectory() as tmp:
-        for agent in [x for x in a.agents.split(",") if x not in ("", "none")]:
+        # a fresh folder per run: a repeated name must not resume (and re-read) the earlier run
+        for i, agent in enumerate(x for x in a.agents.split(",") if x not in ("", "none")):
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
                       f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}",
                       f"threads={a.threads}"] + (["agent.sequential_update=false"] if a.fused else [])
-            s, tps, ev, frac = run(common, Path(tmp) / agent)
+            s, tps, ev, frac = run(common, Path(tmp) / f"{i}-{agent}")
             ref = REFERENCE.get(agent)
             print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
                   f"{eval_share(ev, tps):>6.1f}%", flush=True)

@@ -39,20 +39,29 @@ def _batch(pixel: bool, B: int, A: int, g: torch.Generator) -> Batch:
     return Batch(obs, torch.rand(B, A, generator=g) * 2 - 1, torch.rand(B, generator=g) * 2, nxt)
 
 
-def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool, precision: str = "fp32"):
+def make_bench_agent(name: str, pixel: bool, batch_size: int, sequential: bool, precision: str = "fp32",
+                     device: str = "cpu"):
     torch.manual_seed(0)
     spec = get_preset(name).replace(sequential_update=sequential)
-    agent = make_agent(spec, (9, 84, 84) if pixel else (56,), 6, action_repeat=2, precision=precision)
+    agent = make_agent(spec, (9, 84, 84) if pixel else (56,), 6, action_repeat=2, precision=precision,
+                       device=device)
     g = torch.Generator().manual_seed(0)
-    return agent, [_batch(pixel, batch_size, 6, g) for _ in range(2)]
+    batches = [_batch(pixel, batch_size, 6, g) for _ in range(2)]
+    return agent, [Batch(*(t.to(device) for t in b)) for b in batches]
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, sequential: bool,
-                 warm: int | None = None, precisions=("fp32",)) -> dict:
+                 warm: int | None = None, precisions=("fp32",), device: str = "cpu") -> dict:
     """Round-robin over presets (so that load from other processes hits all of them alike); per preset the
     median over rounds of the mean time of ``iters`` consecutive updates, after ``warm`` untimed updates.
     Keys: the preset name, or (name, precision) when several precisions are timed."""
-    agents = {(n if len(precisions) == 1 else (n, p)): make_bench_agent(n, pixel, batch_size, sequential, p)
+    agents = {(n if len(precisions) == 1 else (n, p)): make_bench_agent(n, pixel, batch_size, sequential, p,
+                                                                        device)
               for n in names for p in precisions}
     for agent, batches in agents.values():                 # warm-up
         for i in range(warm if warm is not None else 1 if pixel else 10):
@@ -60,9 +69,11 @@ def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, s
     times = {n: [] for n in agents}
     for _ in range(rounds):
         for n, (agent, batches) in agents.items():
+            _sync(device)
             t0 = time.perf_counter()
             for i in range(iters):
                 agent.update(batches[i % 2])
+            _sync(device)
             times[n].append((time.perf_counter() - t0) / iters * 1e3)
     return {n: statistics.median(t) for n, t in times.items()}
 
@@ -83,6 +94,7 @@ def main(argv=None):
     ap.add_argument("--warm", type=int, default=None,
                     help="untimed updates per preset before timing (default 10 state, 1 pixel); ~1000 shows the "
                          "steady state of a run, where Adam moments reach the denormal range")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (GPU timings; the paper's ratios are GPU ones)")
     ap.add_argument("--precision", default="fp32",
                     help="pixel encoder precision(s), comma-separated: fp32, bf16 (state always runs fp32)")
     ap.add_argument("--no-flush-denormal", action="store_true",
@@ -91,7 +103,10 @@ def main(argv=None):
     torch.set_flush_denormal(not args.no_flush_denormal)  # before the first parallel op, like the runner
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available")
+    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
+    print(f"torch {torch.__version__}, device={dev}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
           f"sequential_update={not args.fused}, flush_denormal={not args.no_flush_denormal}")
     for mode in ("state", "pixel"):
         if (mode == "pixel" and args.no_pixel) or (mode == "state" and args.no_state):
@@ -101,7 +116,7 @@ def main(argv=None):
         rounds = args.pixel_rounds if pixel else args.state_rounds
         precisions = args.precision.split(",") if pixel else ["fp32"]
         res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm,
-                           precisions)
+                           precisions, args.device)
         for prec in precisions:
             sub = {n: ms for n, ms in res.items()} if len(precisions) == 1 else \
                 {k[0]: ms for k, ms in res.items() if k[1] == prec}
