@@ -24,6 +24,9 @@ def test_l2_norm_and_l2_then_layer_norm():
     out = enc2(x)
     torch.testing.assert_close(out.mean(-1), torch.zeros(32), atol=1e-5, rtol=0)
     assert PostProcess(50, "l2_norm+layer_norm").tokens == ("l2_norm", "layer_norm")
+    # a zero feature row stays zero (norm clamped at 1e-12, as F.normalize), no NaN
+    z = torch.cat([torch.zeros(1, 50), torch.randn(3, 50)])
+    torch.testing.assert_close(PostProcess(50, "l2_norm")(z), z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12))
 
 
 @pytest.mark.parametrize("ar", [2, 4, 8])

@@ -253,7 +253,7 @@ class Agent:
             x = x.unsqueeze(0)
         feat = self.actor.head(self.encoder.trunk(x))
         if sample:
-            _, a, _ = self.actor.sample(feat)
+            a = self.actor.sample_action(feat)
         else:
             a = torch.tanh(self.actor.dist(feat)[0])
         a = a.cpu().numpy()

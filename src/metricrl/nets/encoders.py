@@ -99,7 +99,8 @@ class PostProcess(nn.Module):
             if t == "layer_norm":
                 z = self.ln(z)
             elif t == "l2_norm":
-                z = F.normalize(z, p=2.0, dim=-1)
+                # F.normalize's values (x / max(||x||, 1e-12)) without its Python-level norm wrapper
+                z = z / torch.linalg.vector_norm(z, 2.0, -1, keepdim=True).clamp_min(1e-12)
             else:
                 z = max_norm(z, self.p, self.radius)
         return z

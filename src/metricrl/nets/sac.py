@@ -43,6 +43,11 @@ class Actor(nn.Module):
         """-> (pi, log_pi): :meth:`sample` without the unused tanh(mu) (same values, same RNG draw)."""
         return self._sample(feat)[1:]
 
+    def sample_action(self, feat: torch.Tensor) -> torch.Tensor:
+        """-> pi only (acting): the same RNG draw and values as :meth:`sample`'s pi, without log_pi."""
+        mu, log_std = self.dist(feat)
+        return torch.tanh(mu + torch.randn_like(mu) * log_std.exp())
+
     def _sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         mu, log_std = self.dist(feat)
         eps = torch.randn_like(mu)
