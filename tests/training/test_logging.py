@@ -26,6 +26,23 @@ def test_csv_append_truncate_and_reopen(tmp_path):
     assert [r["step"] for r in csv.DictReader(p.open())] == ["0", "1", "9"]
 
 
+def test_csv_widens_its_header_for_keys_that_appear_later(tmp_path):
+    p = tmp_path / "t.csv"
+    log = CsvLog(p, extend=True)
+    log.append({"step": 1, "ret": None})             # e.g. a row before the first update
+    log.append({"step": 2, "ret": 5.0, "loss": 0.25})
+    log.append({"step": 3, "loss": 0.5})
+    with p.open(newline="") as f:
+        lines = list(csv.reader(f))
+    assert lines == [["step", "ret", "loss"], ["1", "", ""], ["2", "5.0", "0.25"], ["3", "", "0.5"]]
+    log = CsvLog(p, extend=True)                       # reopen (resume) and truncate keep the wide header
+    log.truncate(1)
+    assert log.columns == ["step", "ret", "loss"] and log.rows == 1
+    fixed = CsvLog(tmp_path / "f.csv", ["step"])       # without extend, the header stays as given
+    fixed.append({"step": 1, "x": 2})
+    assert (tmp_path / "f.csv").read_text().split() == ["step", "1"]
+
+
 def test_hung_wandb_never_blocks(monkeypatch, tmp_path):
     release = threading.Event()
     fake = types.ModuleType("wandb")

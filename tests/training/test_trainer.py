@@ -84,6 +84,18 @@ def test_pixel_run_in_bf16_then_resumed_in_fp32(tmp_path):
     assert json.loads((run / "summary.json").read_text())["step"] == 120
 
 
+def test_train_csv_keeps_columns_that_first_appear_after_its_first_row(tmp_path):
+    """First row at step 10: before any update and any finished episode (20 transitions with 2 envs)."""
+    run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=gaussian", "log_every=10")
+    rows = _rows(run / "train.csv")
+    assert [int(r["step"]) for r in rows] == list(range(10, 90, 10))
+    assert {"episode_return", "critic/loss", "actor/loss", "alpha/value"} <= set(rows[0])
+    assert rows[0]["episode_return"] == "" and rows[0]["critic/loss"] == ""
+    # a row at an episode's last step (20, 40, ...) already has that episode's return
+    assert all(r["episode_return"] != "" for r in rows if int(r["step"]) >= 20)
+    assert all(math.isfinite(float(r["critic/loss"])) for r in rows if int(r["step"]) >= 40)
+
+
 def test_no_df_for_clean_setting(tmp_path):
     run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
     rows = _rows(run / "eval.csv")

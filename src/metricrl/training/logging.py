@@ -28,11 +28,14 @@ def _fmt(v) -> str:
 
 
 class CsvLog:
-    """Append-only CSV with a fixed header (given, or taken from the first row)."""
+    """Append-only CSV with a header given, or taken from the first row. With ``extend=True`` a row that
+    brings new keys rewrites the file once with the widened header (earlier rows get empty cells), so a
+    column that first appears later (a loss term, a return) is never dropped."""
 
-    def __init__(self, path: Path, columns: list[str] | None = None):
+    def __init__(self, path: Path, columns: list[str] | None = None, extend: bool = False):
         self.path = Path(path)
         self.columns = list(columns) if columns else None
+        self.extend = extend
         self.rows = 0
         if self.path.exists():
             with self.path.open(newline="") as f:
@@ -45,6 +48,8 @@ class CsvLog:
     def append(self, row: dict) -> None:
         if self.columns is None:
             self.columns = list(row)
+        elif self.extend and any(k not in self.columns for k in row):
+            self._widen([k for k in row if k not in self.columns])
         new = not self.path.exists() or self.path.stat().st_size == 0
         with self.path.open("a", newline="") as f:
             w = csv.writer(f)
@@ -53,6 +58,19 @@ class CsvLog:
             w.writerow([_fmt(row.get(c)) for c in self.columns])
             f.flush()
         self.rows += 1
+
+    def _widen(self, extra: list[str]) -> None:
+        self.columns = self.columns + extra
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            return
+        with self.path.open(newline="") as f:
+            lines = list(csv.reader(f))
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(self.columns)
+            w.writerows(line + [""] * (len(self.columns) - len(line)) for line in lines[1:])
+        os.replace(tmp, self.path)
 
     def truncate(self, rows: int) -> None:
         """Keep the header and the first `rows` rows (resume: drop rows written after the checkpoint)."""

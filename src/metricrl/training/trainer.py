@@ -164,7 +164,7 @@ class Trainer:
         self.compute_df = cfg.df and cfg.distraction != "none"
         self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
-        self.train_log = CsvLog(self.run_dir / "train.csv")
+        self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
         self.sinks = Sinks(self.run_dir, cfg, self.config_dict)
 
     # ------------------------------------------------------------------ checkpoints
@@ -321,12 +321,11 @@ class Trainer:
         self._raise_if_diverged()
         row = {"step": self.counters.step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
                "steps_per_s": steps_window / max(t_window, 1e-9)}
-        if self.recent_returns:
-            row["episode_return"] = float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
+        # always a column (empty until the first episode ends), the mean of the latest episode of each env
+        row["episode_return"] = (float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
+                                 if self.recent_returns else None)
         row.update(self.window.means())  # one host sync per row
         self.window.clear()
-        if self.train_log.columns is not None:
-            row = {k: row.get(k) for k in self.train_log.columns}
         self.train_log.append(row)
         self.sinks.log({f"train/{k}": v for k, v in row.items() if k != "step" and v is not None},
                        self.counters.step)
@@ -382,17 +381,19 @@ class Trainer:
                     n = 0
                 self._updates(n)
                 obs = next_obs
+                ended = bool(np.any(truncated) or np.any(terminated))
+                if ended:  # before the log row, so that a row at an episode's last step has its return
+                    c.episodes += cfg.num_envs
+                    self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
+                    ep_return[:] = 0
                 if c.step >= next_log:
                     self._log_train(time.time() - t_window, steps_window)
                     t_window, steps_window = time.time(), 0
                     next_log += cfg.log_every
-                if not (np.any(truncated) or np.any(terminated)):
+                if not ended:
                     continue
                 # ---- episode boundary: every env truncates together
                 self._raise_if_diverged()  # before this boundary's checkpoint
-                c.episodes += cfg.num_envs
-                self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
-                ep_return[:] = 0
                 if c.step >= c.next_eval or c.step >= cfg.steps:
                     row = self.evaluate()
                     while c.next_eval <= c.step:
