@@ -96,6 +96,28 @@ def test_train_csv_keeps_columns_that_first_appear_after_its_first_row(tmp_path)
     assert all(math.isfinite(float(r["critic/loss"])) for r in rows if int(r["step"]) >= 40)
 
 
+def test_wall_time_counts_each_second_once_across_checkpoints(tmp_path, monkeypatch):
+    """A checkpoint banks the elapsed training time; later readings must not count it again."""
+    from metricrl.training import trainer as trainer_mod
+    from metricrl.training.logging import LossWindow
+
+    cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", f"out={tmp_path}"]))
+    tr = Trainer(cfg)
+    tr._build()
+    tr.recent_returns, tr.window = [], LossWindow()
+    clock = [1000.0]
+    monkeypatch.setattr(trainer_mod.time, "time", lambda: clock[0])
+    tr._t0 = clock[0]
+    clock[0] += 10.0
+    tr.save_checkpoint()
+    assert tr._wall() == 10.0
+    clock[0] += 5.0
+    assert tr._wall() == 15.0
+    tr.save_checkpoint()
+    clock[0] += 1.0
+    assert tr._wall() == 16.0 and tr.counters.wall_time == 15.0
+
+
 def test_no_df_for_clean_setting(tmp_path):
     run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
     rows = _rows(run / "eval.csv")

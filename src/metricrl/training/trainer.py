@@ -186,7 +186,9 @@ class Trainer:
     def save_checkpoint(self) -> None:
         t = time.time()
         self.ckpt_dir.mkdir(exist_ok=True)
-        self.counters.wall_time = self._wall()
+        # bank this process's training time and restart its clock (else later _wall() counts it twice)
+        self.counters.wall_time += t - self._t0
+        self._t0 = t
         self.counters.eval_rows = self.eval_log.rows
         self.counters.train_rows = self.train_log.rows
         self.buffer.save(self.ckpt_dir / "replay")
