@@ -73,7 +73,8 @@ class TrainConfig:
     # range after ~800 updates, which makes the CPU Adam step ~8x slower; flushing changes only values < 1.2e-38
     flush_denormal: bool = True
     # pixel encoder compute precision: bf16 = convolutions + fc in bfloat16 on float32 parameters and optimizer
-    # state (mixed precision, ~2.4x faster pixel updates on CPUs with AMX); fp32 = the reference's numerics
+    # state (mixed precision, ~2.4x faster pixel updates on CPUs with AMX; experimental: it learned slower in a
+    # 3-seed check, docs/agents.md "Precision"); fp32 = the reference's numerics
     precision: str = "fp32"
     checkpoint_minutes: float = 30.0
     log_every: int = 5000  # transitions between train.csv rows

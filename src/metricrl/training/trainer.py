@@ -137,6 +137,10 @@ class Trainer:
                         self.eval_every)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                 action_repeat=self.action_repeat, device=str(self.device), precision=cfg.precision)
+        if cfg.precision == "bf16":
+            log.warning("precision=bf16 is experimental: the pixel encoder runs in bfloat16 and learned slower than "
+                        "fp32 in a 3-seed check (docs/agents.md \"Precision\"); compare with fp32 before "
+                        "reporting results")
         if cfg.precision == "bf16" and self.device.type == "cpu" and not _cpu_has_bf16():
             log.warning("precision=bf16 on a CPU without AVX512-BF16 / AMX: bfloat16 convolutions are emulated "
                         "and slower than fp32 here; use precision=fp32")
