@@ -59,9 +59,8 @@ def time_presets(names, pixel: bool, iters: int, rounds: int, batch_size: int, s
                  warm: int | None = None, precisions=("fp32",), device: str = "cpu") -> dict:
     """Round-robin over presets (so that load from other processes hits all of them alike); per preset the
     median over rounds of the mean time of ``iters`` consecutive updates, after ``warm`` untimed updates.
-    Keys: the preset name, or (name, precision) when several precisions are timed."""
-    agents = {(n if len(precisions) == 1 else (n, p)): make_bench_agent(n, pixel, batch_size, sequential, p,
-                                                                        device)
+    Keys: (preset name, precision)."""
+    agents = {(n, p): make_bench_agent(n, pixel, batch_size, sequential, p, device)
               for n in names for p in precisions}
     for agent, batches in agents.values():                 # warm-up
         for i in range(warm if warm is not None else 1 if pixel else 10):
@@ -118,8 +117,7 @@ def main(argv=None):
         res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm,
                            precisions, args.device)
         for prec in precisions:
-            sub = {n: ms for n, ms in res.items()} if len(precisions) == 1 else \
-                {k[0]: ms for k, ms in res.items() if k[1] == prec}
+            sub = {name: ms for (name, p), ms in res.items() if p == prec}
             sac = sub.get("sac")
             print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size}"
                   f"{', precision ' + prec if pixel else ''})")

@@ -12,9 +12,9 @@ import math
 import os
 import queue
 import threading
+from pathlib import Path
 
 import torch
-from pathlib import Path
 
 log = logging.getLogger("metricrl")
 
@@ -48,8 +48,10 @@ class CsvLog:
     def append(self, row: dict) -> None:
         if self.columns is None:
             self.columns = list(row)
-        elif self.extend and any(k not in self.columns for k in row):
-            self._widen([k for k in row if k not in self.columns])
+        elif self.extend:
+            extra = [k for k in row if k not in self.columns]
+            if extra:
+                self._widen(extra)
         new = not self.path.exists() or self.path.stat().st_size == 0
         with self.path.open("a", newline="") as f:
             w = csv.writer(f)
@@ -59,34 +61,34 @@ class CsvLog:
             f.flush()
         self.rows += 1
 
+    def _read(self) -> list[list[str]]:
+        with self.path.open(newline="") as f:
+            return list(csv.reader(f))
+
+    def _rewrite(self, lines: list[list[str]]) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            csv.writer(f).writerows(lines)
+        os.replace(tmp, self.path)
+
     def _widen(self, extra: list[str]) -> None:
         self.columns = self.columns + extra
         if not self.path.exists() or self.path.stat().st_size == 0:
             return
-        with self.path.open(newline="") as f:
-            lines = list(csv.reader(f))
-        tmp = self.path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.columns)
-            w.writerows(line + [""] * (len(self.columns) - len(line)) for line in lines[1:])
-        os.replace(tmp, self.path)
+        pad = [""] * len(extra)
+        self._rewrite([self.columns] + [line + pad for line in self._read()[1:]])
 
     def truncate(self, rows: int) -> None:
         """Keep the header and the first `rows` rows (resume: drop rows written after the checkpoint)."""
         if not self.path.exists():
             self.rows = 0
             return
-        with self.path.open(newline="") as f:
-            lines = list(csv.reader(f))
+        lines = self._read()
         if not lines:
             self.rows = 0
             return
         keep = lines[: rows + 1]
-        tmp = self.path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            csv.writer(f).writerows(keep)
-        os.replace(tmp, self.path)
+        self._rewrite(keep)
         self.columns = keep[0]
         self.rows = len(keep) - 1
 

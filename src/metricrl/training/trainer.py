@@ -141,9 +141,9 @@ class Trainer:
             log.warning("precision=bf16 is experimental: the pixel encoder runs in bfloat16 and learned slower than "
                         "fp32 in a 3-seed check (docs/agents.md \"Precision\"); compare with fp32 before "
                         "reporting results")
-        if cfg.precision == "bf16" and self.device.type == "cpu" and not _cpu_has_bf16():
-            log.warning("precision=bf16 on a CPU without AVX512-BF16 / AMX: bfloat16 convolutions are emulated "
-                        "and slower than fp32 here; use precision=fp32")
+            if self.device.type == "cpu" and not _cpu_has_bf16():
+                log.warning("precision=bf16 on a CPU without AVX512-BF16 / AMX: bfloat16 convolutions are emulated "
+                            "and slower than fp32 here; use precision=fp32")
         pixels = cfg.obs == "pixels"
         # Short runs get a buffer no larger than their budget; a resumed run keeps its buffer's capacity
         # (raising `steps` later then evicts the oldest transitions beyond the original budget).
