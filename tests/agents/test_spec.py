@@ -59,6 +59,32 @@ def test_impossible_combinations_fail_at_construction(kw, msg):
         MethodSpec(**kw)
 
 
+@pytest.mark.parametrize("kw, msg", [
+    (dict(lambda_M="abc"), "lambda_M must be a number, got 'abc'"),
+    (dict(lambda_M="1e-4"), "lambda_M must be a number"),        # text is not parsed here (the CLI does it)
+    (dict(zp=1), "zp must be true or false, got 1"),
+    (dict(feature_dim=2.5), "feature_dim must be an integer, got 2.5"),
+    (dict(feature_dim=True), "feature_dim must be an integer, got True"),
+    (dict(discount=None), "discount must be a number, got None"),
+    (dict(max_norm_radius="x"), "max_norm_radius must be a number or null"),
+    (dict(actor_lr=-1e-3), "actor_lr must be >= 0"),
+    (dict(lambda_ZP=-1.0), "lambda_ZP must be >= 0"),
+    (dict(init_temperature=0.0), "init_temperature must be positive"),
+    (dict(discount=1.5), r"discount must lie in \[0, 1\]"),
+    (dict(alpha_beta1=1.0), r"alpha_beta1 .* must lie in \[0, 1\)"),
+    (dict(log_std_min=3.0), "log_std_min < log_std_max"),
+])
+def test_wrong_types_and_ranges_fail_naming_the_field(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        get_preset("simsr").replace(**kw)
+
+
+def test_integer_for_a_float_field_becomes_a_float_and_zero_lr_freezes():
+    s = get_preset("simsr").replace(lambda_M=1, critic_lr=0)
+    assert s.lambda_M == 1.0 and isinstance(s.lambda_M, float) and isinstance(s.critic_lr, float)
+    assert s.to_dict()["lambda_M"] == 1.0 and MethodSpec.from_dict(s.to_dict()) == s
+
+
 def test_bad_obs_shape():
     with pytest.raises(ValueError, match="obs_shape"):
         make_agent("sac", (3, 4), 2, 2)

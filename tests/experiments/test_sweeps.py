@@ -105,6 +105,14 @@ seeds: "1-2"
     assert len(s.task_configurations()) == 2 * 2 + 1
 
 
+def test_exponent_numbers_in_a_sweep_file_are_numbers(tmp_path):
+    f = tmp_path / "lr.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cheetah/run, agent: simsr}\n"
+                 "grid: {agent.encoder_lr: [1e-4, 3e-4]}\nseeds: [1]\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "r")
+    assert sorted(r.overrides["agent.encoder_lr"] for r in runs) == [1e-4, 3e-4]
+
+
 def test_seeds_and_errors(tmp_path):
     assert sw.parse_seeds("1-3") == [1, 2, 3]
     assert sw.parse_seeds("1,4") == [1, 4]

@@ -49,6 +49,20 @@ def test_bad_input_fails_with_a_message_naming_the_key(args, match):
         cfg(*args)
 
 
+def test_exponent_numbers_parse_as_numbers():
+    # PyYAML's YAML 1.1 rules read "1e-4" as a string; researchers write it everywhere
+    c = cfg("agent=simsr", "agent.lambda_M=1e-4", "agent.encoder_lr=5E-4", "steps=1e5", "replay_ratio=2e-1")
+    spec = resolve_agent_spec(c)
+    assert spec.lambda_M == 1e-4 and spec.encoder_lr == 5e-4
+    assert c.steps == 100_000 and isinstance(c.steps, int) and c.replay_ratio == 0.2
+    assert cfg("task=cheetah/run").task == "cheetah/run" and cfg("seed=7").seed == 7
+
+
+def test_non_numeric_agent_value_fails_before_any_work():
+    with pytest.raises(ConfigError, match="agent.lambda_M.*lambda_M must be a number, got 'abc'"):
+        cfg("agent=sac", "agent.lambda_M=abc")
+
+
 def test_reporting_window_paper_and_short_runs():
     assert reporting_window(cfg("steps=2500000")) == (1_950_000, 2_050_000)
     assert reporting_window(cfg("steps=100000")) == (95_000, 100_000)

@@ -8,6 +8,7 @@ fields are plain str / int / float / bool / None so that OmegaConf can hold them
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, fields
 
 from metricrl.metrics.distances import get_distance, list_distances
@@ -144,8 +145,29 @@ class MethodSpec:
 
         for f in fields(self):
             v = getattr(self, f.name)
-            if v is not None and not isinstance(v, (str, int, float, bool)):
-                bad(f"field {f.name} must be a plain str/int/float/bool/None, got {type(v).__name__}")
+            kind, optional = _FIELD_KINDS[f.name]
+            if v is None:
+                if not optional:
+                    bad(f"{f.name} must be {_KIND_WORDS[kind]}, got None")
+                continue
+            if kind is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)                                  # lambda_M=1 from a command line means 1.0
+                object.__setattr__(self, f.name, v)
+            if not (isinstance(v, kind) and (kind is bool or not isinstance(v, bool))):
+                bad(f"{f.name} must be {_KIND_WORDS[kind]}{' or null' if optional else ''}, got {v!r}")
+        if not self.init_temperature > 0:
+            bad(f"init_temperature must be positive (its log is learned), got {self.init_temperature!r}")
+        for name in ("actor_lr", "critic_lr", "encoder_lr", "alpha_lr", "decoder_lr", "iso_lr",   # 0 freezes
+                     "lambda_ZP", "lambda_RP", "lambda_SR", "lambda_M", "c_R", "c_T", "beta", "decoder_weight_decay"):
+            if not getattr(self, name) >= 0:
+                bad(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.discount <= 1.0:
+            bad(f"discount must lie in [0, 1], got {self.discount!r}")
+        for name in ("actor_beta1", "critic_beta1", "alpha_beta1"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                bad(f"{name} (Adam's beta1) must lie in [0, 1), got {getattr(self, name)!r}")
+        if not self.log_std_min < self.log_std_max:
+            bad(f"need log_std_min < log_std_max, got {self.log_std_min!r}, {self.log_std_max!r}")
         for name in ("encoder_post", "iso_encoder_post"):
             if getattr(self, name) not in ENCODER_POSTS:
                 bad(f"{name}={getattr(self, name)!r} is not one of {ENCODER_POSTS}")
@@ -214,3 +236,18 @@ class MethodSpec:
             bad("target_trick=True without a metric loss has no effect; set metric_loss")
         if self.isolated and not self.has_latent_losses:
             bad("isolated=True but phi_tilde has nothing to learn: set a metric loss, zp or rp")
+
+
+def _field_kinds() -> dict[str, tuple[type, bool]]:
+    """field name -> (str | int | float | bool, whether None is allowed), from the annotations."""
+    out = {}
+    for name, hint in typing.get_type_hints(MethodSpec).items():
+        args = typing.get_args(hint) or (hint,)
+        kinds = [a for a in args if a is not type(None)]
+        assert len(kinds) == 1 and kinds[0] in (str, int, float, bool), (name, hint)
+        out[name] = (kinds[0], type(None) in args)
+    return out
+
+
+_KIND_WORDS = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+_FIELD_KINDS = _field_kinds()

@@ -28,8 +28,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
-import yaml
-
+from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
 
 METRICS = ("return_id", "return_ood", "df_id", "df_ood")
@@ -260,7 +259,7 @@ def read_eval(path: Path) -> pd.DataFrame:
 def load_run(path: str | Path, window: tuple[float, float] | None = None,
              metrics: Sequence[str] = METRICS) -> tuple[RunRecord, pd.DataFrame]:
     path = Path(path)
-    cfg = yaml.safe_load((path / "config.yaml").read_text()) or {}
+    cfg = yamlio.load((path / "config.yaml").read_text()) or {}
     agent = cfg.get("agent", "?")
     fields = {}
     if isinstance(agent, dict):

@@ -37,6 +37,8 @@ from typing import Any, Iterable
 
 import yaml
 
+from metricrl import yamlio
+
 SWEEP_DIR = Path(__file__).with_name("sweeps")
 
 STATE_TASKS = [
@@ -98,7 +100,7 @@ def _parse_scalar(text: str) -> Any:
         except ValueError:
             pass
     try:
-        return yaml.safe_load(text)
+        return yamlio.load(text)
     except yaml.YAMLError:
         return text
 
@@ -333,7 +335,7 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
     if path.resolve() in _stack:
         raise SweepError(f"sweep {path} includes itself")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yamlio.load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise SweepError(f"{path}: invalid YAML: {e}") from e
     if not isinstance(data, dict):

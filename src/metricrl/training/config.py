@@ -18,6 +18,8 @@ from typing import Any
 
 import yaml
 
+from metricrl import yamlio
+
 OBS_TYPES = ("state", "pixels")
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("fp32", "bf16")
@@ -101,7 +103,7 @@ def _suggest(name: str, choices) -> str:
 def _parse_value(text: str) -> Any:
     """YAML scalars: `8` -> int, `0.2` -> float, `true` -> bool, `null` -> None, `[1,2]` -> list."""
     try:
-        return yaml.safe_load(text) if text != "" else ""
+        return yamlio.load(text) if text != "" else ""
     except yaml.YAMLError:
         return text
 
@@ -295,7 +297,7 @@ def save_yaml(d: dict, path: Path) -> None:
 
 
 def load_yaml(path: Path) -> dict:
-    return yaml.safe_load(Path(path).read_text())
+    return yamlio.load(Path(path).read_text())
 
 
 def default_out(cfg: TrainConfig) -> str:

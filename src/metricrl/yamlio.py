@@ -1,0 +1,28 @@
+"""YAML with YAML 1.2 floats: ``1e-4``, ``1E5`` and ``-2e+3`` are numbers (PyYAML's YAML 1.1 rules read them as
+strings, so ``agent.encoder_lr=1e-4`` or ``lr: 1e-4`` in a sweep file would arrive as text)."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import yaml
+
+
+class Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` plus exponent floats without a decimal point."""
+
+
+Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def load(text: str) -> Any:
+    """``yaml.safe_load`` with :class:`Loader`."""
+    return yaml.load(text, Loader=Loader)
+
+
+__all__ = ["Loader", "load"]
