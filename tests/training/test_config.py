@@ -39,6 +39,11 @@ def test_overrides_are_typed_and_win_over_presets():
     (["window=[10,5]"], "window"),
     (["obs=pixels", "distraction=clean", "precision=fp16"], "precision='fp16'.*fp32, bf16"),
     (["precision=bf16"], "precision=bf16 applies to the pixel encoder only"),
+    (["log_every=0"], "log_every must be positive"),
+    (["checkpoint_minutes=-1"], "checkpoint_minutes must be >= 0"),
+    (["max_episode_steps=0"], "max_episode_steps must be positive"),
+    (["out=" + __file__], "is a file, not a run folder"),
+    (["obs=pixels", "distraction=image"], r"choose one of none, images.*\. Did you mean images"),
 ])
 def test_bad_input_fails_with_a_message_naming_the_key(args, match):
     import torch

@@ -97,7 +97,7 @@ def _check_dir(folder) -> Path:
     if not p.is_dir():
         raise MediaError(f"Background media folder {str(p)!r} does not exist. Create it and put video clips "
                          f"({'/'.join(VIDEO_EXTS)}) or images ({'/'.join(IMAGE_EXTS)}) in it, or pass "
-                         "media_dir=None / media_eval_dir=None for the offline default.")
+                         "leave media_dir / media_eval_dir unset (null) for the offline default.")
     return p
 
 
@@ -192,7 +192,7 @@ def _resolve_clips(folder, split) -> tuple[Path, ...]:
     clips = list_clips(folder)
     if not clips:
         raise MediaError(f"Background media folder {str(folder)!r} holds no video clip ({'/'.join(VIDEO_EXTS)}) "
-                         "and no image-sequence sub-folder. Put clips in it or use media_dir=None.")
+                         "and no image-sequence sub-folder. Put clips in it, or leave media_dir unset (null) for the offline default.")
     return clips
 
 
@@ -222,7 +222,7 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
         total += len(take)
     if total == 0:
         raise MediaError(f"None of the {len(paths)} background clips could be decoded "
-                         f"(e.g. {str(paths[0])!r}). Check the media folder or use media_dir=None.")
+                         f"(e.g. {str(paths[0])!r}). Check the media folder, or leave media_dir unset (null) for the offline default.")
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
     if total < num_frames:
         warnings.warn(f"Background clips give only {total} frames, fewer than num_frames={num_frames}; "

@@ -222,7 +222,8 @@ def validate(cfg: TrainConfig) -> None:
     except (KeyError, ValueError) as e:
         raise ConfigError(f"task: {e}") from None
     _validate_distraction(cfg)
-    positive = ["steps", "num_envs", "replay_capacity", "batch_size", "eval_episodes", "df_k", "num_frames"]
+    positive = ["steps", "num_envs", "replay_capacity", "batch_size", "eval_episodes", "df_k", "num_frames",
+                "log_every"]
     for key in positive:
         if getattr(cfg, key) <= 0:
             raise ConfigError(f"{key} must be positive, got {getattr(cfg, key)}")
@@ -231,6 +232,13 @@ def validate(cfg: TrainConfig) -> None:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
     if cfg.replay_ratio < 0:
         raise ConfigError(f"replay_ratio must be >= 0, got {cfg.replay_ratio}")
+    if cfg.checkpoint_minutes < 0:
+        raise ConfigError(f"checkpoint_minutes must be >= 0 (0: at every episode boundary), got {cfg.checkpoint_minutes}")
+    if cfg.max_episode_steps is not None and cfg.max_episode_steps <= 0:
+        raise ConfigError(f"max_episode_steps must be positive or null, got {cfg.max_episode_steps}")
+    if cfg.out is not None and Path(os.path.expanduser(str(cfg.out))).exists() \
+            and not Path(os.path.expanduser(str(cfg.out))).is_dir():
+        raise ConfigError(f"out={cfg.out!r} is a file, not a run folder; choose another out")
     if cfg.batch_size > cfg.replay_capacity:
         raise ConfigError("batch_size is larger than replay_capacity")
     if cfg.init_steps < cfg.batch_size and cfg.init_steps < cfg.steps:
@@ -257,9 +265,9 @@ def _validate_distraction(cfg: TrainConfig) -> None:
     if valid is not None and cfg.distraction not in valid:
         other = getattr(envs, "PIXEL_DISTRACTIONS" if cfg.obs == "state" else "STATE_DISTRACTIONS", ())
         hint = f" ({cfg.distraction!r} is a {'pixel' if cfg.obs == 'state' else 'state'} setting)" \
-            if cfg.distraction in other else _suggest(cfg.distraction, valid)
+            if cfg.distraction in other else ""
         raise ConfigError(f"distraction={cfg.distraction!r} is not valid for obs={cfg.obs}{hint}; "
-                          f"choose one of {', '.join(valid)}")
+                          f"choose one of {', '.join(valid)}.{_suggest(cfg.distraction, valid)}")
 
 
 def env_settings(cfg: TrainConfig) -> dict[str, Any]:
