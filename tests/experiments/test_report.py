@@ -233,9 +233,12 @@ include:
     assert "report:" in capsys.readouterr().out
 
 
-def test_report_bad_args(tmp_path):
+def test_report_bad_args(tmp_path, capsys):
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o"), "--update-times",
                            str(tmp_path / "nope.csv")]) == 2
+    # a mistyped run folder is an error, not an empty report
+    assert rp.main_report([str(tmp_path / "runz"), "--out", str(tmp_path / "o2"), "--no-figures"]) == 2
+    assert "no such folder" in capsys.readouterr().err and not (tmp_path / "o2").exists()
 
 
 def test_method_label_from_varying_agent_fields(tmp_path):

@@ -130,6 +130,12 @@ def test_seeds_and_errors(tmp_path):
         load_sweep(str(bad))
 
 
+def test_filter_matching_nothing_is_an_error(capsys):
+    assert main_sweep(["ablation_ln", "dry_run=true", "filter=task=cheetah/rn"]) == 2
+    err = capsys.readouterr().err
+    assert "matches none of the" in err and "cheetah/run" in err
+
+
 def test_filter():
     runs = load_sweep("ablation_ln").runs()
     conds = sw.parse_filter("task=cheetah/run")

@@ -1265,6 +1265,10 @@ def _parser() -> argparse.ArgumentParser:
 def main_report(argv: list[str]) -> int:
     """``metricrl report ...``; returns the exit status."""
     args = _parser().parse_args(list(argv))
+    missing = [d for d in args.dirs if not Path(d).exists()]
+    if missing:  # a typo in a path is not an empty study
+        print(f"metricrl report: no such folder: {', '.join(missing)}", file=sys.stderr)
+        return 2
     expected: list[str] = []
     try:
         if args.sweep:

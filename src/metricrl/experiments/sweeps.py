@@ -458,7 +458,13 @@ def main_sweep(argv: list[str]) -> int:
         runs = sweep.runs(root, overrides, seeds)
         if "filter" in settings:
             conds = parse_filter(settings["filter"])
-            runs = [r for r in runs if matches(r, conds)]
+            kept = [r for r in runs if matches(r, conds)]
+            if runs and not kept:  # a typo in a task or agent name, most likely
+                keys = sorted({k for k, _, _ in conds})
+                seen = {k: sorted({str(r.overrides.get(k)) for r in runs}) for k in keys}
+                raise SweepError(f"filter={settings['filter']!r} matches none of the {len(runs)} runs; " + "; ".join(
+                    f"{k} takes {', '.join(v[:12])}{', ...' if len(v) > 12 else ''}" for k, v in seen.items()))
+            runs = kept
         max_runs = int(settings["max_runs"]) if "max_runs" in settings else None
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
         launcher = settings.get("launcher", "local")
