@@ -131,9 +131,9 @@ def test_seeds_and_errors(tmp_path):
 
 
 def test_filter_matching_nothing_is_an_error(capsys):
-    assert main_sweep(["ablation_ln", "dry_run=true", "filter=task=cheetah/rn"]) == 2
+    assert main_sweep(["ablation_ln", "dry_run=true", "filter=task=walker/rn"]) == 2
     err = capsys.readouterr().err
-    assert "matches none of the" in err and "cheetah/run" in err
+    assert "matches none of the" in err and "walker/run" in err
 
 
 def test_filter():
