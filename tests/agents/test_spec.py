@@ -88,3 +88,18 @@ def test_integer_for_a_float_field_becomes_a_float_and_zero_lr_freezes():
 def test_bad_obs_shape():
     with pytest.raises(ValueError, match="obs_shape"):
         make_agent("sac", (3, 4), 2, 2)
+
+
+def test_wrong_observation_shapes_fail_naming_the_agents_obs_shape():
+    import numpy as np
+
+    from metricrl.agents import Batch
+
+    a = make_agent("sac", (7,), 2, action_repeat=2)
+    assert a.act(np.zeros(7, np.float32)).shape == (2,) and a.act(np.zeros((3, 7), np.float32)).shape == (3, 2)
+    for bad in (np.zeros(6, np.float32), np.zeros((3, 6), np.float32), np.zeros((2, 3, 7), np.float32)):
+        with pytest.raises(ValueError, match=r"obs_shape \(7,\)"):
+            a.act(bad)
+    with pytest.raises(ValueError, match=r"update: batch obs \(4, 6\).*obs_shape \(7,\)"):
+        a.update(Batch(np.zeros((4, 6), np.float32), np.zeros((4, 2), np.float32), np.zeros(4, np.float32),
+                       np.zeros((4, 6), np.float32)))

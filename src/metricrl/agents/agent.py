@@ -251,6 +251,9 @@ class Agent:
         single = x.dim() == len(self.obs_shape)
         if single:
             x = x.unsqueeze(0)
+        if tuple(x.shape[1:]) != self.obs_shape or x.dim() != len(self.obs_shape) + 1:
+            raise ValueError(f"act: obs of shape {tuple(np.shape(obs))} does not fit this agent's obs_shape "
+                             f"{self.obs_shape}: pass one observation {self.obs_shape} or a batch (B, *obs_shape)")
         feat = self.actor.head(self.encoder.trunk(x))
         if sample:
             a = self.actor.sample_action(feat)
@@ -415,6 +418,9 @@ class Agent:
         """One gradient update. Returns a flat dict of detached scalar tensors (no host sync)."""
         s = self.spec
         obs, next_obs = self._obs(batch.obs), self._obs(batch.next_obs)
+        if tuple(obs.shape[1:]) != self.obs_shape or next_obs.shape != obs.shape:
+            raise ValueError(f"update: batch obs {tuple(obs.shape)} / next_obs {tuple(next_obs.shape)} do not fit "
+                             f"this agent's obs_shape {self.obs_shape}: both must be (B, *obs_shape)")
         action = self._tensor(batch.action)
         reward = self._tensor(batch.reward).reshape(-1)
         step = self.grad_steps
