@@ -218,9 +218,10 @@ def test_sigterm_checkpoints_and_resumes(tmp_path):
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
 
 
-def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, monkeypatch):
+@pytest.mark.parametrize("checkpoint_minutes", [0, 1000])
+def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes):
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",
-                                        f"out={tmp_path}"]))
+                                        f"out={tmp_path}", f"checkpoint_minutes={checkpoint_minutes}"]))
     trainer = Trainer(cfg)
     build = trainer._build
 
@@ -237,7 +238,12 @@ def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, monkeypa
         trainer.agent.update = bad_update
 
     trainer._build = patched_build
-    with pytest.raises(DivergenceError, match="non-finite"):
+    if checkpoint_minutes:  # diverged before the first (time-based) checkpoint: the message must not claim one
+        with pytest.raises(DivergenceError, match="non-finite.*diverged before its first checkpoint"):
+            trainer.run()
+        assert not (tmp_path / "checkpoint" / "state.pt").exists()
+        return
+    with pytest.raises(DivergenceError, match="non-finite.*last checkpoint .* is from before the divergence"):
         trainer.run()
     assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
     state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)

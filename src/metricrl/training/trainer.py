@@ -318,10 +318,12 @@ class Trainer:
         w = self.window
         if w.groups and not w.finite():
             bad = w.nonfinite_terms()
+            where = (f"the last checkpoint in {self.ckpt_dir} is from before the divergence"
+                     if (self.ckpt_dir / "state.pt").exists() else
+                     "it diverged before its first checkpoint, so none was written")
             raise DivergenceError(
                 f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
-                f"the last checkpoint in {self.ckpt_dir} is from before the divergence. Lower the learning "
-                "rates or check the inputs, then rerun with a new out=")
+                f"{where}. Lower the learning rates or check the inputs, then rerun with a new out=")
 
     def _log_train(self, t_window: float, steps_window: int):
         self._raise_if_diverged()
