@@ -93,6 +93,21 @@ def test_errors():
         make("cheetah/run", obs="state", distraction="none", nosie_dim=3)
 
 
+@pytest.mark.parametrize("obs, kw, match", [
+    ("state", dict(distraction="gaussian", noise_std=float("nan")), "noise_std must be a finite number >= 0"),
+    ("state", dict(distraction="gaussian", noise_std="8"), "noise_std must be a finite number >= 0, got '8'"),
+    ("state", dict(distraction="gaussian", noise_mean=float("inf")), "noise_mean must be a finite number"),
+    ("state", dict(distraction="random_projection", proj_std=0.0), "proj_std must be a finite number > 0"),
+    ("pixels", dict(distraction="noise", pixel_noise_std=-1.0), "pixel_noise_std must be a finite number >= 0"),
+    ("state", dict(distraction="none", action_repeat=0), "action_repeat must be an integer >= 1"),  # not "default"
+    ("state", dict(distraction="none", action_repeat=2.5), "action_repeat must be an integer >= 1"),
+    ("state", dict(distraction="none", seed=-1), "seed must be a non-negative integer, got -1"),
+])
+def test_bad_numeric_settings_fail_naming_the_setting(obs, kw, match):
+    with pytest.raises(ValueError, match=match):
+        make("cheetah/run", obs=obs, **kw)
+
+
 def test_action_mapping_and_reward_sum():
     env = make("cartpole/swingup", obs="state", seed=0)
     assert env.action_repeat == 8 and env.max_steps == 125

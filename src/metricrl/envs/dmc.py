@@ -61,6 +61,20 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
         raise ValueError(f"render_quality must be 'fast' or 'standard', got {out['render_quality']!r}")
     if int(out["time_limit"]) < 1:
         raise ValueError(f"time_limit (control steps) must be >= 1, got {out['time_limit']}")
+    ar = out["action_repeat"]
+    if ar is not None and not (isinstance(ar, (int, np.integer)) and not isinstance(ar, bool) and ar >= 1):
+        raise ValueError(f"action_repeat must be an integer >= 1 (or None for the task's own), got {ar!r}")
+    checks = {"noise_std": "nonneg", "noise_mean": "finite", "proj_std": "positive"} if obs == "state" else \
+        {"pixel_noise_std": "nonneg"}
+    for key, rule in checks.items():
+        v = out[key]
+        try:
+            ok = bool(np.isfinite(float(v)))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or (rule == "nonneg" and float(v) < 0) or (rule == "positive" and float(v) <= 0):
+            want = {"nonneg": "a finite number >= 0", "positive": "a finite number > 0", "finite": "a finite number"}
+            raise ValueError(f"{key} must be {want[rule]}, got {v!r}")
     return out
 
 
@@ -171,8 +185,10 @@ class DistractingDMCEnv(gym.Env):
             raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
         s = resolve_settings(obs, distraction, settings)
         self.settings, self.obs_type, self.distraction, self.split = s, obs, distraction, split
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed_value = int(seed)
-        self.action_repeat = int(s["action_repeat"] or self.spec_task.action_repeat)
+        self.action_repeat = int(s["action_repeat"] if s["action_repeat"] is not None else self.spec_task.action_repeat)
         if self.action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
         self.max_steps = -(-int(s["time_limit"]) // self.action_repeat)
