@@ -68,10 +68,7 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
         {"pixel_noise_std": "nonneg"}
     for key, rule in checks.items():
         v = out[key]
-        try:
-            ok = bool(np.isfinite(float(v)))
-        except (TypeError, ValueError):
-            ok = False
+        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
         if not ok or (rule == "nonneg" and float(v) < 0) or (rule == "positive" and float(v) <= 0):
             want = {"nonneg": "a finite number >= 0", "positive": "a finite number > 0", "finite": "a finite number"}
             raise ValueError(f"{key} must be {want[rule]}, got {v!r}")
