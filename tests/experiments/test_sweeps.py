@@ -130,6 +130,19 @@ def test_seeds_and_errors(tmp_path):
         load_sweep(str(bad))
 
 
+def test_invalid_run_configs_fail_before_anything_is_launched(tmp_path, capsys):
+    f = tmp_path / "bad.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, steps: 1500}\n"
+                 "zip:\n  - {agent: sac}\n  - {agent: simsr, agent.lambda_M: -1}\n  - {agent: dbc, nosie_std: 2}\n"
+                 "seeds: [1, 2]\n")
+    for extra in ([], ["dry_run=true"]):
+        assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "progress=false", *extra]) == 2
+        err = capsys.readouterr().err
+        assert "4 of 6 runs have an invalid config; nothing was launched" in err
+        assert "lambda_M must be >= 0" in err and "unknown config key 'nosie_std'" in err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_filter_matching_nothing_is_an_error(capsys):
     assert main_sweep(["ablation_ln", "dry_run=true", "filter=task=walker/rn"]) == 2
     err = capsys.readouterr().err

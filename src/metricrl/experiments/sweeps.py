@@ -366,6 +366,31 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
         seeds=parse_seeds(data.get("seeds", [1])), path=path)
 
 
+# ----------------------------------------------------------------------------- validation
+def validate_runs(runs: list[Run]) -> None:
+    """Check every run's config as `metricrl train` would, before anything is launched: one check per distinct
+    configuration (seeds share one). Raises SweepError naming the failing runs and the problem."""
+    from metricrl.training import ConfigError, build_config, parse_overrides
+
+    seen: dict[tuple, str | None] = {}
+    bad: list[tuple[Run, str]] = []
+    for r in runs:
+        k = tuple(a for a in r.args() if not a.startswith("seed="))
+        if k not in seen:
+            try:
+                build_config(parse_overrides(list(k)))
+                seen[k] = None
+            except ConfigError as e:
+                seen[k] = str(e)
+        if seen[k] is not None:
+            bad.append((r, seen[k]))
+    if bad:
+        shown = "\n".join(f"  {r.run_dir}: {msg}" for r, msg in bad[:5])
+        more = f"\n  ... and {len(bad) - 5} more" if len(bad) > 5 else ""
+        raise SweepError(f"{len(bad)} of {len(runs)} runs have an invalid config; nothing was launched:\n"
+                         f"{shown}{more}")
+
+
 # ----------------------------------------------------------------------------- filtering
 def parse_filter(expr: str) -> list[tuple[str, bool, list[str]]]:
     """``task=cheetah/*,agent=sac|simsr,seed!=3`` -> [(key, negate, [glob, ...]), ...] (all must hold)."""
@@ -467,6 +492,8 @@ def main_sweep(argv: list[str]) -> int:
             runs = kept
         max_runs = int(settings["max_runs"]) if "max_runs" in settings else None
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
+        if train_cmd is None:  # the default `metricrl train`: its config rules are known here
+            validate_runs(runs)
         launcher = settings.get("launcher", "local")
         if launcher not in launch_mod.LAUNCHERS:
             raise SweepError(f"launcher={launcher!r}; choose one of {', '.join(launch_mod.LAUNCHERS)}")
@@ -505,6 +532,6 @@ if __name__ == "__main__":  # pragma: no cover
 
 __all__ = [
     "Sweep", "Run", "SweepError", "load_sweep", "named_sweeps", "run_dir", "config_hash", "parse_seeds",
-    "parse_filter", "matches", "main_sweep", "STATE_TASKS", "PIXEL_TASKS", "CASE_STUDY_TASKS", "METHODS",
+    "parse_filter", "matches", "main_sweep", "validate_runs", "STATE_TASKS", "PIXEL_TASKS", "CASE_STUDY_TASKS", "METHODS",
     "METHODS_LN", "NAMED_LISTS",
 ]
