@@ -5,6 +5,7 @@
     metricrl tasks              # the task table
     metricrl config             # every config key with its default
     metricrl sweep <name|file.yaml> [overrides] launcher=local|slurm|ray [dry_run=true]
+    metricrl evaluate <run dir> [key=value ...] [eval_seed=k] [json=path]   # score its latest checkpoint
     metricrl report <run dirs...> --out <dir>
     metricrl demo [out=demo_out]  # the README's main job
 """
@@ -52,6 +53,48 @@ def cmd_train(args: list[str]) -> int:
         print(f"metricrl train: diverged: {e}", file=sys.stderr)
         return 3
     print(f"run finished: {run_dir}")
+    return 0
+
+
+EVALUATE_HELP = """usage: metricrl evaluate <run dir> [key=value ...] [eval_seed=k] [json=path]
+
+Rebuilds the run's agent from config.yaml and its latest checkpoint and evaluates it as the runner does
+(deterministic episodes, ID and, with held-out media, OOD; returns and DF), printing the figures and writing
+them to <run dir>/evaluations/step<N>[-changes].json (or json=path). Evaluation settings may change:
+  {keys}
+e.g. noise_std=8 (another noise level), media_eval_dir=<folder> (other held-out clips), eval_episodes=50.
+eval_seed=k shifts the episodes' seeds and the DF draws (0: the runner's evaluation seeds)."""
+
+
+def cmd_evaluate(args: list[str]) -> int:
+    from metricrl.training.config import ConfigError, parse_overrides
+    from metricrl.training.evaluate_run import EVAL_KEYS, evaluate_run, write_result
+
+    if not args or any(a in ("-h", "--help") for a in args):
+        print(EVALUATE_HELP.format(keys=", ".join(sorted(EVAL_KEYS))))
+        return 0 if args else 2
+    run_dir, rest = args[0], args[1:]
+    try:
+        ov = parse_overrides(rest)
+        eval_seed = ov.pop("eval_seed", 0)
+        if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
+            raise ConfigError(f"eval_seed must be a non-negative integer, got {eval_seed!r}")
+        out = ov.pop("json", None)
+        _setup_logging(bool(ov.get("quiet", True)))
+        ov.pop("quiet", None)
+        row = evaluate_run(run_dir, ov, eval_seed)
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"metricrl evaluate: {e}", file=sys.stderr)
+        return 2
+    path = write_result(run_dir, row, out)
+    changed = ", ".join(f"{k}={v}" for k, v in row["changed"].items()) or "the run's own settings"
+    print(f"{run_dir} at step {row['step']} ({changed}; eval_seed={row['eval_seed']}, {row['eval_seconds']:.1f} s)")
+    for tag in ("id", "ood"):
+        if f"return_{tag}" in row:
+            df = f"  DF {row[f'df_{tag}']:.3f} (pos {row[f'pos_{tag}']:.3g}, neg {row[f'neg_{tag}']:.3g})" \
+                if f"df_{tag}" in row else ""
+            print(f"  {tag.upper():3s} return {row[f'return_{tag}']:.1f}{df}")
+    print(f"written: {path}")
     return 0
 
 
@@ -117,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "config":
         print(_config_table())
         return 0
+    if cmd == "evaluate":
+        return cmd_evaluate(rest)
     if cmd == "sweep":
         from metricrl.experiments.sweeps import main_sweep
 

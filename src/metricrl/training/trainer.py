@@ -52,6 +52,24 @@ def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
     return 0.95 * cfg.steps, float(cfg.steps)
 
 
+def make_eval_envs(cfg: TrainConfig, settings: dict):
+    """-> (ID eval vector env, OOD eval vector env or None), ``cfg.eval_episodes`` envs each.
+
+    Seeds disjoint from the training envs' seed + i. The ID env shares the run's media (media_seed = seed: the
+    same fixed image / frame bank) and projection A (projection_seed = seed); the OOD env (settings with
+    held-out media only) uses the eval split, and its env i draws its own frames (media_seed + i)."""
+    from metricrl.envs import make_vector
+
+    eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed + 10_000,
+                          num_envs=cfg.eval_episodes, split="train", **settings)
+    eval_ood = None
+    if eval_id.has_ood:
+        ood = dict(settings, media_seed=cfg.seed + 20_000)
+        eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed + 20_000,
+                               num_envs=cfg.eval_episodes, split="eval", **ood)
+    return eval_id, eval_ood
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -119,15 +137,7 @@ class Trainer:
         self.action_repeat = cfg.action_repeat or self.task.action_repeat
         self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
                                num_envs=cfg.num_envs, split="train", **settings)
-        # Eval envs: seeds disjoint from the training envs' seed + i. The ID env shares the run's media
-        # (media_seed = seed: the same fixed image / frame bank) and projection A (projection_seed = seed).
-        self.eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
-                                   seed=cfg.seed + 10_000, num_envs=cfg.eval_episodes, split="train", **settings)
-        self.eval_ood = None
-        if self.env.has_ood:  # held-out media; env i draws its own frames (media_seed + i)
-            ood = dict(settings, media_seed=cfg.seed + 20_000)
-            self.eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction,
-                                        seed=cfg.seed + 20_000, num_envs=cfg.eval_episodes, split="eval", **ood)
+        self.eval_id, self.eval_ood = make_eval_envs(cfg, settings)
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
         per_episode = cfg.num_envs * self.episode_len
