@@ -52,6 +52,10 @@ def cmd_train(args: list[str]) -> int:
     except DivergenceError as e:
         print(f"metricrl train: diverged: {e}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        print("metricrl train: interrupted; rerun the same command to resume from the last checkpoint",
+              file=sys.stderr)
+        return 130
     print(f"run finished: {run_dir}")
     return 0
 

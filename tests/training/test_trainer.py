@@ -200,12 +200,13 @@ def _assert_same_tensors(a, b):
         assert a == b
 
 
-def test_sigterm_checkpoints_and_resumes(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])  # Slurm pre-emption; Ctrl-C
+def test_sigterm_checkpoints_and_resumes(tmp_path, sig):
     out = tmp_path / "run"
     args = [*RESUME, "checkpoint_minutes=100", f"out={out}"]
     proc = _cli(args)
     _wait_for(lambda: (out / "train.csv").exists() and len(_rows(out / "train.csv")) >= 2, proc)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     assert proc.wait(60) == 143
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "preempted" and (out / "checkpoint" / "state.pt").exists()
@@ -216,6 +217,25 @@ def test_sigterm_checkpoints_and_resumes(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "finished" and s["step"] == 400
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+
+
+def test_second_ctrl_c_stops_at_once_and_the_run_stays_resumable(tmp_path):
+    out = tmp_path / "run"
+    # episodes of 2 x 400 steps (a few seconds each), so that the second Ctrl-C lands mid-episode
+    args = [*RESUME, "checkpoint_minutes=0", "max_episode_steps=400", "steps=2400", "eval_every=800",
+            "log_every=400", "batch_size=128", "init_steps=800", f"out={out}"]
+    proc = _cli(args)
+    _wait_for(lambda: (out / "checkpoint" / "state.pt").exists() and (out / "train.csv").exists()
+              and len(_rows(out / "train.csv")) >= 3, proc)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.1)  # two signals before the handler runs would reach Python as one
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 130
+    assert b"interrupted; rerun the same command" in proc.stdout.read()
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    proc = _cli(args)
+    assert proc.wait(300) == 0
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["800", "1600", "2400"]
 
 
 @pytest.mark.parametrize("checkpoint_minutes", [0, 1000])

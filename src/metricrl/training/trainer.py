@@ -257,12 +257,18 @@ class Trainer:
 
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum, frame):
+        if signum == signal.SIGINT:
+            if self._signal == signal.SIGINT:  # a second Ctrl-C: stop now, as Python would
+                raise KeyboardInterrupt
+            log.warning("Ctrl-C: stopping at the end of this episode with a checkpoint (rerun the same command to "
+                        "resume); press Ctrl-C again to stop now and lose the work since the last checkpoint")
+        else:
+            log.warning("signal %d: checkpointing at the end of this episode", signum)
         self._signal = signum
-        log.warning("signal %d: checkpointing at the end of this episode", signum)
 
     def _install_signals(self):
         self._old_handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGUSR1):
+        for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
             try:
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
             except ValueError:  # not the main thread
@@ -441,6 +447,9 @@ class Trainer:
             raise
         except DivergenceError:
             self._write_summary("diverged")
+            raise
+        except KeyboardInterrupt:  # a second Ctrl-C: stopped at once, resumable from the last checkpoint
+            self._write_summary("interrupted")
             raise
         except BaseException:
             self._write_summary("failed")
