@@ -127,3 +127,29 @@ def test_ray_local_cluster(tiny, ray_cluster):
     assert (s["done"], s["failed"]) == (2, 0), s
     _check_finished(runs)
     assert ray_cluster.is_initialized()  # an existing cluster is not shut down by the launcher
+
+
+def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
+    import shlex
+    import signal
+    import subprocess
+    import time
+
+    f = tmp_path / "slow.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, fake_sleep: 60}\n"
+                 "seeds: [1, 2, 3, 4]\n")
+    root = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "jobs=2",
+                          "progress=false", f"train_cmd={shlex.join(TRAIN_CMD)}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    runs = load_sweep(str(f)).runs(root)
+    deadline = time.time() + 60
+    while sum((r.run_dir / "config.yaml").exists() for r in runs) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    p.send_signal(signal.SIGINT)
+    t = time.time()
+    assert p.wait(30) == 130 and time.time() - t < 20  # did not wait for the 60 s runs, nor start the others
+    out = p.stdout.read().decode()
+    assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
+    assert sum(r.run_dir.exists() for r in runs) == 2
+    assert subprocess.run(["pgrep", "-f", str(f.parent)], capture_output=True).returncode == 1  # none left

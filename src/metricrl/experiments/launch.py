@@ -15,6 +15,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -145,9 +146,25 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
     resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
     out: list[Outcome] = []
     bar = _bar(len(runs), progress, "runs")
-    with ThreadPoolExecutor(max_workers=n) as pool:
-        futs = {pool.submit(execute, build_command(r, train_cmd, threads), r.run_dir, threads, timeout): r
-                for r in runs}
+    running: set[subprocess.Popen] = set()
+    stopping = threading.Event()
+
+    def started(proc: subprocess.Popen) -> None:
+        running.add(proc)
+        if stopping.is_set():  # started in the instant of a Ctrl-C
+            proc.send_signal(signal.SIGTERM)
+
+    def one(r: Run) -> int | None:
+        if stopping.is_set():
+            return None
+        try:
+            return execute(build_command(r, train_cmd, threads), r.run_dir, threads, timeout, on_start=started)
+        finally:
+            running.difference_update([p for p in list(running) if p.poll() is not None])
+
+    pool = ThreadPoolExecutor(max_workers=n)
+    futs = {pool.submit(one, r): r for r in runs}
+    try:
         for fut in as_completed(futs):
             r = futs[fut]
             try:
@@ -157,6 +174,28 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
                 rc = None
             out.append(_outcome(r, rc, resumed[r.run_dir]))
             bar.update(1)
+    except KeyboardInterrupt:
+        # Ctrl-C: start nothing more; the running trainers (their own sessions: the terminal's SIGINT does not
+        # reach them) get SIGTERM, finish their episode with a checkpoint and exit. A second Ctrl-C kills them.
+        stopping.set()
+        for f in futs:
+            f.cancel()
+        live = [p for p in list(running) if p.poll() is None]
+        bar.close()
+        print(f"\nCtrl-C: stopping {len(live)} running run(s) at the end of their episode with a checkpoint "
+              "(Ctrl-C again to kill them); rerun the same sweep command to resume", file=sys.stderr)
+        for p in live:
+            p.send_signal(signal.SIGTERM)
+        try:
+            for p in live:
+                p.wait()
+        except KeyboardInterrupt:
+            for p in live:
+                if p.poll() is None:
+                    p.kill()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
     bar.close()
     return out
 

@@ -515,10 +515,15 @@ def main_sweep(argv: list[str]) -> int:
         print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished); would launch {len(pending)} "
               f"with launcher={launcher}")
         return 0
-    summary = launch_mod.launch_sweep(
-        runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
-        jobs=settings.get("jobs", "auto"), timeout=timeout, max_runs=max_runs,
-        progress=not settings.get("progress") or _truthy(settings.get("progress")), options=sub)
+    try:
+        summary = launch_mod.launch_sweep(
+            runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
+            jobs=settings.get("jobs", "auto"), timeout=timeout, max_runs=max_runs,
+            progress=not settings.get("progress") or _truthy(settings.get("progress")), options=sub)
+    except KeyboardInterrupt:
+        print("metricrl sweep: interrupted; rerun the same command to resume (finished runs are skipped, "
+              "stopped ones resume from their checkpoints)", file=sys.stderr)
+        return 130
     return 1 if summary["failed"] else 0
 
 
