@@ -16,7 +16,7 @@ DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2,3", agents="sa
 
 def main(argv: list[str] | None = None) -> int:
     from metricrl.training.config import ConfigError, build_config, parse_overrides
-    from metricrl.training.trainer import train
+    from metricrl.training.trainer import Preempted, train
 
     opts = dict(DEFAULTS)
     extra = []
@@ -43,7 +43,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[demo] training {agent} seed {seed} on {opts['task']} (gaussian m=32, sigma=1), "
                   f"{opts['steps']} transitions -> {run_dir}", flush=True)
             t = time.time()
-            train(cfg)
+            try:
+                train(cfg)
+            except (Preempted, KeyboardInterrupt):
+                print("[demo] interrupted; rerun the same command to continue (finished runs are kept, the "
+                      "stopped one resumes from its checkpoint)", file=sys.stderr)
+                return 130
             print(f"[demo]   done in {time.time() - t:.0f}s", flush=True)
             run_dirs.append(str(run_dir))
     from metricrl.experiments.report import main_report
