@@ -238,6 +238,22 @@ def test_second_ctrl_c_stops_at_once_and_the_run_stays_resumable(tmp_path):
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["800", "1600", "2400"]
 
 
+def test_a_second_process_on_the_same_run_dir_is_refused_and_sigkill_frees_it(tmp_path):
+    out = tmp_path / "run"
+    args = [*RESUME, "checkpoint_minutes=0", "steps=4000", f"out={out}"]
+    first = _cli(args)
+    _wait_for(lambda: (out / "train.csv").exists(), first)
+    second = subprocess.run([sys.executable, "-m", "metricrl", "train", *args], capture_output=True, text=True,
+                            timeout=120)
+    assert second.returncode == 2
+    assert f"another process (pid {first.pid}) is training in {out}" in second.stderr
+    first.kill()
+    first.wait(30)
+    third = _cli([*RESUME, "checkpoint_minutes=0", "steps=4000", f"out={out}"])  # the lock died with the process
+    assert third.wait(300) == 0
+    assert json.loads((out / "summary.json").read_text())["status"] == "finished"
+
+
 @pytest.mark.parametrize("checkpoint_minutes", [0, 1000])
 def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes):
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",

@@ -355,6 +355,25 @@ class Trainer:
                        self.counters.step)
 
     def run(self) -> Path:
+        """Train (or resume, or do nothing for a finished run); one process per run directory at a time."""
+        import fcntl
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.run_dir / ".lock", "a+") as lock:
+            try:  # released by the OS however this process ends (SIGKILL included): never stale
+                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                lock.seek(0)
+                other = lock.read().strip() or "?"
+                raise ConfigError(f"another process (pid {other}) is training in {self.run_dir}; wait for it to "
+                                  "finish or stop it, or pass another out=") from None
+            lock.seek(0)
+            lock.truncate()
+            lock.write(str(os.getpid()))
+            lock.flush()
+            return self._run()
+
+    def _run(self) -> Path:
         from tqdm import tqdm
 
         cfg = self.cfg
