@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import sys
+from pathlib import Path
 
 USAGE = __doc__
 
@@ -84,6 +85,7 @@ def cmd_evaluate(args: list[str]) -> int:
         if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
             raise ConfigError(f"eval_seed must be a non-negative integer, got {eval_seed!r}")
         out = ov.pop("json", None)
+        out = None if out is None else Path(str(out)).expanduser()
         _setup_logging(bool(ov.get("quiet", True)))
         ov.pop("quiet", None)
         row = evaluate_run(run_dir, ov, eval_seed)

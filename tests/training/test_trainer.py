@@ -254,6 +254,14 @@ def test_a_second_process_on_the_same_run_dir_is_refused_and_sigkill_frees_it(tm
     assert json.loads((out / "summary.json").read_text())["status"] == "finished"
 
 
+def test_out_with_a_tilde_is_the_home_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    tr = Trainer(build_config(parse_overrides([*TINY, "agent=sac", "out=~/runs/a"])))
+    assert tr.run_dir == tmp_path / "runs" / "a" and (tmp_path / "runs" / "a" / "config.yaml").is_file()
+    assert not (tmp_path / "~").exists()
+
+
 @pytest.mark.parametrize("checkpoint_minutes", [0, 1000])
 def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes):
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",

@@ -479,7 +479,7 @@ def main_sweep(argv: list[str]) -> int:
         seeds = parse_seeds(settings["seeds"]) if "seeds" in settings else None
         if "seed" in overrides:
             seeds = parse_seeds(overrides.pop("seed"))
-        root = Path(settings.get("root", "runs"))
+        root = Path(settings.get("root", "runs")).expanduser()
         runs = sweep.runs(root, overrides, seeds)
         if "filter" in settings:
             conds = parse_filter(settings["filter"])

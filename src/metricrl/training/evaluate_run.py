@@ -38,7 +38,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     from metricrl.evaluation import evaluate
     from metricrl.training.trainer import default_threads, make_eval_envs, pick_device
 
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).expanduser()
     overrides = dict(overrides or {})
     if not (run_dir / "config.yaml").is_file():
         raise ConfigError(f"{run_dir} holds no config.yaml: pass the out= folder of a metricrl train run")

@@ -106,7 +106,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.spec = resolve_agent_spec(cfg)
-        self.run_dir = Path(cfg.out or default_out(cfg))
+        self.run_dir = Path(cfg.out or default_out(cfg)).expanduser()  # out=~/runs/x: zsh and quotes keep the ~
         self.config_dict = to_dict(cfg, self.spec)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg_path = self.run_dir / "config.yaml"
