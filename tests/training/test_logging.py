@@ -72,6 +72,15 @@ def test_crashing_wandb_is_disabled(monkeypatch, tmp_path):
     sink.close(timeout=0.1)
 
 
+def test_missing_wandb_says_how_to_install_it(monkeypatch, tmp_path, caplog):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb -> ImportError
+    with caplog.at_level("WARNING", logger="metricrl"):
+        sink = WandbSink("p", tmp_path, {}, name="run")
+        sink.thread.join(5)
+    assert sink.failed and "pip install wandb" in caplog.text
+    sink.close(timeout=0.1)
+
+
 def test_tensorboard_sink_writes_events(tmp_path):
     from metricrl.training.logging import TensorBoardSink
 

@@ -130,6 +130,10 @@ class WandbSink:
                     break
                 run.log(item[0], step=item[1])
             run.finish()
+        except ImportError:
+            self.failed = True
+            log.warning("Weights & Biases disabled: wandb is not installed (pip install wandb, or the extra "
+                        "metricrl[wandb]); the run goes on with its CSV files")
         except Exception as e:  # never fail the run because of W&B
             self.failed = True
             log.warning("Weights & Biases disabled: %s", e)
