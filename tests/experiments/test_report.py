@@ -239,6 +239,8 @@ def test_report_bad_args(tmp_path, capsys):
     # a mistyped run folder is an error, not an empty report
     assert rp.main_report([str(tmp_path / "runz"), "--out", str(tmp_path / "o2"), "--no-figures"]) == 2
     assert "no such folder" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+    assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o3"), "--window", "20", "10"]) == 2
+    assert "LO <= HI" in capsys.readouterr().err
 
 
 def test_method_label_from_varying_agent_fields(tmp_path):

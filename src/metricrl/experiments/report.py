@@ -1265,6 +1265,10 @@ def _parser() -> argparse.ArgumentParser:
 def main_report(argv: list[str]) -> int:
     """``metricrl report ...``; returns the exit status."""
     args = _parser().parse_args(list(argv))
+    if args.window and args.window[0] > args.window[1]:
+        print(f"metricrl report: --window LO HI needs LO <= HI, got {args.window[0]:g} {args.window[1]:g}",
+              file=sys.stderr)
+        return 2
     missing = [d for d in args.dirs if not Path(d).exists()]
     if missing:  # a typo in a path is not an empty study
         print(f"metricrl report: no such folder: {', '.join(missing)}", file=sys.stderr)
