@@ -55,6 +55,7 @@ def test_eval_seed_changes_the_episodes_deterministically(run_dir):
     ({"task": "walker/walk"}, "task cannot change in an evaluation"),
     ({"seed": 2}, "seed cannot change"),
     ({"noise_std": -1.0}, "noise_std"),
+    ({"distraction": "none"}, r"observations have shape \(17,\), which the agent trained with distraction=gaussian"),
 ])
 def test_refused_settings(run_dir, ov, match):
     with pytest.raises(ConfigError, match=match):

@@ -75,6 +75,11 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
         try:
             agent.load_checkpoint_state(state["agent"])
         except (RuntimeError, KeyError, ValueError) as e:
+            if changed:  # e.g. distraction=none on a Gaussian-noise state run: fewer observation dimensions
+                raise ConfigError(f"with {', '.join(f'{k}={v}' for k, v in changed.items())} the observations have "
+                                  f"shape {tuple(eval_id.obs_shape)}, which the agent trained with "
+                                  f"distraction={base.distraction} cannot read; keep the observation space "
+                                  "(e.g. vary noise_std instead of removing the noise)") from e
             raise ConfigError(f"the checkpoint in {run_dir} does not fit the agent of its config.yaml "
                               f"({str(e).splitlines()[0]})") from e
         counters = state["counters"]
