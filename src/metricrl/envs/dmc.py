@@ -185,9 +185,8 @@ class DistractingDMCEnv(gym.Env):
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed_value = int(seed)
+        # validated by resolve_settings (None: the task's own)
         self.action_repeat = int(s["action_repeat"] if s["action_repeat"] is not None else self.spec_task.action_repeat)
-        if self.action_repeat < 1:
-            raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
         self.max_steps = -(-int(s["time_limit"]) // self.action_repeat)
         self.render_mode = "rgb_array"
 

@@ -236,8 +236,7 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"checkpoint_minutes must be >= 0 (0: at every episode boundary), got {cfg.checkpoint_minutes}")
     if cfg.max_episode_steps is not None and cfg.max_episode_steps <= 0:
         raise ConfigError(f"max_episode_steps must be positive or null, got {cfg.max_episode_steps}")
-    if cfg.out is not None and Path(os.path.expanduser(str(cfg.out))).exists() \
-            and not Path(os.path.expanduser(str(cfg.out))).is_dir():
+    if cfg.out is not None and Path(str(cfg.out)).expanduser().is_file():
         raise ConfigError(f"out={cfg.out!r} is a file, not a run folder; choose another out")
     if cfg.batch_size > cfg.replay_capacity:
         raise ConfigError("batch_size is larger than replay_capacity")

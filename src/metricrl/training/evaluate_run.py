@@ -9,7 +9,6 @@ the distraction family is the researcher's to vary, the observation space is not
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +34,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     and the DF draws (0: the seeds the runner's evaluations use)."""
     from metricrl.agents import make_agent
     from metricrl.envs import get_task
-    from metricrl.evaluation import evaluate
-    from metricrl.training.trainer import default_threads, make_eval_envs, pick_device
+    from metricrl.training.trainer import default_threads, make_eval_envs, pick_device, score_agent
 
     run_dir = Path(run_dir).expanduser()
     overrides = dict(overrides or {})
@@ -60,11 +58,8 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     torch.set_flush_denormal(cfg.flush_denormal)
     torch.set_num_threads(cfg.threads or default_threads())
     device = pick_device(cfg.device)
-    settings = env_settings(cfg)
-    cfg.seed += int(eval_seed)  # episode seeds and the OOD env's media shift; `settings` keeps the run's
-                                # projection A and ID media (projection_seed / media_seed = the run's seed)
     try:
-        eval_id, eval_ood = make_eval_envs(cfg, settings)
+        eval_id, eval_ood = make_eval_envs(cfg, env_settings(cfg), seed_offset=int(eval_seed))
     except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible setting: say what
         raise ConfigError(str(e)) from e
     try:
@@ -82,22 +77,10 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
                                   "(e.g. vary noise_std instead of removing the noise)") from e
             raise ConfigError(f"the checkpoint in {run_dir} does not fit the agent of its config.yaml "
                               f"({str(e).splitlines()[0]})") from e
-        counters = state["counters"]
-        rng = np.random.default_rng([cfg.seed - int(eval_seed), 2, int(eval_seed)])
-        t = time.time()
-        row: dict[str, Any] = {"step": counters["step"], "frames": counters["step"] * action_repeat,
-                               "grad_steps": agent.grad_steps}
-        policy = lambda o: agent.act(o, sample=False)  # noqa: E731
-        compute_df = cfg.df and cfg.distraction != "none"
-        for tag, venv in (("id", eval_id), ("ood", eval_ood)):
-            if venv is None:
-                continue
-            res = evaluate(policy, agent.eval_encoder, venv, rng, df_k=cfg.df_k, compute_df=compute_df,
-                           max_anchors=cfg.df_max_anchors, device=str(device))
-            row[f"return_{tag}"] = float(res.return_mean)
-            if res.df is not None:
-                row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
-        row["eval_seconds"] = time.time() - t
+        step = state["counters"]["step"]
+        rng = np.random.default_rng([cfg.seed, 2, int(eval_seed)])  # DF positives / negatives
+        row: dict[str, Any] = {"step": step, "frames": step * action_repeat, "grad_steps": agent.grad_steps,
+                               **score_agent(agent, eval_id, eval_ood, rng, cfg, device)}
     finally:
         for env in (eval_id, eval_ood):
             if env is not None:

@@ -52,22 +52,45 @@ def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
     return 0.95 * cfg.steps, float(cfg.steps)
 
 
-def make_eval_envs(cfg: TrainConfig, settings: dict):
+def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
     """-> (ID eval vector env, OOD eval vector env or None), ``cfg.eval_episodes`` envs each.
 
     Seeds disjoint from the training envs' seed + i. The ID env shares the run's media (media_seed = seed: the
     same fixed image / frame bank) and projection A (projection_seed = seed); the OOD env (settings with
-    held-out media only) uses the eval split, and its env i draws its own frames (media_seed + i)."""
+    held-out media only) uses the eval split, and its env i draws its own frames (media_seed + i).
+    ``seed_offset`` shifts the episode seeds and the OOD media, never the projection or the ID media."""
     from metricrl.envs import make_vector
 
-    eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed + 10_000,
+    seed = cfg.seed + seed_offset
+    eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=seed + 10_000,
                           num_envs=cfg.eval_episodes, split="train", **settings)
     eval_ood = None
     if eval_id.has_ood:
-        ood = dict(settings, media_seed=cfg.seed + 20_000)
-        eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed + 20_000,
+        ood = dict(settings, media_seed=seed + 20_000)
+        eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=seed + 20_000,
                                num_envs=cfg.eval_episodes, split="eval", **ood)
     return eval_id, eval_ood
+
+
+def score_agent(agent, eval_id, eval_ood, rng: np.random.Generator, cfg: TrainConfig, device) -> dict:
+    """One evaluation as eval.csv records it: deterministic episodes on the ID env (and the OOD env when there
+    is one), their mean returns and the DF of ``agent.eval_encoder``, plus ``eval_seconds``."""
+    from metricrl.evaluation import evaluate
+
+    t = time.time()
+    row: dict = {}
+    policy = lambda o: agent.act(o, sample=False)  # noqa: E731
+    compute_df = cfg.df and cfg.distraction != "none"
+    for tag, venv in (("id", eval_id), ("ood", eval_ood)):
+        if venv is None:
+            continue
+        res = evaluate(policy, agent.eval_encoder, venv, rng, df_k=cfg.df_k, compute_df=compute_df,
+                       max_anchors=cfg.df_max_anchors, device=str(device))
+        row[f"return_{tag}"] = float(res.return_mean)
+        if res.df is not None:
+            row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
+    row["eval_seconds"] = time.time() - t
+    return row
 
 
 def pick_device(name: str) -> torch.device:
@@ -175,7 +198,6 @@ class Trainer:
         self._batches_per_draw = 1 if self.device.type == "cuda" else max(1, (64 << 20) // per_batch)
         self.rng = np.random.default_rng([cfg.seed, 1])  # warm-up actions and replay sampling
         self.eval_rng = np.random.default_rng([cfg.seed, 2])  # DF positives / negatives
-        self.compute_df = cfg.df and cfg.distraction != "none"
         self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
@@ -280,22 +302,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self) -> dict:
-        from metricrl.evaluation import evaluate
-
-        t = time.time()
         row = {"step": self.counters.step, "frames": self.counters.step * self.action_repeat,
-               "grad_steps": self.agent.grad_steps}
-        policy = lambda o: self.agent.act(o, sample=False)  # noqa: E731
-        for tag, venv in (("id", self.eval_id), ("ood", self.eval_ood)):
-            if venv is None:
-                continue
-            res = evaluate(policy, self.agent.eval_encoder, venv, self.eval_rng, df_k=self.cfg.df_k,
-                           compute_df=self.compute_df, max_anchors=self.cfg.df_max_anchors,
-                           device=str(self.device))
-            row[f"return_{tag}"] = float(res.return_mean)
-            if res.df is not None:
-                row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
-        row["eval_seconds"] = time.time() - t
+               "grad_steps": self.agent.grad_steps,
+               **score_agent(self.agent, self.eval_id, self.eval_ood, self.eval_rng, self.cfg, self.device)}
         row["wall_time"] = self._wall()
         self.eval_log.append(row)
         self.counters.last_eval_step = self.counters.step
@@ -358,8 +367,7 @@ class Trainer:
         """Train (or resume, or do nothing for a finished run); one process per run directory at a time."""
         import fcntl
 
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.run_dir / ".lock", "a+") as lock:
+        with open(self.run_dir / ".lock", "a+") as lock:  # run_dir exists since __init__
             try:  # released by the OS however this process ends (SIGKILL included): never stale
                 fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
