@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -25,6 +26,19 @@ def _setup_logging(quiet: bool = False) -> None:
                         datefmt="%H:%M:%S")
     logging.getLogger("metricrl").setLevel(logging.WARNING if quiet else logging.INFO)
     logging.getLogger("absl").setLevel(logging.ERROR)  # dm_control's model-compiler deprecation chatter
+    import warnings
+
+    default_show = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        # our own warnings (short media folder, corrupt clip, physics error) are messages for the user, not
+        # for a developer: one log line, without the source line Python would echo
+        if f"{os.sep}metricrl{os.sep}" in str(filename):
+            logging.getLogger("metricrl").warning("%s", message)
+        else:
+            default_show(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
 
 
 def cmd_train(args: list[str]) -> int:
@@ -119,7 +133,11 @@ def _config_table() -> str:
     lines = []
     for f in dataclasses.fields(TrainConfig):
         default = getattr(TrainConfig(), f.name)
-        lines.append(f"  {f.name:<20} {default!r}")
+        if f.name == "distraction":
+            default = "gaussian with obs=state, video with obs=pixels"
+        else:
+            default = repr(default)
+        lines.append(f"  {f.name:<20} {default}")
     return "\n".join(lines)
 
 

@@ -83,3 +83,28 @@ def test_upstream_settotalmass_note_is_not_logged(caplog):
     with caplog.at_level(logging.WARNING):
         make("cheetah/run", obs="state", distraction="gaussian", seed=0).close()
     assert not [r for r in caplog.records if "settotalmass" in r.getMessage()]
+
+
+def test_short_bank_warning_is_one_log_line_in_the_cli_and_silent_for_the_offline_default(tmp_path):
+    import subprocess
+    import sys
+
+    media = tmp_path / "clips"
+    media.mkdir()
+    _write_clip(media / "a.mp4", n=6)
+    tiny = ["agent=sac", "task=cartpole/balance", "obs=pixels", "distraction=video", "steps=20", "num_envs=2",
+            "eval_episodes=2", "max_episode_steps=10", "init_steps=20", "init_updates=1", "batch_size=8", "quiet=true",
+            "threads=1"]
+
+    def train(*extra):
+        r = subprocess.run([sys.executable, "-m", "metricrl", "train", *tiny, *extra], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return r.stderr
+
+    err = train(f"media_dir={media}", f"out={tmp_path / 'a'}")
+    lines = [ln for ln in err.splitlines() if "fewer than num_frames" in ln]
+    assert len(lines) == 1 and "WARNING]" in lines[0] and "num_frames=6 to silence" in lines[0], err
+    assert "warnings.warn" not in err and "return VideoBackground" not in err  # no echoed source line
+    err = train(f"out={tmp_path / 'b'}")  # the offline default: short by design
+    assert "fewer than num_frames" not in err, err

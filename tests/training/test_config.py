@@ -54,6 +54,20 @@ def test_bad_input_fails_with_a_message_naming_the_key(args, match):
         cfg(*args)
 
 
+def test_distraction_default_follows_the_obs_type():
+    # `obs=pixels` alone used to fail: the one default "gaussian" is a state setting
+    assert cfg().distraction == "gaussian"
+    assert cfg("obs=pixels").distraction == "video"
+    assert cfg("obs=pixels", "distraction=null").distraction == "video"
+    assert cfg("obs=pixels", "distraction=noise").distraction == "noise"  # a given value always wins
+    assert cfg("obs=state", "distraction=none").distraction == "none"
+
+
+def test_replay_smaller_than_a_batch_names_both_values():
+    with pytest.raises(ConfigError, match="batch_size=128 is larger than replay_capacity=10"):
+        cfg("replay_capacity=10")
+
+
 def test_exponent_numbers_parse_as_numbers():
     # PyYAML's YAML 1.1 rules read "1e-4" as a string; researchers write it everywhere
     c = cfg("agent=simsr", "agent.lambda_M=1e-4", "agent.encoder_lr=5E-4", "steps=1e5", "replay_ratio=2e-1")

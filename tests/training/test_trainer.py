@@ -118,6 +118,22 @@ def test_wall_time_counts_each_second_once_across_checkpoints(tmp_path, monkeypa
     assert tr._wall() == 16.0 and tr.counters.wall_time == 15.0
 
 
+def test_settings_that_waste_a_run_are_warned_about(tmp_path, caplog):
+    cfg = build_config(parse_overrides([*TINY, "task=cartpole/balance", "steps=20", f"threads={(os.cpu_count() or 1) + 1}",
+                                        f"out={tmp_path}"]))
+    with caplog.at_level("WARNING", logger="metricrl"):
+        train(cfg)
+    text = caplog.text
+    assert "init_steps=40 > steps=20" in text and "no gradient update" in text
+    assert f"threads={(os.cpu_count() or 1) + 1} is more than this machine's" in text
+    assert json.loads((tmp_path / "summary.json").read_text())["grad_steps"] == 0
+    caplog.clear()  # steps = init_steps: the burst runs at the last step, so nothing to warn about
+    with caplog.at_level("WARNING", logger="metricrl"):
+        train(build_config(parse_overrides([*TINY, "task=cartpole/balance", "steps=40", f"out={tmp_path / 'b'}"])))
+    assert "init_steps" not in caplog.text
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["grad_steps"] == 4
+
+
 def test_no_df_for_clean_setting(tmp_path):
     run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
     rows = _rows(run / "eval.csv")

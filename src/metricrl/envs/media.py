@@ -203,7 +203,8 @@ def _resolve_images(folder, split) -> tuple[Path, ...]:
 
 
 @functools.lru_cache(maxsize=32)
-def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int = 0) -> np.ndarray:
+def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int = 0,
+                 warn_short: bool = True) -> np.ndarray:
     chunks, total, bad = [], 0, []
     for p in paths:
         if total >= num_frames:
@@ -224,9 +225,10 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
         raise MediaError(f"None of the {len(paths)} background clips could be decoded "
                          f"(e.g. {str(paths[0])!r}). Check the media folder, or leave media_dir unset (null) for the offline default.")
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
-    if total < num_frames:
+    if total < num_frames and warn_short:
         warnings.warn(f"Background clips give only {total} frames, fewer than num_frames={num_frames}; "
-                      f"the {total} frames are cycled.", RuntimeWarning, stacklevel=3)
+                      f"the {total} frames are cycled (add clips to the media folder, or pass "
+                      f"num_frames={total} to silence this).", RuntimeWarning, stacklevel=4)
         bank = bank[np.arange(num_frames) % total]
     bank = np.ascontiguousarray(bank)
     bank.setflags(write=False)
@@ -239,13 +241,15 @@ def build_frame_bank(folder, split: str, num_frames: int, gray: bool, rng: np.ra
 
     Clips are read in the shuffled order until N frames are filled (the last clip is truncated), as the
     reference does, except that the first clip starts at a random frame (so that envs with their own
-    banks get different frames even from a small folder). Fewer frames than N: one warning, frames cycled. Corrupt clips: skipped with a warning.
+    banks get different frames even from a small folder). Fewer frames than N: one warning, frames cycled (with a warning, except for the offline default). Corrupt clips: skipped with a warning.
     The result is cached by (clip order, N, size, gray), so envs that draw the same order share one array.
     """
     clips = _resolve_clips(folder, split)
     order = rng.permutation(len(clips))
     skip = int(rng.integers(2**31))
-    return _bank_cached(tuple(str(clips[i]) for i in order), int(num_frames), int(size), bool(gray), skip)
+    # the offline default is a few short clips by design (docs/envs.md): cycling them is expected, not news
+    return _bank_cached(tuple(str(clips[i]) for i in order), int(num_frames), int(size), bool(gray), skip,
+                        warn_short=folder is not None)
 
 
 def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size: int = 84) -> np.ndarray:

@@ -23,6 +23,8 @@ from metricrl import yamlio
 OBS_TYPES = ("state", "pixels")
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("fp32", "bf16")
+#: what an unset ``distraction`` means: the paper's headline setting of each observation type
+DEFAULT_DISTRACTION = {"state": "gaussian", "pixels": "video"}
 
 # Keys that may differ between the original command and a resume of the same run directory.
 RUNTIME_KEYS = frozenset(
@@ -38,7 +40,7 @@ class TrainConfig:
     agent: dict = field(default_factory=lambda: {"name": "sac"})
     task: str = "cheetah/run"
     obs: str = "state"
-    distraction: str = "gaussian"
+    distraction: str | None = None  # None: DEFAULT_DISTRACTION of the obs type (gaussian / video)
     # environment settings (metricrl.envs)
     noise_dim: int = 32
     noise_std: float = 1.0
@@ -173,6 +175,8 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
             raise ConfigError(f"unknown config key {key!r}.{_suggest(key, names)} "
                               f"Valid keys: {', '.join(names)} (and agent.<field>)")
         setattr(cfg, key, _coerce(key, value))
+    if cfg.distraction is None:
+        cfg.distraction = DEFAULT_DISTRACTION.get(cfg.obs)
     validate(cfg)
     return cfg
 
@@ -239,7 +243,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.out is not None and Path(str(cfg.out)).expanduser().is_file():
         raise ConfigError(f"out={cfg.out!r} is a file, not a run folder; choose another out")
     if cfg.batch_size > cfg.replay_capacity:
-        raise ConfigError("batch_size is larger than replay_capacity")
+        raise ConfigError(f"batch_size={cfg.batch_size} is larger than replay_capacity={cfg.replay_capacity}; "
+                          "lower batch_size or raise replay_capacity")
     if cfg.init_steps < cfg.batch_size and cfg.init_steps < cfg.steps:
         raise ConfigError(f"init_steps={cfg.init_steps} must be at least batch_size={cfg.batch_size} "
                           "so that the first update has a full batch")

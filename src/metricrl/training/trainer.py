@@ -153,6 +153,13 @@ class Trainer:
         # before any parallel op of this process starts torch's worker threads: they inherit the FP mode
         torch.set_flush_denormal(cfg.flush_denormal)
         torch.set_num_threads(cfg.threads or default_threads())
+        if cfg.threads > (os.cpu_count() or 1):
+            log.warning("threads=%d is more than this machine's %d CPU cores: the threads contend and every "
+                        "update slows down; leave threads=0 (auto) or pass at most %d", cfg.threads,
+                        os.cpu_count() or 1, os.cpu_count() or 1)
+        if -(-cfg.steps // cfg.num_envs) * cfg.num_envs < cfg.init_steps:  # the last step count < init_steps
+            log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
+                        "makes no gradient update", cfg.init_steps, cfg.steps)
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
         self.task = get_task(cfg.task)
