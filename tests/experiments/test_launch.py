@@ -65,6 +65,45 @@ def test_local_idempotent_and_resume(tiny, capsys):
     assert "1 done, 0 failed, 1 resumed, 1 skipped" in out
 
 
+def test_a_run_whose_trainer_holds_its_lock_is_not_launched_again(tiny, capsys):
+    import fcntl
+
+    from metricrl.experiments.launch import is_busy
+
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    runs[0].run_dir.mkdir(parents=True)
+    assert not is_busy(runs[0].run_dir)  # no lock file yet
+    with open(runs[0].run_dir / ".lock", "a+") as held:  # what a running `metricrl train` holds
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert is_busy(runs[0].run_dir) and not is_busy(runs[1].run_dir)
+        assert [r.run_dir for r in pending_runs(runs)] == [runs[1].run_dir]
+        s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+        assert (s["launched"], s["done"], s["failed"], s["busy"]) == (1, 1, 0, 1)
+        assert s["busy_runs"] == [str(runs[0].run_dir)]
+        assert "1 busy (a trainer is running in them" in capsys.readouterr().out
+    assert not is_busy(runs[0].run_dir)  # released: the next launch takes it
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert (s["launched"], s["done"], s["busy"], s["skipped"]) == (1, 1, 0, 1)
+
+
+def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypatch, capsys):
+    pytest.importorskip("submitit")
+    from metricrl.experiments import launch as L
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(L, "_wait_submitit", interrupted)
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    with pytest.raises(KeyboardInterrupt):
+        L.launch_slurm(runs, train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                       options={"cluster": "local", "time": 5, "mem_gb": 1}, folder=root / ".submitit")
+    err = capsys.readouterr().err
+    assert "2 submitted job(s) keep running" in err and "scancel " in err
+
+
 def test_failure_does_not_stop_others(tmp_path):
     f = tmp_path / "f.yaml"
     f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n")

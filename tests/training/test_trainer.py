@@ -254,6 +254,23 @@ def test_second_ctrl_c_stops_at_once_and_the_run_stays_resumable(tmp_path):
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["800", "1600", "2400"]
 
 
+def test_a_file_system_without_flock_trains_unguarded_with_a_warning(tmp_path, monkeypatch, caplog):
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level("WARNING", logger="metricrl"):
+        run = _run(tmp_path, "task=cartpole/balance")
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+    assert "cannot lock" in caplog.text and "No locks available" in caplog.text
+
+    from metricrl.experiments.launch import is_busy
+    assert not is_busy(run)  # and a sweep launches it rather than calling it busy
+
+
 def test_a_second_process_on_the_same_run_dir_is_refused_and_sigkill_frees_it(tmp_path):
     out = tmp_path / "run"
     args = [*RESUME, "checkpoint_minutes=0", "steps=4000", f"out={out}"]

@@ -63,9 +63,28 @@ def is_finished(run_dir: str | Path) -> bool:
     return run_state(run_dir) == "finished"
 
 
+def is_busy(run_dir: str | Path) -> bool:
+    """A trainer holds the run's ``.lock`` right now (another sweep, a Slurm job still running after a Ctrl-C,
+    a manual ``metricrl train``): launching it again would only be refused by that lock."""
+    import fcntl
+
+    try:
+        with open(Path(run_dir) / ".lock") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)  # the trainer's LOCK_EX excludes it
+            except BlockingIOError:
+                return True
+            except OSError:  # a file system without flock: cannot tell
+                return False
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    except OSError:  # no lock file: never trained, or trained before locks existed
+        return False
+    return False
+
+
 def pending_runs(runs: Sequence[Run], max_runs: int | None = None) -> list[Run]:
-    """Runs that still need work, in sweep order, at most ``max_runs`` of them."""
-    todo = [r for r in runs if not is_finished(r.run_dir)]
+    """Runs that still need work and are not busy in another process, in sweep order, at most ``max_runs``."""
+    todo = [r for r in runs if not is_finished(r.run_dir) and not is_busy(r.run_dir)]
     return todo[:max_runs] if max_runs is not None else todo
 
 
@@ -293,6 +312,21 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     bar = _bar(len(runs), progress, "runs")
     left = dict(zip(range(len(jobs)), jobs))
     deadline = None if timeout is None else time.time() + timeout * max(1, len(runs)) + 120
+    try:
+        _wait_submitit(runs, left, resumed, out, bar, deadline)
+    except KeyboardInterrupt:
+        # Ctrl-C stops the waiting, not the jobs: they belong to the cluster now
+        bar.close()
+        ids = " ".join(sorted({str(j.job_id).split("_")[0] for j in left.values()}))  # array jobs: their root id
+        print(f"\nCtrl-C: stopped waiting; {len(left)} submitted job(s) keep running on the cluster. `scancel "
+              f"{ids}` stops them (each checkpoints on SIGTERM). Rerunning the sweep command skips finished "
+              "runs and runs whose trainer is still running (its run-folder lock is held)", file=sys.stderr)
+        raise
+    bar.close()
+    return out
+
+
+def _wait_submitit(runs, left: dict, resumed: dict, out: list, bar, deadline) -> None:
     while left:
         for i, job in list(left.items()):
             if job.done():
@@ -311,8 +345,6 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
                     out.append(_outcome(runs[i], None, resumed[runs[i].run_dir]))
                 break
             time.sleep(0.5)
-    bar.close()
-    return out
 
 
 # ----------------------------------------------------------------------------- ray
@@ -392,7 +424,8 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     t0 = time.time()
     todo = pending_runs(runs, max_runs)
     skipped = [r for r in runs if is_finished(r.run_dir)]
-    held = len(runs) - len(skipped) - len(todo)
+    busy = [r for r in runs if not is_finished(r.run_dir) and is_busy(r.run_dir)]
+    held = len(runs) - len(skipped) - len(busy) - len(todo)
     kw: dict[str, Any] = dict(train_cmd=train_cmd, threads=threads, jobs=jobs, timeout=timeout,
                               progress=progress, options=options)
     if launcher == "slurm":
@@ -404,7 +437,8 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     summary = {
         "sweep": sweep, "launcher": launcher, "root": str(root), "total": len(runs),
         "launched": len(todo), "done": len(done), "failed": len(failed),
-        "resumed": sum(o.resumed for o in outcomes), "skipped": len(skipped), "not_launched": held,
+        "resumed": sum(o.resumed for o in outcomes), "skipped": len(skipped), "busy": len(busy),
+        "busy_runs": [str(r.run_dir) for r in busy], "not_launched": held,
         "submitted": len(submitted), "wall_time_s": round(time.time() - t0, 2),
         "failed_runs": [{"run_dir": o.run_dir, "rc": o.rc, "status": o.status,
                          "log": str(Path(o.run_dir) / "run.log")} for o in failed],
@@ -416,7 +450,8 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     print(f"sweep {sweep!r} [{launcher}]: {summary['total']} runs: {summary['done']} done, "
           f"{summary['failed']} failed, {summary['resumed']} resumed, {summary['skipped']} skipped "
           f"(already finished)" + (f", {held} not launched (max_runs)" if held else "")
-          + (f", {len(submitted)} submitted" if submitted else ""), file=out)
+          + (f", {len(submitted)} submitted" if submitted else "")
+          + (f", {len(busy)} busy (a trainer is running in them; not launched again)" if busy else ""), file=out)
     for f in summary["failed_runs"]:
         print(f"  FAILED rc={f['rc']} status={f['status']}: {f['log']}", file=out)
     print(f"  logs: <run_dir>/run.log; summary: {path}", file=out)
@@ -440,5 +475,5 @@ def _log(run_dir: str | Path, msg: str) -> None:
 
 __all__ = [
     "LAUNCHERS", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
-    "execute", "run_state", "is_finished", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
+    "execute", "run_state", "is_finished", "is_busy", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
 ]

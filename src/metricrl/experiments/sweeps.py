@@ -509,7 +509,8 @@ def main_sweep(argv: list[str]) -> int:
         pend = {r.run_dir for r in pending}
         for r in runs:
             state = launch_mod.run_state(r.run_dir)
-            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else "hold")
+            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else
+                                                       "busy" if launch_mod.is_busy(r.run_dir) else "hold")
             print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
         n_fin = sum(launch_mod.run_state(r.run_dir) == "finished" for r in runs)
         print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished); would launch {len(pending)} "

@@ -377,11 +377,14 @@ class Trainer:
         with open(self.run_dir / ".lock", "a+") as lock:  # run_dir exists since __init__
             try:  # released by the OS however this process ends (SIGKILL included): never stale
                 fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except BlockingIOError:
                 lock.seek(0)
                 other = lock.read().strip() or "?"
                 raise ConfigError(f"another process (pid {other}) is training in {self.run_dir}; wait for it to "
                                   "finish or stop it, or pass another out=") from None
+            except OSError as e:  # a file system without flock (some NFS mounts): train, unguarded
+                log.warning("cannot lock %s (%s): nothing stops a second trainer on this run folder",
+                            self.run_dir, e)
             lock.seek(0)
             lock.truncate()
             lock.write(str(os.getpid()))
