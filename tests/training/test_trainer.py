@@ -201,6 +201,43 @@ def test_sigkill_resume_equals_uninterrupted(tmp_path):
     assert len(tr.buffer) == 400
 
 
+def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_and_still_equals_uninterrupted(
+        tmp_path, monkeypatch, caplog):
+    ref = train(build_config(parse_overrides([*RESUME, f"out={tmp_path / 'ref'}"])))
+    out = tmp_path / "crashed"
+    saves = []
+    real_save = Trainer.save_checkpoint
+
+    def save_then_crash(self):
+        real_save(self)
+        saves.append(self.counters.step)
+        if len(saves) == 8:  # checkpoint_minutes=0: one per 20-transition episode
+            raise RuntimeError("simulated crash")
+
+    monkeypatch.setattr(Trainer, "save_checkpoint", save_then_crash)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    monkeypatch.undo()
+    state_pt, prev = out / "checkpoint" / "state.pt", out / "checkpoint" / "state.prev.pt"
+    assert prev.is_file()
+    state_pt.write_bytes(state_pt.read_bytes()[:1000])  # truncated: a full disk, a bad copy
+
+    with caplog.at_level("WARNING", logger="metricrl"):
+        train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    assert "could not be read" in caplog.text and "resuming from state.prev.pt" in caplog.text
+    assert _strip(_rows(out / "eval.csv")) == _strip(_rows(ref / "eval.csv"))
+    assert _strip(_rows(out / "train.csv")) == _strip(_rows(ref / "train.csv"))
+    from metricrl.training import checkpoint as ckpt
+    _assert_same_tensors(ckpt.load(state_pt)["agent"], ckpt.load(ref / "checkpoint" / "state.pt")["agent"])
+
+    # both unreadable: a clear error before any work, naming the files and the way out
+    for p in (state_pt, prev):
+        p.write_bytes(b"garbage")
+    from metricrl.training import ConfigError
+    with pytest.raises(ConfigError, match=r"state\.pt: .*state\.prev\.pt: .*corrupt or truncated"):
+        train(build_config(parse_overrides([*RESUME, "steps=500", f"out={out}"])))
+
+
 def _assert_same_tensors(a, b):
     if isinstance(a, torch.Tensor):
         assert torch.equal(a, b)

@@ -25,6 +25,57 @@ def load(path: Path):
     return torch.load(Path(path), map_location="cpu", weights_only=False)
 
 
+STATE, PREVIOUS = "state.pt", "state.prev.pt"
+
+
+def save_state(obj, folder: Path) -> None:
+    """``state.pt`` atomically, keeping the one before as ``state.prev.pt`` (a fallback for a state.pt that a
+    full disk, a bad copy or a flaky file system corrupted after the write)."""
+    folder = Path(folder)
+    tmp = folder / (STATE + ".tmp")
+    atomic_save(obj, tmp)  # complete and fsynced before anything is renamed
+    if (folder / STATE).exists():
+        os.replace(folder / STATE, folder / PREVIOUS)
+    os.replace(tmp, folder / STATE)  # a kill between the two renames leaves PREVIOUS + the tmp: both found
+
+
+def has_state(folder: Path) -> bool:
+    folder = Path(folder)
+    return any((folder / n).is_file() for n in (STATE, STATE + ".tmp", PREVIOUS))
+
+
+class CheckpointError(RuntimeError):
+    """No checkpoint file of a run could be read."""
+
+
+def load_state(folder: Path) -> tuple[dict, Path]:
+    """The newest readable trainer state of a checkpoint folder -> (state, its path).
+
+    Tries ``state.pt``, then a complete ``state.pt.tmp`` (a kill between save_state's renames), then
+    ``state.prev.pt``; warns when it falls back; raises CheckpointError when none exists or none loads."""
+    import logging
+
+    folder = Path(folder)
+    errors = []
+    for name in (STATE, STATE + ".tmp", PREVIOUS):
+        path = folder / name
+        if not path.is_file():
+            continue
+        try:
+            state = load(path)
+        except Exception as e:  # noqa: BLE001 - truncated zip, unpickling error, ...: try the next one
+            errors.append(f"{name}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            continue
+        if errors:
+            logging.getLogger("metricrl").warning("checkpoint %s could not be read (%s); resuming from %s",
+                                                  folder / STATE, "; ".join(errors), path.name)
+        return state, path
+    if not errors:
+        raise CheckpointError(f"no checkpoint in {folder}")
+    raise CheckpointError(f"no checkpoint file in {folder} can be read ({'; '.join(errors)}): they are corrupt "
+                          "or truncated. Restore them from a copy, or move the run folder away and start over")
+
+
 def global_rng_state() -> dict:
     state = {"python": random.getstate(), "torch": torch.get_rng_state()}
     if torch.cuda.is_available():

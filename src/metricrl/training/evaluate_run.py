@@ -40,8 +40,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     overrides = dict(overrides or {})
     if not (run_dir / "config.yaml").is_file():
         raise ConfigError(f"{run_dir} holds no config.yaml: pass the out= folder of a metricrl train run")
-    state_path = run_dir / "checkpoint" / "state.pt"
-    if not state_path.is_file():
+    if not ckpt.has_state(run_dir / "checkpoint"):
         raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint/state.pt): runs checkpoint every "
                           "checkpoint_minutes and at the end; evaluate after one was written")
     fixed = sorted(k for k in overrides if k not in EVAL_KEYS)
@@ -66,7 +65,10 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
         action_repeat = cfg.action_repeat or get_task(cfg.task).action_repeat
         agent = make_agent(spec, obs_shape=tuple(eval_id.obs_shape), action_dim=eval_id.action_dim,
                            action_repeat=action_repeat, device=str(device), precision=cfg.precision)
-        state = ckpt.load(state_path)
+        try:
+            state, _ = ckpt.load_state(run_dir / "checkpoint")
+        except ckpt.CheckpointError as e:
+            raise ConfigError(str(e)) from None
         try:
             agent.load_checkpoint_state(state["agent"])
         except (RuntimeError, KeyError, ValueError) as e:

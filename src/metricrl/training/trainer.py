@@ -189,7 +189,7 @@ class Trainer:
         # (raising `steps` later then evicts the oldest transitions beyond the original budget).
         capacity = min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))
         manifest = self.ckpt_dir / "replay" / "manifest.json"
-        if manifest.exists() and (self.ckpt_dir / "state.pt").exists():
+        if manifest.exists() and ckpt.has_state(self.ckpt_dir):
             old = json.loads(manifest.read_text())["config"]["capacity"]
             if old != capacity:
                 log.warning("resuming with the checkpoint's replay capacity %d (this budget would use %d)",
@@ -235,15 +235,17 @@ class Trainer:
         self.counters.eval_rows = self.eval_log.rows
         self.counters.train_rows = self.train_log.rows
         self.buffer.save(self.ckpt_dir / "replay")
-        ckpt.atomic_save(self._state(), self.ckpt_dir / "state.pt")
+        ckpt.save_state(self._state(), self.ckpt_dir)
         self._last_ckpt = time.time()
         log.info("checkpoint at step %d (%.1fs)", self.counters.step, time.time() - t)
 
     def _try_resume(self) -> bool:
-        path = self.ckpt_dir / "state.pt"
-        if not path.exists():
+        if not ckpt.has_state(self.ckpt_dir):
             return False
-        state = ckpt.load(path)
+        try:
+            state, _ = ckpt.load_state(self.ckpt_dir)
+        except ckpt.CheckpointError as e:
+            raise ConfigError(str(e)) from None
         self.counters = Counters(**state["counters"])
         try:
             self.agent.load_checkpoint_state(state["agent"])
@@ -351,7 +353,7 @@ class Trainer:
         if w.groups and not w.finite():
             bad = w.nonfinite_terms()
             where = (f"the last checkpoint in {self.ckpt_dir} is from before the divergence"
-                     if (self.ckpt_dir / "state.pt").exists() else
+                     if ckpt.has_state(self.ckpt_dir) else
                      "it diverged before its first checkpoint, so none was written")
             raise DivergenceError(
                 f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
