@@ -263,6 +263,32 @@ def test_load_rejects_other_config(tmp_path):
         ReplayBuffer(90, 3, (9, 4, 4), 3, frame_stack=3, obs_dtype=np.uint8, min_episode_len=6).load(tmp_path)
 
 
+@pytest.mark.parametrize("damage", ["segment", "manifest", "no_manifest"])
+def test_unreadable_checkpoint_files_give_one_clear_error(tmp_path, damage):
+    from metricrl.training.replay import ReplayCheckpointError
+
+    buf, *_ = _filled()
+    buf.save(tmp_path)
+    if damage == "segment":
+        seg = sorted(tmp_path.glob("frames-*.npz"))[0]
+        seg.write_bytes(seg.read_bytes()[:100])
+        match = f"replay segment .*{seg.name} cannot be read.*start over"
+    elif damage == "manifest":
+        (tmp_path / "manifest.json").write_text('{"format": ')
+        match = "no readable replay checkpoint manifest"
+    else:
+        (tmp_path / "manifest.json").unlink()
+        match = "no readable replay checkpoint manifest"
+    fresh = ReplayBuffer(90, 3, (9, 4, 4), 2, frame_stack=3, obs_dtype=np.uint8, min_episode_len=6,
+                         segment_bytes=512)
+    with pytest.raises(ReplayCheckpointError, match=match):
+        fresh.load(tmp_path)
+    if damage != "segment":  # no usable manifest: the next save writes the folder whole instead of crashing
+        assert buf.save(tmp_path) > 0
+        fresh.load(tmp_path)
+        _same(buf, fresh)
+
+
 def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
     buf, env, rng, _ = _filled(steps=25)
     buf.save(tmp_path)

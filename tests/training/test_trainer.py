@@ -238,6 +238,16 @@ def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_and_still_equals_un
         train(build_config(parse_overrides([*RESUME, "steps=500", f"out={out}"])))
 
 
+def test_an_unreadable_replay_segment_stops_the_resume_with_a_clear_error(tmp_path):
+    from metricrl.training import ConfigError
+
+    run = _run(tmp_path, "task=cartpole/balance")
+    seg = sorted((run / "checkpoint" / "replay").glob("frames-*.npz"))[0]
+    seg.write_bytes(b"not a zip")
+    with pytest.raises(ConfigError, match=f"replay segment .*{seg.name} cannot be read"):
+        _run(tmp_path, "task=cartpole/balance", "steps=120")
+
+
 def _assert_same_tensors(a, b):
     if isinstance(a, torch.Tensor):
         assert torch.equal(a, b)

@@ -55,6 +55,11 @@ import numpy as np
 
 __all__ = ["ReplayBuffer"]
 
+
+class ReplayCheckpointError(ValueError):
+    """A replay checkpoint whose files cannot be read."""
+
+
 _MANIFEST = "manifest.json"
 _FORMAT = 1
 _SEG_RE = re.compile(r"^(frames|trans)-(\d{6})\.v(\d+)\.npz$")
@@ -523,7 +528,9 @@ class ReplayBuffer:
         folder = Path(folder)
         manifest = _read_manifest_or_none(folder / _MANIFEST)
         if manifest is None:
-            raise FileNotFoundError(f"no replay checkpoint manifest in {folder}")
+            raise ReplayCheckpointError(f"no readable replay checkpoint manifest in {folder}: the replay buffer of "
+                                        "this checkpoint is lost. Restore the checkpoint folder from a copy, or "
+                                        "move the run folder away and start over")
         if manifest.get("format") != _FORMAT:
             raise ValueError(f"unsupported replay checkpoint format {manifest.get('format')} in {folder}")
         if manifest["config"] != self._config():
@@ -541,16 +548,23 @@ class ReplayBuffer:
                 seg = int(seg_s)
                 sl = self._seg_rows(kind, seg, rows[kind])
                 own = np.arange(sl.start, sl.stop) // (self._seg_f if kind == "frames" else self._seg_t)
-                with np.load(folder / f"{kind}-{seg:06d}.v{ver}.npz") as z:
-                    if kind == "frames":
-                        self._frames[sl] = z["frames"]
-                        self._ep_pos[sl] = z["ep_pos"]
-                        self._written_f[own] = True
-                    else:
-                        self._actions[sl] = z["actions"]
-                        self._rewards[sl] = z["rewards"]
-                        self._obs_frame[sl] = z["obs_frame"]
-                        self._written_t[own] = True
+                path = folder / f"{kind}-{seg:06d}.v{ver}.npz"
+                try:
+                    with np.load(path) as z:
+                        if kind == "frames":
+                            self._frames[sl] = z["frames"]
+                            self._ep_pos[sl] = z["ep_pos"]
+                            self._written_f[own] = True
+                        else:
+                            self._actions[sl] = z["actions"]
+                            self._rewards[sl] = z["rewards"]
+                            self._obs_frame[sl] = z["obs_frame"]
+                            self._written_t[own] = True
+                except Exception as e:  # noqa: BLE001 - missing, truncated, not a zip, wrong arrays
+                    raise ReplayCheckpointError(
+                        f"replay segment {path} cannot be read ({type(e).__name__}: {e}); the replay buffer of "
+                        "this checkpoint is lost. Restore the checkpoint folder from a copy, or move the run "
+                        "folder away and start over") from e
                 versions[kind][seg] = int(ver)
         self.load_state_dict(manifest["state"])
         self._dirty_f[:] = False
@@ -579,7 +593,7 @@ class ReplayBuffer:
 def _read_manifest_or_none(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
-    except FileNotFoundError:
+    except (FileNotFoundError, ValueError):  # missing, or not JSON (a truncated copy): no usable manifest
         return None
 
 

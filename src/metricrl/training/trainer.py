@@ -260,7 +260,12 @@ class Trainer:
         self.eval_id.set_state(state["eval_id"])
         if self.eval_ood is not None and state["eval_ood"] is not None:
             self.eval_ood.set_state(state["eval_ood"])
-        self.buffer.load(self.ckpt_dir / "replay")
+        from metricrl.training.replay import ReplayCheckpointError
+
+        try:
+            self.buffer.load(self.ckpt_dir / "replay")
+        except ReplayCheckpointError as e:
+            raise ConfigError(str(e)) from None
         self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
         self.window.load_state_dict(state["train_window"], self.device)
