@@ -134,6 +134,33 @@ def test_settings_that_waste_a_run_are_warned_about(tmp_path, caplog):
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["grad_steps"] == 4
 
 
+def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_path, monkeypatch, caplog):
+    import metricrl.training.trainer as T
+    from metricrl.training import ConfigError
+    from metricrl.training.replay import ReplayBuffer
+
+    # TINY: capacity = min(replay_capacity=1000, steps=80) = 80 transitions of cheetah/run's 17 + 32 dims
+    need = ReplayBuffer.nbytes_for(80, 2, (49,), 6, 1, np.float32, min_episode_len=10)
+    monkeypatch.setattr(T, "memory_limits", lambda: (need // 2, need // 2))
+    with pytest.raises(ConfigError, match=r"replay buffer of 80 transitions needs .* more than this machine's"):
+        _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
+    assert not (tmp_path / "eval.csv").exists() and not (tmp_path / "summary.json").exists()  # before any work
+    monkeypatch.setattr(T, "memory_limits", lambda: (10 * need, need))  # fits the machine, not what is free now
+    with caplog.at_level("WARNING", logger="metricrl"):
+        run = _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
+    assert "may be killed for memory late" in caplog.text
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
+def test_memory_limits_reads_this_machine():
+    from metricrl.training.trainer import memory_limits
+
+    total, avail = memory_limits()
+    if total is None:
+        pytest.skip("no /proc/meminfo")
+    assert 0 < avail <= total and total >= 2**28
+
+
 def test_no_df_for_clean_setting(tmp_path):
     run = _run(tmp_path, "agent=sac", "task=cheetah/run", "distraction=none")
     rows = _rows(run / "eval.csv")

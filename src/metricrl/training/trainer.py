@@ -106,6 +106,36 @@ def _cpu_has_bf16() -> bool:
         return True
 
 
+def memory_limits() -> tuple[int | None, int | None]:
+    """(total, available) bytes this process may use: the machine's (/proc/meminfo) capped by its cgroup's
+    limit (a Slurm job's --mem, a container); None where unknown (not Linux)."""
+    info = {}
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            info[key] = int(rest.split()[0]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None, None
+    total, avail = info.get("MemTotal"), info.get("MemAvailable")
+    for limit_f, used_f in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                            ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                             "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            limit = int(Path(limit_f).read_text().strip())  # "max" (no limit) raises ValueError
+            used = int(Path(used_f).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if total is None or limit < total:
+            total = limit
+            avail = min(avail, max(0, limit - used)) if avail is not None else max(0, limit - used)
+        break
+    return total, avail
+
+
+def _gb(n: float) -> str:
+    return f"{n / 2**30:.1f} GB"
+
+
 def default_threads() -> int:
     """Small machines: torch gets at most 2 threads (tiny matmuls lose to thread hand-off beyond that)."""
     return max(1, min(2, os.cpu_count() or 1))
@@ -200,6 +230,7 @@ class Trainer:
             obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
             frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
             min_episode_len=self.episode_len)
+        self._check_resources(capacity)
         # batches per replay draw on CPU (~64 MB at most); CUDA keeps its pinned per-batch double buffer
         per_batch = 2 * cfg.batch_size * int(np.prod(self.env.obs_shape)) * (1 if pixels else 4)
         self._batches_per_draw = 1 if self.device.type == "cuda" else max(1, (64 << 20) // per_batch)
@@ -209,6 +240,33 @@ class Trainer:
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
         self.sinks = Sinks(self.run_dir, cfg, self.config_dict)
+
+    def _check_resources(self, capacity: int) -> None:
+        """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""
+        import shutil
+
+        need = self.buffer.nbytes  # its arrays once full (np.empty: nothing is committed yet)
+        total, avail = memory_limits()
+        per = need / max(1, capacity)
+        if total is not None and need > total:
+            fits = int(0.8 * total / per) // 1000 * 1000
+            raise ConfigError(
+                f"the replay buffer of {capacity:,} transitions needs {_gb(need)} of memory once full, more than "
+                f"this machine's (or job's) limit of {_gb(total)}: pass replay_capacity={max(fits, 1000)} or "
+                "less, or run where more memory is available (e.g. slurm.mem_gb=...)")
+        if avail is not None and need + (1 << 30) > avail:
+            log.warning("the replay buffer needs %s once full and %s of memory is available now: the run may "
+                        "be killed for memory late; free memory or lower replay_capacity", _gb(need), _gb(avail))
+        try:
+            free = shutil.disk_usage(self.run_dir).free
+        except OSError:
+            return
+        replay = self.ckpt_dir / "replay"
+        written = sum(f.stat().st_size for f in replay.glob("*.npz")) if replay.is_dir() else 0
+        if need - written > free:
+            log.warning("checkpoints will write the replay buffer to %s (up to %s more) and %s is free there: a "
+                        "checkpoint will fail once the disk is full; free space or pass another out=",
+                        self.run_dir, _gb(need - written), _gb(free))
 
     # ------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
