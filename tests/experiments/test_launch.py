@@ -104,6 +104,30 @@ def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypa
     assert "2 submitted job(s) keep running" in err and "scancel " in err
 
 
+def test_launchers_that_cannot_start_fail_with_the_fix_and_exit_2(tiny, monkeypatch, capsys):
+    from metricrl.experiments import launch as L
+
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    monkeypatch.setattr(L.shutil, "which", lambda name: None)  # a machine without sbatch
+    with pytest.raises(L.LaunchError, match="no Slurm.*slurm.cluster=local"):
+        launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, progress=False)
+    assert not any(r.run_dir.exists() for r in runs)  # nothing ran quietly on this machine instead
+    rc = main_sweep([str(sweep.path), f"root={root}", "launcher=slurm", f"train_cmd={' '.join(TRAIN_CMD)}"])
+    assert rc == 2 and "no Slurm" in capsys.readouterr().err
+
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        pytest.skip("a Ray instance is running in this process")
+
+    def no_cluster(*a, **k):
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(ray, "init", no_cluster)
+    with pytest.raises(L.LaunchError, match=r"ray.address=auto .*ray start --head"):
+        launch_sweep(runs, "tiny", root, "ray", train_cmd=TRAIN_CMD, progress=False, options={"address": "auto"})
+
+
 def test_failure_does_not_stop_others(tmp_path):
     f = tmp_path / "f.yaml"
     f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n")

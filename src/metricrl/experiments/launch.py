@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,6 +32,10 @@ except ImportError:  # pragma: no cover
 
 LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
+
+
+class LaunchError(RuntimeError):
+    """A launcher that cannot start (no Slurm here, no Ray cluster at the given address)."""
 
 
 def default_train_cmd() -> list[str]:
@@ -276,6 +281,11 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     opts = dict(options or {})
     folder = Path(opts.pop("folder", folder or "submitit_logs"))
     cluster = opts.pop("cluster", None)
+    if cluster is None and shutil.which("sbatch") is None:
+        # submitit would quietly run every job on this machine instead
+        raise LaunchError("launcher=slurm, but this machine has no Slurm (no `sbatch` on PATH): run the sweep "
+                          "from a Slurm login node, pass slurm.cluster=local to run the jobs through submitit "
+                          "here, or use launcher=local")
     wait = str(opts.pop("wait", True)).lower() not in {"false", "0", "no"}
     max_timeout = int(opts.pop("max_num_timeout", 10))
     ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=max_timeout)
@@ -364,11 +374,18 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
     started = False
     if not ray.is_initialized():
         address = opts.get("address")
-        if address:
-            ray.init(address=str(address), log_to_driver=False)
-        else:
-            ray.init(num_cpus=int(opts.get("num_cpus", os.cpu_count() or 1)), include_dashboard=False,
-                     log_to_driver=False)
+        try:
+            if address:
+                ray.init(address=str(address), log_to_driver=False)
+            else:
+                ray.init(num_cpus=int(opts.get("num_cpus", os.cpu_count() or 1)), include_dashboard=False,
+                         log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            where = (f"connect to the Ray cluster at ray.address={address}" if address
+                     else "start a local Ray instance")
+            raise LaunchError(f"launcher=ray: cannot {where} ({str(e).splitlines()[0]}). Start a cluster first "
+                              "(`ray start --head`), pass its address, or leave ray.address unset for a local "
+                              "one") from e
         started = True
     try:
         task = ray.remote(_ray_execute).options(
@@ -474,6 +491,6 @@ def _log(run_dir: str | Path, msg: str) -> None:
 
 
 __all__ = [
-    "LAUNCHERS", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
+    "LAUNCHERS", "LaunchError", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
     "execute", "run_state", "is_finished", "is_busy", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
 ]

@@ -521,6 +521,9 @@ def main_sweep(argv: list[str]) -> int:
             runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
             jobs=settings.get("jobs", "auto"), timeout=timeout, max_runs=max_runs,
             progress=not settings.get("progress") or _truthy(settings.get("progress")), options=sub)
+    except launch_mod.LaunchError as e:
+        print(f"metricrl sweep: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("metricrl sweep: interrupted; rerun the same command to resume (finished runs are skipped, "
               "stopped ones resume from their checkpoints)", file=sys.stderr)
