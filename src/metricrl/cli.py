@@ -54,7 +54,7 @@ def cmd_train(args: list[str]) -> int:
         print(f"metricrl train: {e}", file=sys.stderr)
         return 2
     _setup_logging(cfg.quiet)
-    from metricrl.training.trainer import DivergenceError, Preempted, train
+    from metricrl.training.trainer import DiskFullError, DivergenceError, Preempted, train
 
     try:
         run_dir = train(cfg)
@@ -67,6 +67,9 @@ def cmd_train(args: list[str]) -> int:
     except DivergenceError as e:
         print(f"metricrl train: diverged: {e}", file=sys.stderr)
         return 3
+    except DiskFullError as e:
+        print(f"metricrl train: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("metricrl train: interrupted; rerun the same command to resume from the last checkpoint",
               file=sys.stderr)

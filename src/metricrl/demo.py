@@ -16,7 +16,7 @@ DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2,3", agents="sa
 
 def main(argv: list[str] | None = None) -> int:
     from metricrl.training.config import ConfigError, build_config, parse_overrides
-    from metricrl.training.trainer import Preempted, train
+    from metricrl.training.trainer import DiskFullError, DivergenceError, Preempted, train
 
     opts = dict(DEFAULTS)
     extra = []
@@ -49,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
                 print("[demo] interrupted; rerun the same command to continue (finished runs are kept, the "
                       "stopped one resumes from its checkpoint)", file=sys.stderr)
                 return 130
+            except (DiskFullError, DivergenceError, ConfigError) as e:  # e.g. a full disk: say so, no traceback
+                print(f"metricrl demo: {e}", file=sys.stderr)
+                return 1
             print(f"[demo]   done in {time.time() - t:.0f}s", flush=True)
             run_dirs.append(str(run_dir))
     from metricrl.experiments.report import main_report

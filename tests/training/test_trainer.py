@@ -265,6 +265,32 @@ def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_and_still_equals_un
         train(build_config(parse_overrides([*RESUME, "steps=500", f"out={out}"])))
 
 
+def test_a_full_disk_stops_the_run_with_a_message_and_it_resumes_once_space_is_back(tmp_path, monkeypatch):
+    import errno
+
+    import metricrl.training.trainer as T
+
+    real, calls = T.ckpt.save_state, []
+
+    def fills_up(obj, folder):
+        calls.append(obj["counters"]["step"])
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(obj, folder)
+
+    monkeypatch.setattr(T.ckpt, "save_state", fills_up)
+    out = tmp_path / "run"
+    with pytest.raises(T.DiskFullError, match="no space left for the run.s files") as e:
+        train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    assert f"last complete checkpoint (step {calls[1]}) is intact" in str(e.value)
+    assert "rerun the same command to resume" in str(e.value)
+    assert json.loads((out / "summary.json").read_text())["status"] == "failed"
+    monkeypatch.undo()
+    train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+    assert json.loads((out / "summary.json").read_text())["status"] == "finished"
+
+
 def test_an_unreadable_replay_segment_stops_the_resume_with_a_clear_error(tmp_path):
     from metricrl.training import ConfigError
 

@@ -8,6 +8,7 @@ episode boundaries, where every parallel env truncates together.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -37,6 +38,10 @@ PAPER_WINDOW = (1_950_000, 2_050_000)
 
 class DivergenceError(RuntimeError):
     """A loss became NaN or inf; the last checkpoint (from before) is kept."""
+
+
+class DiskFullError(RuntimeError):
+    """Writing the run's files failed for lack of space; the last complete checkpoint is intact."""
 
 
 class Preempted(RuntimeError):
@@ -295,6 +300,7 @@ class Trainer:
         self.buffer.save(self.ckpt_dir / "replay")
         ckpt.save_state(self._state(), self.ckpt_dir)
         self._last_ckpt = time.time()
+        self._last_ckpt_step = self.counters.step
         log.info("checkpoint at step %d (%.1fs)", self.counters.step, time.time() - t)
 
     def _try_resume(self) -> bool:
@@ -473,6 +479,7 @@ class Trainer:
         self.recent_returns: list[float] = []
         self.window = LossWindow()  # partial train.csv row (restored on resume)
         resumed = self._try_resume()
+        self._last_ckpt_step = self.counters.step if resumed else None
         self._write_summary("running")
         self._t0 = time.time()
         self._last_ckpt = time.time()
@@ -552,6 +559,18 @@ class Trainer:
             raise
         except KeyboardInterrupt:  # a second Ctrl-C: stopped at once, resumable from the last checkpoint
             self._write_summary("interrupted")
+            raise
+        except OSError as e:
+            try:
+                self._write_summary("failed")
+            except OSError:
+                pass  # the disk is full for this small file too: the stale "running" summary stays
+            if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                at = (f"the last complete checkpoint (step {self._last_ckpt_step}) is intact"
+                      if self._last_ckpt_step is not None else "no checkpoint was written yet")
+                raise DiskFullError(f"no space left for the run's files in {self.run_dir} ({e}) at step {c.step}; "
+                                    f"{at}. Free space (or set out= on a bigger disk for new runs) and rerun the "
+                                    "same command to resume") from e
             raise
         except BaseException:
             self._write_summary("failed")
