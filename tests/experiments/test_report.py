@@ -230,7 +230,15 @@ include:
     assert rp.main_report([str(root), "--out", str(out3), "--no-figures", "--sweep", "ablation_dbc_normed",
                            "--root", str(root)]) == 0
     assert (pd.read_csv(out3 / "runs.csv").status == "missing").sum() == 6 * 4 * 12
-    assert "report:" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "report:" in cap.out
+    # the long parts show progress bars on stderr (the bootstrap of a paper-sized sweep takes minutes) ...
+    assert "reading runs" in cap.err and "bootstrap CIs (200 resamples)" in cap.err
+    assert "probability of improvement" in cap.err and "writing figures" in cap.err
+    # ... and --quiet silences them for cluster logs
+    assert rp.main_report([str(root), "--out", str(tmp_path / "rep4"), "--quiet", "--reps", "50",
+                           "--metric", "return_id"]) == 0
+    assert capsys.readouterr().err == ""
 
 
 def test_report_bad_args(tmp_path, capsys):

@@ -335,8 +335,15 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                                        "mean", "ci", "ci_lo", "ci_hi", "seeds", "flags"])
 
 
+def _bar(total: int, desc: str, progress: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not progress or total == 0, file=sys.stderr, leave=False,
+                dynamic_ncols=True)
+
+
 def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: str = "bootstrap",
-                    reps: int = 2000) -> pd.DataFrame:
+                    reps: int = 2000, progress: bool = False) -> pd.DataFrame:
     rows = []
     groups: dict[tuple, dict[str, list[RunRecord]]] = {}
     for r in records:
@@ -344,8 +351,10 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
     all_tasks: dict[str, set] = {}
     for (setting, _), by_task in groups.items():
         all_tasks.setdefault(setting, set()).update(by_task)
+    bar = _bar(len(groups) * len(metrics), f"bootstrap CIs ({reps} resamples)", progress)
     for (setting, meth), by_task in sorted(groups.items()):
         for m in metrics:
+            bar.update(1)
             per_task = {t: {r.seed: r.scores.get(m, math.nan) for r in rs} for t, rs in by_task.items()}
             per_task = {t: {s: v for s, v in d.items() if np.isfinite(v)} for t, d in per_task.items()}
             per_task = {t: d for t, d in per_task.items() if d}
@@ -374,6 +383,7 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
                              n_runs=n_runs, mean=boot["mean"], ci_lo=lo, ci_hi=hi,
                              ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],
                              flags="; ".join(flags)))
+    bar.close()
     return pd.DataFrame(rows, columns=["setting", "method", "metric", "n_tasks", "n_runs", "mean", "ci_lo",
                                        "ci_hi", "ci_method", "iqm", "iqm_lo", "iqm_hi", "flags"])
 
@@ -393,20 +403,25 @@ def pick_baseline(methods: Iterable[str], baseline: str = "sac") -> str | None:
     return baseline if baseline in ms else (ms[0] if ms else None)
 
 
-def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = "sac", reps: int = 2000
-              ) -> pd.DataFrame:
+def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = "sac", reps: int = 2000,
+              progress: bool = False) -> pd.DataFrame:
     """Per setting x metric: rliable's probability of improvement P(method > baseline) over the tasks both
     have, with a 95% stratified bootstrap CI. The baseline is ``baseline`` where it ran, else the first
     method in the paper's order."""
     rows = []
+    scores_by_metric = {m: _task_seed_scores(records, m) for m in metrics}
+    n = sum(max(0, len([k for k in sc if k[0] == st]) - 1) for sc in scores_by_metric.values()
+            for st in {k[0] for k in sc})
+    bar = _bar(n, f"probability of improvement ({reps} resamples)", progress)
     for m in metrics:
-        scores = _task_seed_scores(records, m)
+        scores = scores_by_metric[m]
         for setting in sorted({k[0] for k in scores}):
             methods = [k[1] for k in scores if k[0] == setting]
             base = pick_baseline(methods, baseline)
             for meth in _order_methods(methods):
                 if meth == base:
                     continue
+                bar.update(1)
                 x, y = scores[(setting, meth)], scores[(setting, base)]
                 tasks = sorted(set(x) & set(y))
                 if not tasks:
@@ -422,6 +437,7 @@ def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = 
                 rows.append(dict(setting=setting, metric=m, method=meth, baseline=base, n_tasks=len(tasks),
                                  n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
                                  flags="; ".join(flags)))
+    bar.close()
     return pd.DataFrame(rows, columns=["setting", "metric", "method", "baseline", "n_tasks", "n_runs",
                                        "n_runs_baseline", "poi", "poi_lo", "poi_hi", "flags"])
 
@@ -909,7 +925,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
                  finished_only: bool = False, expected: Sequence[str | Path] = (), baseline: str = "sac",
-                 poi_reps: int = 500) -> Report:
+                 poi_reps: int = 500, progress: bool = False) -> Report:
     """Read every run under ``dirs`` and write the report files into ``out``."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -922,7 +938,10 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     records: list[RunRecord] = []
     curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
     bad: list[tuple[str, str]] = []
-    for d in find_run_dirs(dirs):
+    run_dirs = find_run_dirs(dirs)
+    bar = _bar(len(run_dirs), "reading runs", progress)
+    for d in run_dirs:
+        bar.update(1)
         try:
             rec, ev = load_run(d, window, metrics)
         except Exception as e:  # noqa: BLE001 - a broken run dir is reported, not fatal
@@ -930,16 +949,18 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
             continue
         records.append(rec)
         curves_src.append((rec, ev))
+    bar.close()
     found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
     missing = [str(p) for p in expected if Path(p).resolve() not in found]
     _label_methods(records)
     used = [r for r in records if (r.status == "finished" or not finished_only)]
     present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
     per_task = per_task_table(used, present)
-    agg = aggregate_table(used, present, agg_ci, reps)
+    agg = aggregate_table(used, present, agg_ci, reps, progress)
     gaps = gap_records(used)
-    agg_gap = aggregate_table(gaps, ["gap_id_ood"], agg_ci, reps) if gaps else pd.DataFrame()
-    poi = poi_table(used, present, baseline, poi_reps) if rliable_modules() is not None else pd.DataFrame()
+    agg_gap = aggregate_table(gaps, ["gap_id_ood"], agg_ci, reps, progress) if gaps else pd.DataFrame()
+    poi = (poi_table(used, present, baseline, poi_reps, progress) if rliable_modules() is not None
+           else pd.DataFrame())
     files: list[Path] = []
 
     def write(name: str, text: str) -> Path:
@@ -1000,6 +1021,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     figs: list[Path] = []
     fig_error = ""
     if figures and records:
+        if progress:
+            print("writing figures ...", file=sys.stderr, flush=True)
         try:
             figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
@@ -1256,6 +1279,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--poi-reps", type=int, default=500,
                    help="bootstrap resamples of the probability of improvement (default 500; 0: no CI)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars (cluster logs)")
     p.add_argument("--finished-only", action="store_true", help="score only finished runs (others still listed)")
     p.add_argument("--sweep", help="a sweep name or file: list its runs missing under --root as 'missing'")
     p.add_argument("--root", default="runs", help="root of --sweep's run dirs (default: runs)")
@@ -1281,7 +1305,7 @@ def main_report(argv: list[str]) -> int:
             expected = [str(r.run_dir) for r in load_sweep(args.sweep).runs(args.root)]
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
-                           expected, args.baseline, args.poi_reps)
+                           expected, args.baseline, args.poi_reps, progress=not args.quiet)
     except (ValueError, OSError) as e:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
