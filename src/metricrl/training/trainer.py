@@ -111,6 +111,41 @@ def _cpu_has_bf16() -> bool:
         return True
 
 
+def _cgroup_memory_limit(proc_cgroup: str = "/proc/self/cgroup", root: str = "/sys/fs/cgroup"
+                         ) -> tuple[int, int] | None:
+    """(limit, usage) bytes of the tightest memory limit on this process's cgroup path (v2 or v1), walking
+    up its parents (a Slurm job's limit sits on the job's cgroup, not on the step's); None without one."""
+    try:
+        lines = Path(proc_cgroup).read_text().splitlines()
+    except OSError:
+        return None
+    candidates = []
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, path = parts
+        if controllers == "":  # v2 unified
+            base, files = Path(root), ("memory.max", "memory.current")
+        elif "memory" in controllers.split(","):
+            base, files = Path(root) / "memory", ("memory.limit_in_bytes", "memory.usage_in_bytes")
+        else:
+            continue
+        d = base / path.lstrip("/")
+        chain = [d, *d.parents]
+        candidates += [(c, files) for c in chain if c == base or base in c.parents]
+    best = None
+    for d, (limit_f, used_f) in candidates:
+        try:
+            limit = int((d / limit_f).read_text().strip())  # "max" (no limit) raises ValueError
+            used = int((d / used_f).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if limit < (1 << 60) and (best is None or limit < best[0]):  # v1 writes "unlimited" as ~2**63
+            best = (limit, used)
+    return best
+
+
 def memory_limits() -> tuple[int | None, int | None]:
     """(total, available) bytes this process may use: the machine's (/proc/meminfo) capped by its cgroup's
     limit (a Slurm job's --mem, a container); None where unknown (not Linux)."""
@@ -122,18 +157,11 @@ def memory_limits() -> tuple[int | None, int | None]:
     except (OSError, ValueError, IndexError):
         return None, None
     total, avail = info.get("MemTotal"), info.get("MemAvailable")
-    for limit_f, used_f in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                            ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                             "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            limit = int(Path(limit_f).read_text().strip())  # "max" (no limit) raises ValueError
-            used = int(Path(used_f).read_text().strip())
-        except (OSError, ValueError):
-            continue
-        if total is None or limit < total:
-            total = limit
-            avail = min(avail, max(0, limit - used)) if avail is not None else max(0, limit - used)
-        break
+    cg = _cgroup_memory_limit()
+    if cg is not None and (total is None or cg[0] < total):
+        total = cg[0]
+        free = max(0, cg[0] - cg[1])
+        avail = free if avail is None else min(avail, free)
     return total, avail
 
 
