@@ -291,6 +291,34 @@ def test_a_full_disk_stops_the_run_with_a_message_and_it_resumes_once_space_is_b
     assert json.loads((out / "summary.json").read_text())["status"] == "finished"
 
 
+def test_damaged_run_files_get_messages_not_tracebacks(tmp_path, caplog, capsys):
+    from metricrl.experiments.report import main_report
+    from metricrl.training import ConfigError
+    from metricrl.training.evaluate_run import evaluate_run
+
+    run = _run(tmp_path, "task=cartpole/balance")
+    good = (run / "config.yaml").read_text()
+    (run / "summary.json").write_text('{"status": "fin')  # a copy cut short
+    with caplog.at_level("WARNING", logger="metricrl"):
+        _run(tmp_path, "task=cartpole/balance", "steps=120")  # extends the run as if the summary were fine
+    assert "summary.json cannot be read" in caplog.text
+    assert json.loads((run / "summary.json").read_text())["step"] == 120
+
+    (run / "config.yaml").write_text("agent: {name: [\n")
+    with pytest.raises(ConfigError, match=r"config.yaml cannot be read .*delete it and rerun"):
+        _run(tmp_path, "task=cartpole/balance", "steps=120")
+    with pytest.raises(ConfigError, match=r"config.yaml cannot be read"):
+        evaluate_run(run)
+    assert main_report([str(run), "--out", str(tmp_path / "rep"), "--quiet", "--no-figures"]) == 0
+    cap = capsys.readouterr()
+    assert "0 runs (0 unfinished, 1 unreadable)" in cap.out and f"skipped {run}: unreadable" in cap.err
+    (run / "config.yaml").unlink()  # the advice: the original command writes it anew and goes on
+    _run(tmp_path, "task=cartpole/balance", "steps=160")
+    assert (run / "config.yaml").read_text().replace("steps: 160", "steps: 120") == good.replace(
+        "steps: 80", "steps: 120")
+    assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80", "120", "160"]
+
+
 def test_an_unreadable_replay_segment_stops_the_resume_with_a_clear_error(tmp_path):
     from metricrl.training import ConfigError
 

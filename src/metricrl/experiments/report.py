@@ -919,6 +919,7 @@ class Report:
     per_task: pd.DataFrame
     aggregate: pd.DataFrame
     files: list[Path]
+    unreadable: list[tuple[str, str]] = field(default_factory=list)  # (run dir, why)
 
 
 def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
@@ -1033,7 +1034,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     # markdown
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs))
-    return Report(records, per_task, agg, files)
+    return Report(records, per_task, agg, files, bad)
 
 
 def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) -> list[Path]:
@@ -1310,10 +1311,16 @@ def main_report(argv: list[str]) -> int:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
     n_unf = sum(r.status != "finished" for r in rep.records)
-    if not rep.records:
+    for path, why in rep.unreadable[:5]:
+        print(f"metricrl report: skipped {path}: {why.splitlines()[0]}", file=sys.stderr)
+    if len(rep.unreadable) > 5:
+        print(f"metricrl report: ... and {len(rep.unreadable) - 5} more unreadable runs (runs.csv lists them)",
+              file=sys.stderr)
+    if not rep.records and not rep.unreadable:
         print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}",
               file=sys.stderr)
-    print(f"report: {len(rep.records)} runs ({n_unf} unfinished) -> {args.out}/report.md "
+    bad = f", {len(rep.unreadable)} unreadable" if rep.unreadable else ""
+    print(f"report: {len(rep.records)} runs ({n_unf} unfinished{bad}) -> {args.out}/report.md "
           f"({len(rep.files)} files)")
     return 0
 

@@ -312,6 +312,21 @@ def load_yaml(path: Path) -> dict:
     return yamlio.load(Path(path).read_text())
 
 
+def load_run_config(path: Path) -> dict:
+    """A run folder's config.yaml, or ConfigError saying what is wrong with it and how to recover."""
+    try:
+        d = load_yaml(path)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ConfigError(f"{path} cannot be read ({why}): restore it from a copy, or delete it and rerun the "
+                          "run's original train command (which writes it anew and resumes from the "
+                          "checkpoint, refusing a checkpoint of another method)") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"{path} does not hold a run configuration (got {type(d).__name__}): restore it from a "
+                          "copy, or delete it and rerun the run's original train command")
+    return d
+
+
 def default_out(cfg: TrainConfig) -> str:
     """runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash of the other settings>."""
     d = dataclasses.asdict(cfg)

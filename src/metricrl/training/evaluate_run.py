@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from metricrl.training import checkpoint as ckpt
-from metricrl.training.config import RUNTIME_KEYS, ConfigError, build_config, env_settings, load_yaml, \
+from metricrl.training.config import RUNTIME_KEYS, ConfigError, build_config, env_settings, load_run_config, \
     resolve_agent_spec
 
 # Keys a re-evaluation may change. The rest (task, obs, agent, seed: it also fixes the projection A and the ID
@@ -47,7 +47,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     if fixed:
         raise ConfigError(f"{', '.join(fixed)} cannot change in an evaluation (they define what the agent was "
                           f"trained on); evaluation settings: {', '.join(sorted(EVAL_KEYS))}")
-    saved = load_yaml(run_dir / "config.yaml")
+    saved = load_run_config(run_dir / "config.yaml")
     saved.pop("out", None)
     cfg = build_config({**saved, **overrides, "out": str(run_dir)})
     spec = resolve_agent_spec(cfg)

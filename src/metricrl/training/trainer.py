@@ -24,7 +24,7 @@ import torch
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    ConfigError, TrainConfig, config_differences, default_out, env_settings, load_yaml, resolve_agent_spec,
+    ConfigError, TrainConfig, config_differences, default_out, env_settings, load_run_config, resolve_agent_spec,
     save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
@@ -197,7 +197,7 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg_path = self.run_dir / "config.yaml"
         if cfg_path.exists():
-            diffs = config_differences(load_yaml(cfg_path), self.config_dict)
+            diffs = config_differences(load_run_config(cfg_path), self.config_dict)
             if diffs:
                 raise ConfigError(
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
@@ -496,7 +496,11 @@ class Trainer:
         cfg = self.cfg
         done = self.run_dir / "summary.json"
         if done.exists():
-            prev = json.loads(done.read_text())
+            try:
+                prev = json.loads(done.read_text())
+            except (OSError, ValueError) as e:  # rewritten below; the checkpoint decides where to go on
+                log.warning("%s cannot be read (%s); it is written anew", done, e)
+                prev = {}
             if prev.get("status") == "finished" and prev.get("step", 0) >= cfg.steps:
                 log.info("%s already finished at step %d; nothing to do", self.run_dir, prev["step"])
                 return self.run_dir
