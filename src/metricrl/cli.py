@@ -8,6 +8,7 @@
     metricrl evaluate <run dir> [key=value ...] [eval_seed=k] [json=path]   # score its latest checkpoint
     metricrl report <run dirs...> --out <dir>
     metricrl demo [out=demo_out]  # the README's main job
+    metricrl --version
 """
 
 from __future__ import annotations
@@ -178,6 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0
     cmd, rest = argv[0], argv[1:]
+    if cmd in ("--version", "-V", "version"):
+        import torch
+
+        from metricrl import __version__
+
+        print(f"metricrl {__version__} (torch {torch.__version__}, python {sys.version.split()[0]})")
+        return 0
     if cmd == "train":
         return cmd_train(rest)
     if cmd == "presets":

@@ -103,3 +103,10 @@ def test_cli_help_and_listings():
     assert p.returncode == 0
     for name in ("sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr"):
         assert any(line.split()[0] == name for line in p.stdout.splitlines() if line.strip())
+
+
+def test_cli_version():
+    from metricrl import __version__
+
+    p = subprocess.run([sys.executable, "-m", "metricrl", "--version"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.startswith(f"metricrl {__version__} (torch ")
