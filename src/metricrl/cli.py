@@ -148,7 +148,11 @@ def _config_table() -> str:
 def cmd_presets(args: list[str]) -> int:
     from metricrl.agents import list_presets
 
-    presets = list_presets()
+    try:
+        presets = list_presets()
+    except ValueError as e:  # a METRICRL_PLUGINS entry that does not import
+        print(f"metricrl presets: {e}", file=sys.stderr)
+        return 2
     width = max(len(n) for n in presets)
     for name, desc in presets.items():
         print(f"{name:<{width}}  {desc}")

@@ -2,9 +2,59 @@
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
 from metricrl.agents.spec import MethodSpec
 
 _PRESETS: dict[str, MethodSpec] = {}
+_PLUGINS_LOADED = False
+PLUGIN_ENV = "METRICRL_PLUGINS"
+PLUGIN_GROUP = "metricrl.plugins"
+
+
+def load_plugins() -> list[str]:
+    """Import the user's own methods once per process, so that `metricrl train agent=<theirs>`, sweeps (whose
+    trainers inherit the environment), resume and `metricrl evaluate` find their presets and distances:
+    the modules or ``.py`` files listed in ``$METRICRL_PLUGINS`` (comma-separated) and every entry point of
+    the ``metricrl.plugins`` group (an installed package of methods). Returns what was imported."""
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return []
+    _PLUGINS_LOADED = True  # first: a plugin calling get_preset() while it is imported must not recurse
+    done = []
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=PLUGIN_GROUP):
+        try:
+            ep.load()
+        except Exception as e:  # noqa: BLE001 - name the plugin, whatever it raised
+            raise ValueError(f"metricrl plugin entry point {ep.name!r} ({ep.value}) failed to import: "
+                             f"{type(e).__name__}: {e}") from e
+        done.append(ep.value)
+    for item in (x.strip() for x in os.environ.get(PLUGIN_ENV, "").split(",")):
+        if not item:
+            continue
+        try:
+            if item.endswith(".py") or os.sep in item:
+                path = Path(item).expanduser().resolve()
+                if not path.is_file():
+                    raise FileNotFoundError(f"no such file {path}")
+                name = f"metricrl_plugin_{path.stem}"
+                spec = importlib.util.spec_from_file_location(name, path)
+                module = importlib.util.module_from_spec(spec)
+                sys.modules[name] = module
+                spec.loader.exec_module(module)
+            else:
+                importlib.import_module(item)
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"{PLUGIN_ENV}: cannot import {item!r} ({type(e).__name__}: {e}); it lists modules "
+                             "or .py files that register presets / distances") from e
+        done.append(item)
+    return done
 
 
 def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
@@ -17,13 +67,16 @@ def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
 
 
 def get_preset(name: str) -> MethodSpec:
+    load_plugins()
     if name not in _PRESETS:
-        raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(_PRESETS)}")
+        raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(_PRESETS)} (a method of your own: "
+                         f"register it in a module and list that in {PLUGIN_ENV}=, see docs/agents.md)")
     return _PRESETS[name]
 
 
 def list_presets() -> dict[str, str]:
     """name -> one-line description, in registration order."""
+    load_plugins()
     return {k: v.description for k, v in _PRESETS.items()}
 
 
