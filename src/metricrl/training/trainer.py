@@ -512,6 +512,9 @@ class Trainer:
         self.window = LossWindow()  # partial train.csv row (restored on resume)
         resumed = self._try_resume()
         self._last_ckpt_step = self.counters.step if resumed else None
+        if not resumed:  # where to look (eval.csv, train.csv, tb/) while it runs, not only at the end
+            log.info("training %s on %s (%s, %s) for %d transitions in %s", cfg.agent["name"], cfg.task, cfg.obs,
+                     cfg.distraction, cfg.steps, self.run_dir)
         self._write_summary("running")
         self._t0 = time.time()
         self._last_ckpt = time.time()
