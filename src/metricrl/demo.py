@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from metricrl.experiments.report import main_report
 
     report_dir = out / "report"
-    rc = main_report([*run_dirs, "--out", str(report_dir)])
+    rc = main_report([*run_dirs, "--out", str(report_dir), "--quiet"])
     print(f"[demo] finished in {time.time() - t0:.0f}s; report in {report_dir} (open {report_dir}/report.md)")
     return rc
 
