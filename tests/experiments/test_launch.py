@@ -141,6 +141,19 @@ def test_failure_does_not_stop_others(tmp_path):
     assert "fake train dbc" in (runs[2].run_dir / "run.log").read_text()
 
 
+def test_dry_run_counts_the_runs_by_state(tmp_path, capsys):
+    f = tmp_path / "f.yaml"
+    f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n"
+                 "  - {task: walker/walk, agent: mico}\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs", TINY)
+    launch_sweep(runs[:3], "f", tmp_path / "runs", "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
+    capsys.readouterr()
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "steps=1000", "dry_run=true",
+                       f"train_cmd={' '.join(TRAIN_CMD)}"]) == 0  # the fake trainer's keys: no config check
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == "4 runs in sweep 'f' (2 finished; 1 failed, 1 new); would launch 2 with launcher=local", last
+
+
 def test_cli_local(tiny, capsys):
     sweep, root = tiny
     cmd = " ".join(TRAIN_CMD)

@@ -512,9 +512,13 @@ def main_sweep(argv: list[str]) -> int:
             mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else
                                                        "busy" if launch_mod.is_busy(r.run_dir) else "hold")
             print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
-        n_fin = sum(launch_mod.run_state(r.run_dir) == "finished" for r in runs)
-        print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished); would launch {len(pending)} "
-              f"with launcher={launcher}")
+        from collections import Counter
+
+        states = Counter(launch_mod.run_state(r.run_dir) for r in runs)
+        n_fin = states.get("finished", 0)
+        others = ", ".join(f"{n} {k}" for k, n in sorted(states.items()) if k != "finished")
+        print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished{'; ' + others if others else ''}); "
+              f"would launch {len(pending)} with launcher={launcher}")
         return 0
     try:
         summary = launch_mod.launch_sweep(
