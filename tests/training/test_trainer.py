@@ -120,12 +120,13 @@ def test_wall_time_counts_each_second_once_across_checkpoints(tmp_path, monkeypa
 
 def test_settings_that_waste_a_run_are_warned_about(tmp_path, caplog):
     cfg = build_config(parse_overrides([*TINY, "task=cartpole/balance", "steps=20", f"threads={(os.cpu_count() or 1) + 1}",
-                                        f"out={tmp_path}"]))
+                                        "agent=sac", "agent.lambda_M=0.3", f"out={tmp_path}"]))
     with caplog.at_level("WARNING", logger="metricrl"):
         train(cfg)
     text = caplog.text
     assert "init_steps=40 > steps=20" in text and "no gradient update" in text
     assert f"threads={(os.cpu_count() or 1) + 1} is more than this machine's" in text
+    assert "agent.lambda_M=0.3 has no effect with agent=sac: it has no metric loss" in text  # a wrong preset?
     assert json.loads((tmp_path / "summary.json").read_text())["grad_steps"] == 0
     caplog.clear()  # steps = init_steps: the burst runs at the last step, so nothing to warn about
     with caplog.at_level("WARNING", logger="metricrl"):

@@ -126,6 +126,45 @@ class MethodSpec:
         """Whether anything besides the RL loss trains an encoder (phi, or phi_tilde when isolated)."""
         return self.has_metric or self.zp or self.rp != "none" or self.reward_variance
 
+    def inert_fields(self) -> dict[str, str]:
+        """Fields whose value cannot change what this spec trains, with the reason (``agent.lambda_M=0.3`` on
+        SAC, ``agent.beta`` without MICo's distance, ...): the runner warns when a command line sets one."""
+        out: dict[str, str] = {}
+
+        def inert(names, why):
+            out.update({n: why for n in names})
+
+        uses_bound = (self.max_norm or self.iso_max_norm) and self.max_norm_radius is None
+        if self.metric_loss is None:
+            inert(("lambda_M", "d_R", "d_T", "d_psi", "next_latent", "beta", "mico_half_norm"),  # target_trick: refused
+                  "it has no metric loss (metric_loss=null)")
+            if not uses_bound:
+                inert(("c_R", "c_T"), "it has no metric loss (metric_loss=null) and no MaxNorm radius derived "
+                                      "from c_R, c_T")
+        elif self.d_psi != "mico":
+            inert(("beta", "mico_half_norm"), f"they shape only MICo's distance, and d_psi={self.d_psi!r}")
+        if not self.zp:
+            inert(("lambda_ZP", "zp_detach"), "zp=false")
+        if self.rp == "none":
+            inert(("lambda_RP", "rp_detach"), "rp='none'")
+        if not self.reward_variance:
+            inert(("lambda_SR",), "reward_variance=false")
+        has_models = self.transition != "none" or self.rp != "none" or self.reward_variance
+        if not has_models:
+            inert(("model_hidden_dim", "decoder_lr", "decoder_weight_decay"),
+                  "it has no transition model or reward decoder")
+        if self.transition != "ensemble":
+            inert(("ensemble_size",), f"transition={self.transition!r} (not an ensemble)")
+        if self.transition in ("none", "deterministic"):
+            inert(("sigma_min", "sigma_max"), f"transition={self.transition!r} has no sigma")
+        if not self.isolated:
+            inert(("iso_feature_dim", "iso_lr"), "isolated=false")  # the other iso_* are refused by validate()
+        if not (self.max_norm or self.iso_max_norm):
+            inert(("max_norm_p", "max_norm_radius"), "max_norm=false")
+        if self.isolated or not self.has_latent_losses:
+            inert(("encoder_lr",), "no latent loss steps the agent's encoder optimizer (the critic's lr trains it)")
+        return out
+
     def resolved_post(self, pixel: bool, isolated_encoder: bool = False) -> str:
         """Post-processing string of the agent encoder (or of phi_tilde)."""
         post, ln, mn = ((self.iso_encoder_post, self.iso_layer_norm, self.iso_max_norm) if isolated_encoder

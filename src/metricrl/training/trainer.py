@@ -192,6 +192,10 @@ class Trainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.spec = resolve_agent_spec(cfg)
+        inert = self.spec.inert_fields()
+        for key in sorted(set(cfg.agent) & set(inert)):  # e.g. agent.lambda_M on SAC: a wrong preset?
+            log.warning("agent.%s=%r has no effect with agent=%s: %s", key, cfg.agent[key], cfg.agent["name"],
+                        inert[key])
         self.run_dir = Path(cfg.out or default_out(cfg)).expanduser()  # out=~/runs/x: zsh and quotes keep the ~
         self.config_dict = to_dict(cfg, self.spec)
         self.run_dir.mkdir(parents=True, exist_ok=True)
