@@ -110,6 +110,9 @@ def cmd_evaluate(args: list[str]) -> int:
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"metricrl evaluate: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("metricrl evaluate: interrupted; nothing was written", file=sys.stderr)
+        return 130
     path = write_result(run_dir, row, out)
     changed = ", ".join(f"{k}={v}" for k, v in row["changed"].items()) or "the run's own settings"
     print(f"{run_dir} at step {row['step']} ({changed}; eval_seed={row['eval_seed']}, {row['eval_seconds']:.1f} s)")

@@ -268,3 +268,12 @@ def test_method_label_from_varying_agent_fields(tmp_path):
             r.agent_fields["lambda_M"] = 0.5 if "0.5" in r.path else 0.3
     rp._label_methods(recs)
     assert {r.method for r in recs} == {"dbc[lambda_M=0.5]", "dbc[lambda_M=0.3]", "sac"}
+
+
+def test_ctrl_c_during_a_report_exits_130_with_a_message(tmp_path, monkeypatch, capsys):
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rp, "build_report", interrupted)
+    assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o")]) == 130
+    assert "interrupted" in capsys.readouterr().err

@@ -94,3 +94,18 @@ def test_pixel_run_with_held_out_media_reproduces_id_and_ood_returns(tmp_path):
     assert row["return_id"] == pytest.approx(float(last["return_id"]), rel=1e-9)
     assert row["return_ood"] == pytest.approx(float(last["return_ood"]), rel=1e-9)
     assert all(k in row for k in ("df_id", "df_ood", "pos_ood", "neg_ood"))
+
+
+def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(run_dir, monkeypatch, capsys):
+    import metricrl.training.evaluate_run as E
+    from metricrl import cli
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(E, "evaluate_run", interrupted)
+    before = sorted((run_dir / "evaluations").glob("*")) if (run_dir / "evaluations").exists() else []
+    assert cli.main(["evaluate", str(run_dir)]) == 130
+    assert "interrupted; nothing was written" in capsys.readouterr().err
+    after = sorted((run_dir / "evaluations").glob("*")) if (run_dir / "evaluations").exists() else []
+    assert after == before

@@ -1310,6 +1310,10 @@ def main_report(argv: list[str]) -> int:
     except (ValueError, OSError) as e:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\nmetricrl report: interrupted; {args.out} may hold a partial report (rerun to rewrite it; "
+              "--reps / --poi-reps / --no-figures make it faster)", file=sys.stderr)
+        return 130
     n_unf = sum(r.status != "finished" for r in rep.records)
     for path, why in rep.unreadable[:5]:
         print(f"metricrl report: skipped {path}: {why.splitlines()[0]}", file=sys.stderr)
