@@ -26,9 +26,16 @@ def run(args: list[str], out: Path):
     from metricrl.training.trainer import Trainer
 
     cfg = build_config(parse_overrides([*args, f"out={out}", "quiet=true", "checkpoint_minutes=1000"]))
+    import logging
+
     t0 = time.time()
     tr = Trainer(cfg)
-    tr._build()
+    quiet = logging.getLogger("metricrl")
+    level, quiet.level = quiet.level, logging.ERROR  # run() builds again and logs its warnings once
+    try:
+        tr._build()
+    finally:
+        quiet.setLevel(level)
     startup = time.time() - t0
     tr.run()  # builds again (cheap: media and models are cached/small) and trains
     rows = list(csv.DictReader(open(out / "train.csv")))
