@@ -31,7 +31,8 @@ def run(args: list[str], out: Path):
     t0 = time.time()
     tr = Trainer(cfg)
     quiet = logging.getLogger("metricrl")
-    level, quiet.level = quiet.level, logging.ERROR  # run() builds again and logs its warnings once
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # run() builds again and logs its warnings once
     try:
         tr._build()
     finally:
