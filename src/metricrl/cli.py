@@ -42,6 +42,25 @@ def _setup_logging(quiet: bool = False) -> None:
     warnings.showwarning = show
 
 
+def die_with_parent() -> None:
+    """With ``METRICRL_DIE_WITH_PARENT=<launcher pid>`` (set by the Ray launcher): ask the kernel for a SIGTERM
+    when the launching process dies, which the trainer handles like a pre-emption (checkpoint, exit 143).
+    Linux only; elsewhere nothing happens."""
+    want = os.environ.get("METRICRL_DIE_WITH_PARENT")
+    if not want or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != want:  # the launcher died before the prctl: we are an orphan already
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def cmd_train(args: list[str]) -> int:
     from metricrl.training.config import ConfigError, build_config, parse_overrides
 
@@ -56,6 +75,8 @@ def cmd_train(args: list[str]) -> int:
         return 2
     _setup_logging(cfg.quiet)
     from metricrl.training.trainer import DiskFullError, DivergenceError, Preempted, train
+
+    die_with_parent()
 
     try:
         run_dir = train(cfg)

@@ -229,3 +229,29 @@ def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
     assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
     assert sum(r.run_dir.exists() for r in runs) == 2
     assert subprocess.run(["pgrep", "-f", str(f.parent)], capture_output=True).returncode == 1  # none left
+
+
+def test_a_trainer_of_a_killed_launcher_gets_sigterm(tmp_path):
+    """METRICRL_DIE_WITH_PARENT: when the process that started the trainer dies without any handler running
+    (a Ray worker SIGKILLed), the kernel sends the trainer SIGTERM (its pre-emption signal)."""
+    import subprocess
+    import time
+
+    marker = tmp_path / "got_sigterm"
+    child = (f"import os, signal, sys, time\n"
+             f"from metricrl.cli import die_with_parent\n"
+             f"signal.signal(signal.SIGTERM, lambda *a: (open({str(marker)!r}, 'w').close(), sys.exit(0)))\n"
+             f"die_with_parent()\n"
+             f"time.sleep(60)\n")
+    launcher = (f"import os, subprocess, sys, time\n"
+                f"env = dict(os.environ, METRICRL_DIE_WITH_PARENT=str(os.getpid()))\n"
+                f"subprocess.Popen([sys.executable, '-c', {child!r}], env=env, start_new_session=True)\n"
+                f"time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", launcher])
+    time.sleep(3)  # the child has imported metricrl and asked for the signal
+    parent.kill()
+    parent.wait()
+    deadline = time.time() + 20
+    while not marker.exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert marker.exists()

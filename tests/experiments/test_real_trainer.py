@@ -41,3 +41,33 @@ def test_real_tiny_sweep(tmp_path):
     assert main_report([str(root), "--out", str(out), "--no-figures"]) == 0
     pt = pd.read_csv(out / "per_task.csv")
     assert set(pt.method) == {"sac", "simsr"} and {"return_id", "df_id"} <= set(pt.metric)
+
+
+def test_ctrl_c_on_a_ray_sweep_checkpoints_its_trainers(tmp_path):
+    """Ray SIGKILLs a dead worker's children: the trainers must be stopped (SIGTERM -> checkpoint) first."""
+    pytest.importorskip("ray")
+    import json
+    import signal
+    import subprocess
+    import time
+
+    f = tmp_path / "long.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, steps: 200000,\n"
+                 "       num_envs: 2, eval_episodes: 2, max_episode_steps: 20, init_steps: 40, init_updates: 4,\n"
+                 "       batch_size: 16, quiet: true}\nseeds: [1, 2]\n")
+    root = tmp_path / "runs"
+    runs = load_sweep(str(f)).runs(root)
+    p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "launcher=ray",
+                          "progress=false", "ray.num_cpus=2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 120
+    while not all((r.run_dir / "train.csv").exists() for r in runs):
+        assert time.time() < deadline and p.poll() is None, p.stdout.read().decode() if p.poll() else "slow"
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    assert p.wait(150) == 130
+    assert "stopping 2 Ray task(s)" in p.stdout.read().decode()
+    for r in runs:
+        s = json.loads((r.run_dir / "summary.json").read_text())
+        assert s["status"] == "preempted", s  # SIGTERM'd and checkpointed, not killed
+        assert (r.run_dir / "checkpoint" / "state.pt").is_file()
+    assert subprocess.run(["pgrep", "-f", str(root)], capture_output=True).returncode == 1  # none left

@@ -32,6 +32,7 @@ except ImportError:  # pragma: no cover
 
 LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
+DIE_WITH_PARENT_ENV = "METRICRL_DIE_WITH_PARENT"  # = the launcher's pid; read by `metricrl train`
 
 
 class LaunchError(RuntimeError):
@@ -98,31 +99,40 @@ def build_command(run: Run, train_cmd: Sequence[str] | None = None, threads: int
     return [*cmd, *run.args(), f"threads={threads}", f"out={run.run_dir}"]
 
 
-def _env(threads: int) -> dict[str, str]:
+def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
     env = dict(os.environ)
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[k] = str(threads)
+    env.pop(DIE_WITH_PARENT_ENV, None)
+    if die_with_parent:  # the trainer asks the kernel for a SIGTERM when this process dies (metricrl.cli)
+        env[DIE_WITH_PARENT_ENV] = str(os.getpid())
     return env
 
 
 def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: float | None = None,
-            on_start=None) -> int:
+            on_start=None, die_with_parent: bool = False) -> int:
     """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "run.log", "ab") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} $ {shlex.join(map(str, cmd))}\n".encode())
         log.flush()
-        proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT, env=_env(threads),
+        proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
+                                env=_env(threads, die_with_parent),
                                 start_new_session=True)
         if on_start is not None:
             on_start(proc)
+        deadline = None if timeout is None else time.monotonic() + timeout
         try:
-            return proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            terminate(proc)
-            log.write(f"\n=== timed out after {timeout}s\n".encode())
-            return 124
+            # polled rather than one blocking wait: an exception injected into this thread (a Ray task's
+            # cancel) is only raised between bytecodes, and must reach the `except` below within a second
+            while (rc := proc.poll()) is None:
+                if deadline is not None and time.monotonic() >= deadline:
+                    terminate(proc)
+                    log.write(f"\n=== timed out after {timeout}s\n".encode())
+                    return 124
+                time.sleep(0.2)
+            return rc
         except BaseException:
             terminate(proc)
             raise
@@ -359,7 +369,9 @@ def _wait_submitit(runs, left: dict, resumed: dict, out: list, bar, deadline) ->
 
 # ----------------------------------------------------------------------------- ray
 def _ray_execute(cmd, run_dir, threads, timeout):
-    return execute(cmd, run_dir, threads, timeout)
+    # a Ray worker can be killed outright (Ctrl-C's shutdown, a cancel, a lost node) without running any Python
+    # handler: the trainer (its own session) would train on as an orphan holding the run's lock
+    return execute(cmd, run_dir, threads, timeout, die_with_parent=True)
 
 
 def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
@@ -397,27 +409,54 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
         out: list[Outcome] = []
         bar = _bar(len(runs), progress, "runs")
         left = list(refs)
-        while left:
-            done, left = ray.wait(left, num_returns=1, timeout=None if timeout is None else timeout + 60)
-            if not done:
-                for ref in left:
-                    ray.cancel(ref, force=True)
-                    out.append(_outcome(refs[ref], None, resumed[refs[ref].run_dir]))
-                break
-            for ref in done:
-                r = refs[ref]
-                try:
-                    rc = ray.get(ref)
-                except Exception as e:  # noqa: BLE001
-                    _log(r.run_dir, f"ray task failed: {e!r}")
-                    rc = None
-                out.append(_outcome(r, rc, resumed[r.run_dir]))
-                bar.update(1)
+        try:
+            _wait_ray(ray, refs, left, resumed, out, bar, timeout)
+        except KeyboardInterrupt:
+            # as the local launcher: nothing more starts, and each running task's execute() SIGTERMs its trainer,
+            # which stops at its episode end with a checkpoint. Ray kills a dead worker's children with SIGKILL,
+            # so the tasks must end before any shutdown; a second Ctrl-C leaves at once.
+            bar.close()
+            print(f"\nCtrl-C: stopping {len(left)} Ray task(s); running trainers stop at the end of their episode "
+                  "with a checkpoint (Ctrl-C again to leave now); rerun the same sweep command to resume",
+                  file=sys.stderr)
+            _cancel_ray(ray, left)
+            raise
         bar.close()
         return out
     finally:
         if started and str(opts.get("keep", "false")).lower() not in {"true", "1"}:
             ray.shutdown()
+
+
+def _cancel_ray(ray, refs: list, grace: float = 150.0) -> None:
+    """Cancel tasks so that their trainers checkpoint: a KeyboardInterrupt in each task (execute() SIGTERMs the
+    trainer and waits for it), then wait for them; a second Ctrl-C stops the waiting."""
+    for ref in refs:
+        ray.cancel(ref, force=False)
+    try:
+        ray.wait(list(refs), num_returns=len(refs), timeout=grace)
+    except KeyboardInterrupt:
+        pass
+
+
+def _wait_ray(ray, refs: dict, left: list, resumed: dict, out: list, bar, timeout) -> None:
+    """Collect finished tasks into ``out``; ``left`` (mutated in place) holds the refs still running."""
+    while left:
+        done, rest = ray.wait(left, num_returns=1, timeout=None if timeout is None else timeout + 60)
+        left[:] = rest
+        if not done:
+            _cancel_ray(ray, left)
+            out.extend(_outcome(refs[ref], None, resumed[refs[ref].run_dir]) for ref in left)
+            break
+        for ref in done:
+            r = refs[ref]
+            try:
+                rc = ray.get(ref)
+            except Exception as e:  # noqa: BLE001
+                _log(r.run_dir, f"ray task failed: {e!r}")
+                rc = None
+            out.append(_outcome(r, rc, resumed[r.run_dir]))
+            bar.update(1)
 
 
 # ----------------------------------------------------------------------------- sweep
