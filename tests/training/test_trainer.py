@@ -345,7 +345,7 @@ def _assert_same_tensors(a, b):
         assert a == b
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])  # Slurm pre-emption; Ctrl-C
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])  # Slurm; Ctrl-C; ssh dropped
 def test_sigterm_checkpoints_and_resumes(tmp_path, sig):
     out = tmp_path / "run"
     args = [*RESUME, "checkpoint_minutes=100", f"out={out}"]
@@ -362,6 +362,18 @@ def test_sigterm_checkpoints_and_resumes(tmp_path, sig):
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "finished" and s["step"] == 400
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+
+
+def test_under_nohup_sighup_is_still_ignored(tmp_path):
+    out = tmp_path / "run"
+    proc = _cli([*RESUME, "checkpoint_minutes=100", "steps=4000", f"out={out}"],
+                preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))  # what nohup does
+    _wait_for(lambda: (out / "train.csv").exists(), proc)
+    proc.send_signal(signal.SIGHUP)
+    time.sleep(2)
+    assert proc.poll() is None  # still training
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 143
 
 
 def test_second_ctrl_c_stops_at_once_and_the_run_stays_resumable(tmp_path):

@@ -394,13 +394,21 @@ class Trainer:
                 raise KeyboardInterrupt
             log.warning("Ctrl-C: stopping at the end of this episode with a checkpoint (rerun the same command to "
                         "resume); press Ctrl-C again to stop now and lose the work since the last checkpoint")
+        elif signum == signal.SIGHUP:  # no terminal any more: the progress bar's writes would fail the run
+            if getattr(self, "_bar", None) is not None:
+                self._bar.disable = True
+            log.warning("SIGHUP (terminal closed): checkpointing at the end of this episode; rerun the same "
+                        "command to resume (run under nohup, tmux or screen to keep training instead)")
         else:
             log.warning("signal %d: checkpointing at the end of this episode", signum)
         self._signal = signum
 
     def _install_signals(self):
         self._old_handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+        for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT, signal.SIGHUP):
+            # SIGHUP: the terminal (an ssh session) went away. Under nohup it is ignored: keep it so.
+            if sig == signal.SIGHUP and signal.getsignal(sig) == signal.SIG_IGN:
+                continue
             try:
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
             except ValueError:  # not the main thread
@@ -523,7 +531,7 @@ class Trainer:
         self._t0 = time.time()
         self._last_ckpt = time.time()
         self._install_signals()
-        bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step", dynamic_ncols=True,
+        bar = self._bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step", dynamic_ncols=True,
                    disable=cfg.quiet or not cfg.progress, desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
         c = self.counters
         try:
