@@ -42,11 +42,14 @@ def _setup_logging(quiet: bool = False) -> None:
     warnings.showwarning = show
 
 
+DIE_WITH_PARENT_ENV = "METRICRL_DIE_WITH_PARENT"  # = the launcher's pid (set by experiments.launch)
+
+
 def die_with_parent() -> None:
     """With ``METRICRL_DIE_WITH_PARENT=<launcher pid>`` (set by the Ray launcher): ask the kernel for a SIGTERM
     when the launching process dies, which the trainer handles like a pre-emption (checkpoint, exit 143).
     Linux only; elsewhere nothing happens."""
-    want = os.environ.get("METRICRL_DIE_WITH_PARENT")
+    want = os.environ.get(DIE_WITH_PARENT_ENV)
     if not want or not sys.platform.startswith("linux"):
         return
     import ctypes

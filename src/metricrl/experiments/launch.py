@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from metricrl.cli import DIE_WITH_PARENT_ENV
 from metricrl.experiments.sweeps import Run
 
 try:  # optional dependency (extra "cluster"); only the slurm launcher needs it
@@ -32,7 +33,6 @@ except ImportError:  # pragma: no cover
 
 LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
-DIE_WITH_PARENT_ENV = "METRICRL_DIE_WITH_PARENT"  # = the launcher's pid; read by `metricrl train`
 
 
 class LaunchError(RuntimeError):
@@ -88,9 +88,21 @@ def is_busy(run_dir: str | Path) -> bool:
     return False
 
 
-def pending_runs(runs: Sequence[Run], max_runs: int | None = None) -> list[Run]:
-    """Runs that still need work and are not busy in another process, in sweep order, at most ``max_runs``."""
-    todo = [r for r in runs if not is_finished(r.run_dir) and not is_busy(r.run_dir)]
+def run_status(runs: Sequence[Run]) -> list[tuple[Run, str, bool]]:
+    """(run, run_state, busy) in sweep order: one summary read per run, a lock probe only for unfinished ones."""
+    out = []
+    for r in runs:
+        state = run_state(r.run_dir)
+        out.append((r, state, state != "finished" and is_busy(r.run_dir)))
+    return out
+
+
+def pending_runs(runs: Sequence[Run], max_runs: int | None = None,
+                 status: list[tuple[Run, str, bool]] | None = None) -> list[Run]:
+    """Runs that still need work and are not busy in another process, in sweep order, at most ``max_runs``
+    (``status``: a :func:`run_status` of ``runs`` already taken)."""
+    todo = [r for r, state, busy in (status if status is not None else run_status(runs))
+            if state != "finished" and not busy]
     return todo[:max_runs] if max_runs is not None else todo
 
 
@@ -478,9 +490,10 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     out = out or sys.stdout
     root = Path(root)
     t0 = time.time()
-    todo = pending_runs(runs, max_runs)
-    skipped = [r for r in runs if is_finished(r.run_dir)]
-    busy = [r for r in runs if not is_finished(r.run_dir) and is_busy(r.run_dir)]
+    status = run_status(runs)
+    todo = pending_runs(runs, max_runs, status)
+    skipped = [r for r, state, _ in status if state == "finished"]
+    busy = [r for r, _, b in status if b]
     held = len(runs) - len(skipped) - len(busy) - len(todo)
     kw: dict[str, Any] = dict(train_cmd=train_cmd, threads=threads, jobs=jobs, timeout=timeout,
                               progress=progress, options=options)
@@ -531,5 +544,5 @@ def _log(run_dir: str | Path, msg: str) -> None:
 
 __all__ = [
     "LAUNCHERS", "LaunchError", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
-    "execute", "run_state", "is_finished", "is_busy", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
+    "execute", "run_state", "run_status", "is_finished", "is_busy", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
 ]

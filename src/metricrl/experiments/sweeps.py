@@ -505,16 +505,16 @@ def main_sweep(argv: list[str]) -> int:
         return 2
 
     if _truthy(settings.get("dry_run")):
-        pending = launch_mod.pending_runs(runs, max_runs)
-        pend = {r.run_dir for r in pending}
-        for r in runs:
-            state = launch_mod.run_state(r.run_dir)
-            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else
-                                                       "busy" if launch_mod.is_busy(r.run_dir) else "hold")
-            print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
         from collections import Counter
 
-        states = Counter(launch_mod.run_state(r.run_dir) for r in runs)
+        status = launch_mod.run_status(runs)
+        pending = launch_mod.pending_runs(runs, max_runs, status)
+        pend = {r.run_dir for r in pending}
+        for r, state, busy in status:
+            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else
+                                                       "busy" if busy else "hold")
+            print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
+        states = Counter(state for _, state, _ in status)
         n_fin = states.get("finished", 0)
         others = ", ".join(f"{n} {k}" for k, n in sorted(states.items()) if k != "finished")
         print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished{'; ' + others if others else ''}); "

@@ -531,8 +531,9 @@ class Trainer:
         self._t0 = time.time()
         self._last_ckpt = time.time()
         self._install_signals()
-        bar = self._bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step", dynamic_ncols=True,
-                   disable=cfg.quiet or not cfg.progress, desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
+        bar = self._bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step",
+                               dynamic_ncols=True, disable=cfg.quiet or not cfg.progress,
+                               desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
         c = self.counters
         try:
             if c.step == 0 and cfg.eval_at_start and c.eval_rows == 0:
