@@ -475,6 +475,21 @@ def test_rerun_with_other_config_in_same_dir_is_refused(tmp_path):
 
     with pytest.raises(ConfigError, match="different configuration"):
         _run(tmp_path, "agent=sac", "task=cheetah/run", "noise_std=2.0")
+    # a changed agent field is named leaf by leaf, not as two dumps of the whole spec
+    with pytest.raises(ConfigError) as e:
+        _run(tmp_path, "agent=sac", "task=cheetah/run", "agent.critic_tau=0.02", "agent.actor_lr=0.0005")
+    msg = str(e.value)
+    assert "agent.actor_lr: 0.001 -> 0.0005; agent.critic_tau: 0.01 -> 0.02)" in msg
+    assert "encoder_tau" not in msg and "description" not in msg
+
+
+def test_an_unwritable_out_is_a_config_error_before_anything_is_built(tmp_path):
+    from metricrl.training import ConfigError
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the run folder's parent should be
+    with pytest.raises(ConfigError, match=r"cannot create the run folder .*file/run.*pass an out=<dir>"):
+        Trainer(build_config(parse_overrides([*TINY, f"out={blocker / 'run'}"])))
 
 
 def test_rerunning_a_finished_run_does_nothing_and_more_steps_extend_it(tmp_path):

@@ -337,12 +337,16 @@ def default_out(cfg: TrainConfig) -> str:
     return str(Path("runs") / task / f"{cfg.obs}-{cfg.distraction}" / cfg.agent["name"] / f"seed_{cfg.seed}-{digest}")
 
 
-def config_differences(old: dict, new: dict) -> list[str]:
-    """Keys (outside RUNTIME_KEYS) whose values differ between two resolved configs."""
+def config_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Keys (outside RUNTIME_KEYS) whose values differ between two resolved configs; nested dicts (the agent's
+    spec) are compared leaf by leaf, so a changed preset names its differing fields, not two whole specs."""
     diffs = []
-    for key in sorted(set(old) | set(new)):
-        if key in RUNTIME_KEYS:
+    for key in sorted(set(old) | set(new), key=lambda k: (k != "name", k)):  # the preset's name first
+        if not prefix and key in RUNTIME_KEYS:
             continue
-        if old.get(key) != new.get(key):
-            diffs.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs += config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            diffs.append(f"{prefix}{key}: {a!r} -> {b!r}")
     return diffs

@@ -198,7 +198,11 @@ class Trainer:
                         inert[key])
         self.run_dir = Path(cfg.out or default_out(cfg)).expanduser()  # out=~/runs/x: zsh and quotes keep the ~
         self.config_dict = to_dict(cfg, self.spec)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # before any env or agent is built
+            raise ConfigError(f"out={cfg.out or self.run_dir}: cannot create the run folder {self.run_dir} "
+                              f"({e.strerror or e}); pass an out=<dir> you can write to") from None
         cfg_path = self.run_dir / "config.yaml"
         if cfg_path.exists():
             diffs = config_differences(load_run_config(cfg_path), self.config_dict)
