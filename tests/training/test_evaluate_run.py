@@ -21,18 +21,31 @@ TINY = ["num_envs=2", "eval_episodes=2", "max_episode_steps=10", "batch_size=16"
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("ev") / "run"
-    train(build_config(parse_overrides([*TINY, "agent=sac", f"out={out}"])))  # no feature normalisation
+    # two evaluations (steps 40, 80): the second's episodes must not depend on the first's
+    train(build_config(parse_overrides([*TINY, "steps=80", "agent=sac", f"out={out}"])))  # no feature normalisation
     return out
 
 
 def test_own_settings_reproduce_the_runs_final_evaluation(run_dir):
-    # the final checkpoint is the agent of the last eval row; the ID envs use the runner's evaluation seeds
-    last = list(csv.DictReader(open(run_dir / "eval.csv")))[-1]
+    # the final checkpoint is the agent of the last eval row; episodes and DF draws are seeded by the step
+    rows = list(csv.DictReader(open(run_dir / "eval.csv")))
+    assert [r["step"] for r in rows] == ["40", "80"]
     row = evaluate_run(run_dir)
-    assert row["step"] == int(last["step"]) == 40 and row["changed"] == {}
-    assert row["return_id"] == pytest.approx(float(last["return_id"]), rel=1e-9)
+    assert row["step"] == int(rows[-1]["step"]) == 80 and row["changed"] == {}
+    for key in ("return_id", "df_id", "pos_id", "neg_id"):
+        assert row[key] == pytest.approx(float(rows[-1][key]), rel=1e-9), key
     assert 0 < row["pos_id"] < row["neg_id"] or row["df_id"] <= 0  # a real DF with its two scores
     assert row["df_id"] == pytest.approx((row["neg_id"] - row["pos_id"]) / (row["neg_id"] + row["pos_id"]))
+
+
+def test_an_evaluation_does_not_depend_on_the_evaluations_before_it(run_dir, tmp_path):
+    # same run evaluated only at its end: the step-80 row is the one of the run that also evaluated at 40
+    other = tmp_path / "once"
+    train(build_config(parse_overrides([*TINY, "steps=80", "eval_every=80", "agent=sac", f"out={other}"])))
+    a, b = (list(csv.DictReader(open(d / "eval.csv")))[-1] for d in (run_dir, other))
+    assert a["step"] == b["step"] == "80"
+    for key in ("grad_steps", "return_id", "df_id", "pos_id", "neg_id"):
+        assert a[key] == b[key], key
 
 
 def test_changed_noise_is_recorded_and_changes_the_scores(run_dir):
@@ -75,8 +88,8 @@ def test_cli_prints_and_writes_json(run_dir, tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "noise_std=2.0" in p.stdout and "ID  return" in p.stdout and "DF" in p.stdout
-    saved = json.loads((run_dir / "evaluations" / "step40-noise_std=2.0.json").read_text())
-    assert saved["changed"] == {"noise_std": 2.0} and saved["step"] == 40
+    saved = json.loads((run_dir / "evaluations" / "step80-noise_std=2.0.json").read_text())
+    assert saved["changed"] == {"noise_std": 2.0} and saved["step"] == 80
     out = write_result(run_dir, saved, tmp_path / "x.json")
     assert json.loads(out.read_text()) == saved
     bad = subprocess.run([sys.executable, "-m", "metricrl", "evaluate", str(run_dir), "obs=pixels"],
@@ -91,9 +104,8 @@ def test_pixel_run_with_held_out_media_reproduces_id_and_ood_returns(tmp_path):
                                         "distraction=video_gray", "num_frames=50", f"out={out}"])))
     last = list(csv.DictReader(open(out / "eval.csv")))[-1]
     row = evaluate_run(out)
-    assert row["return_id"] == pytest.approx(float(last["return_id"]), rel=1e-9)
-    assert row["return_ood"] == pytest.approx(float(last["return_ood"]), rel=1e-9)
-    assert all(k in row for k in ("df_id", "df_ood", "pos_ood", "neg_ood"))
+    for key in ("return_id", "return_ood", "df_id", "df_ood", "pos_ood", "neg_ood"):
+        assert row[key] == pytest.approx(float(last[key]), rel=1e-9), key
 
 
 def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(run_dir, monkeypatch, capsys):

@@ -68,11 +68,13 @@ def collect_rollout(
     venv: Any,
     num_episodes: int | None = None,
     max_steps: int = 1_000_000,
+    seed: int | None = None,
 ) -> Rollout:
     """Run ``num_episodes`` episodes (default ``venv.num_envs``: one per env) and keep the observations.
 
     More episodes than envs run several vector episodes; with fewer, only envs ``0..num_episodes-1`` of
-    the last vector episode count. An env that ends before the others (not expected: all envs truncate
+    the last vector episode count. ``seed``: the first reset reseeds env i with seed + i (gym's
+    ``reset(seed=...)``), so the episodes depend on ``seed`` alone, not on what the env ran before. An env that ends before the others (not expected: all envs truncate
     together) contributes no rewards or anchors after its end.
     """
     n = int(venv.num_envs)
@@ -84,7 +86,8 @@ def collect_rollout(
     while remaining > 0:
         take = min(n, remaining)
         remaining -= take
-        obs, _ = venv.reset()
+        obs, _ = venv.reset() if seed is None else venv.reset(seed=seed)
+        seed = None  # later vector episodes continue the reseeded streams
         alive = np.arange(n) < take
         ret = np.zeros(n, dtype=np.float64)
         length = np.zeros(n, dtype=np.int64)
@@ -177,15 +180,16 @@ def evaluate(
     device: Any = None,
     chunk_size: int | None = None,
     batch_size: int | None = None,
+    seed: int | None = None,
 ) -> EvalResult:
     """Return and (optionally) DF of one eval vector env; see the module docstring for the protocol.
 
     ``device``: where the encoder runs; default None = the encoder's own parameter device.
-    ``encoder`` may be None when ``compute_df=False``.
+    ``encoder`` may be None when ``compute_df=False``. ``seed``: see :func:`collect_rollout`.
     """
     if compute_df and encoder is None:
         raise ValueError("compute_df=True needs an encoder (e.g. agent.eval_encoder)")
-    ro = collect_rollout(policy, venv, num_episodes)
+    ro = collect_rollout(policy, venv, num_episodes, seed=seed)
     df, n_anchors = (None, 0)
     if compute_df:
         df, n_anchors = rollout_df(encoder, ro, venv, rng, df_k, max_anchors, chunk_size, batch_size, device)

@@ -12,7 +12,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from metricrl.training import checkpoint as ckpt
@@ -30,8 +29,9 @@ EVAL_KEYS = frozenset({
 
 def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, eval_seed: int = 0) -> dict:
     """Evaluate the latest checkpoint of ``run_dir`` -> a dict with the eval.csv columns plus ``changed``
-    (the settings that differ from the run's) and ``eval_seed``. ``eval_seed`` offsets the episodes' seeds
-    and the DF draws (0: the seeds the runner's evaluations use)."""
+    (the settings that differ from the run's) and ``eval_seed``. ``eval_seed`` changes the episodes' seeds,
+    the DF draws and the OOD frames (0: those of the runner's evaluation at the checkpoint's step, so a checkpoint
+    taken at an evaluation — every finished run's — reproduces that eval.csv row)."""
     from metricrl.agents import make_agent
     from metricrl.envs import get_task
     from metricrl.training.trainer import default_threads, make_eval_envs, pick_device, score_agent
@@ -80,9 +80,8 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
             raise ConfigError(f"the checkpoint in {run_dir} does not fit the agent of its config.yaml "
                               f"({str(e).splitlines()[0]})") from e
         step = state["counters"]["step"]
-        rng = np.random.default_rng([cfg.seed, 2, int(eval_seed)])  # DF positives / negatives
         row: dict[str, Any] = {"step": step, "frames": step * action_repeat, "grad_steps": agent.grad_steps,
-                               **score_agent(agent, eval_id, eval_ood, rng, cfg, device)}
+                               **score_agent(agent, eval_id, eval_ood, cfg, device, step, int(eval_seed))}
     finally:
         for env in (eval_id, eval_ood):
             if env is not None:

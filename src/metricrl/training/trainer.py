@@ -60,10 +60,10 @@ def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
 def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
     """-> (ID eval vector env, OOD eval vector env or None), ``cfg.eval_episodes`` envs each.
 
-    Seeds disjoint from the training envs' seed + i. The ID env shares the run's media (media_seed = seed: the
-    same fixed image / frame bank) and projection A (projection_seed = seed); the OOD env (settings with
-    held-out media only) uses the eval split, and its env i draws its own frames (media_seed + i).
-    ``seed_offset`` shifts the episode seeds and the OOD media, never the projection or the ID media."""
+    The ID env shares the run's media (media_seed = seed: the same fixed image / frame bank) and projection A
+    (projection_seed = seed); the OOD env (settings with held-out media only) uses the eval split, and its env
+    i draws its own frames (media_seed + i). Each evaluation reseeds the episodes (:func:`eval_seeds`).
+    ``seed_offset`` shifts the OOD media, never the projection or the ID media."""
     from metricrl.envs import make_vector
 
     seed = cfg.seed + seed_offset
@@ -77,20 +77,32 @@ def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
     return eval_id, eval_ood
 
 
-def score_agent(agent, eval_id, eval_ood, rng: np.random.Generator, cfg: TrainConfig, device) -> dict:
+def eval_seeds(cfg: TrainConfig, step: int, eval_seed: int = 0) -> tuple[int, int, np.random.Generator]:
+    """(ID episode seed, OOD episode seed, DF generator) of the evaluation at ``step``: a function of the run's
+    seed, the step and ``eval_seed`` only, so an evaluation does not depend on the ones before it (a changed
+    ``eval_every`` or a resume leaves it as is) and ``metricrl evaluate`` of a checkpoint taken at an
+    evaluation reproduces that eval.csv row. Disjoint from the training envs' seeds seed + i."""
+    ss = np.random.SeedSequence([cfg.seed, 10_000, int(eval_seed), int(step)])
+    s_id, s_ood = (int(x) for x in ss.generate_state(2) % 2**31)
+    return s_id, s_ood, np.random.default_rng([cfg.seed, 2, int(eval_seed), int(step)])
+
+
+def score_agent(agent, eval_id, eval_ood, cfg: TrainConfig, device, step: int, eval_seed: int = 0) -> dict:
     """One evaluation as eval.csv records it: deterministic episodes on the ID env (and the OOD env when there
-    is one), their mean returns and the DF of ``agent.eval_encoder``, plus ``eval_seconds``."""
+    is one), their mean returns and the DF of ``agent.eval_encoder``, plus ``eval_seconds``; seeded by
+    :func:`eval_seeds`."""
     from metricrl.evaluation import evaluate
 
     t = time.time()
     row: dict = {}
     policy = lambda o: agent.act(o, sample=False)  # noqa: E731
     compute_df = cfg.df and cfg.distraction != "none"
-    for tag, venv in (("id", eval_id), ("ood", eval_ood)):
+    s_id, s_ood, rng = eval_seeds(cfg, step, eval_seed)
+    for tag, venv, seed in (("id", eval_id, s_id), ("ood", eval_ood, s_ood)):
         if venv is None:
             continue
         res = evaluate(policy, agent.eval_encoder, venv, rng, df_k=cfg.df_k, compute_df=compute_df,
-                       max_anchors=cfg.df_max_anchors, device=str(device))
+                       max_anchors=cfg.df_max_anchors, device=str(device), seed=seed)
         row[f"return_{tag}"] = float(res.return_mean)
         if res.df is not None:
             row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
@@ -276,7 +288,6 @@ class Trainer:
         per_batch = 2 * cfg.batch_size * int(np.prod(self.env.obs_shape)) * (1 if pixels else 4)
         self._batches_per_draw = 1 if self.device.type == "cuda" else max(1, (64 << 20) // per_batch)
         self.rng = np.random.default_rng([cfg.seed, 1])  # warm-up actions and replay sampling
-        self.eval_rng = np.random.default_rng([cfg.seed, 2])  # DF positives / negatives
         self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
@@ -315,11 +326,8 @@ class Trainer:
             "counters": self.counters.__dict__.copy(),
             "agent": self.agent.checkpoint_state(),
             "rng": ckpt.generator_state(self.rng),
-            "eval_rng": ckpt.generator_state(self.eval_rng),
             "global_rng": ckpt.global_rng_state(),
             "env": self.env.get_state(),
-            "eval_id": self.eval_id.get_state(),
-            "eval_ood": self.eval_ood.get_state() if self.eval_ood is not None else None,
             "train_episode_returns": list(self.recent_returns),
             "buffer": self.buffer.state_dict(),
             "train_window": self.window.state_dict(),
@@ -354,12 +362,8 @@ class Trainer:
                 f"the checkpoint in {self.ckpt_dir} does not fit this version's networks ({str(e).splitlines()[0]}); "
                 "it was written by an incompatible metricrl version: pass a new out=<dir> to start over") from e
         ckpt.set_generator_state(self.rng, state["rng"])
-        ckpt.set_generator_state(self.eval_rng, state["eval_rng"])
         ckpt.set_global_rng_state(state["global_rng"])
         self.env.set_state(state["env"])
-        self.eval_id.set_state(state["eval_id"])
-        if self.eval_ood is not None and state["eval_ood"] is not None:
-            self.eval_ood.set_state(state["eval_ood"])
         from metricrl.training.replay import ReplayCheckpointError
 
         try:
@@ -426,7 +430,7 @@ class Trainer:
     def evaluate(self) -> dict:
         row = {"step": self.counters.step, "frames": self.counters.step * self.action_repeat,
                "grad_steps": self.agent.grad_steps,
-               **score_agent(self.agent, self.eval_id, self.eval_ood, self.eval_rng, self.cfg, self.device)}
+               **score_agent(self.agent, self.eval_id, self.eval_ood, self.cfg, self.device, self.counters.step)}
         row["wall_time"] = self._wall()
         self.eval_log.append(row)
         self.counters.last_eval_step = self.counters.step
