@@ -59,8 +59,27 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
         out[key] = val
     if obs == "pixels" and out["render_quality"] not in ("fast", "standard"):
         raise ValueError(f"render_quality must be 'fast' or 'standard', got {out['render_quality']!r}")
-    if int(out["time_limit"]) < 1:
-        raise ValueError(f"time_limit (control steps) must be >= 1, got {out['time_limit']}")
+    # integer settings: a float / str / None / bool is an error that names the setting (never silently int()-ed)
+    ints = {"time_limit": (1, False, "control steps per episode")}
+    if obs == "state":
+        ints.update(noise_dim=(0, False, "appended noise dims"), projection_seed=(0, True, "seeds A"))
+    else:
+        ints.update(num_frames=(1, False, "frames per video bank"), media_seed=(0, True, "seeds the media choice"))
+    for key, (low, none_ok, what) in ints.items():
+        v = out[key]
+        if v is None and none_ok:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+            extra = " or None (default: the env's seed)" if none_ok else ""
+            raise ValueError(f"{key} ({what}) must be an integer >= {low}{extra}, got {v!r}")
+        out[key] = int(v)
+    if obs == "pixels":
+        for key in ("media_dir", "media_eval_dir"):
+            v = out[key]
+            if v is not None and (not isinstance(v, (str, os.PathLike)) or not str(v).strip()):
+                raise ValueError(f"{key} must be a folder path (str or os.PathLike) or None for the offline "
+                                 f"default, got {v!r}" + (" (an empty path would search the working directory)"
+                                                          if isinstance(v, str) else ""))
     ar = out["action_repeat"]
     if ar is not None and not (isinstance(ar, (int, np.integer)) and not isinstance(ar, bool) and ar >= 1):
         raise ValueError(f"action_repeat must be an integer >= 1 (or None for the task's own), got {ar!r}")
@@ -176,10 +195,13 @@ class DistractingDMCEnv(gym.Env):
 
     def __init__(self, task: str | Task, obs: str = "state", distraction: str = "none", seed: int = 0,
                  split: str = "train", background: D.Background | None = None, _share_renderer=None,
-                 **settings):
+                 render_mode: str | None = "rgb_array", **settings):
         self.spec_task = get_task(task)
         if split not in ("train", "eval"):
             raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+        if render_mode not in (None, "rgb_array"):   # gymnasium.make(..., render_mode=...) passes it here
+            raise ValueError(f"render_mode must be 'rgb_array' (or None), got {render_mode!r}; render() returns an "
+                             "(84, 84, 3) uint8 frame")
         s = resolve_settings(obs, distraction, settings)
         self.settings, self.obs_type, self.distraction, self.split = s, obs, distraction, split
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -231,6 +253,7 @@ class DistractingDMCEnv(gym.Env):
                                         share=None if _share_renderer is None else _share_renderer._renderer)
         self.projection = None if self.state_distraction is None else self.state_distraction.projection
         self._t = 0
+        self._needs_reset = True      # step() before the first reset() is an error
         self._stack = self._clean_stack = None
 
     # ------------------------------------------------------------------------------- internals
@@ -275,6 +298,7 @@ class DistractingDMCEnv(gym.Env):
             self.reseed(seed)
         self._dm.reset()
         self._t = 0
+        self._needs_reset = False
         if self.background is not None:
             self.background.reset(self.bg_rng)
         obs, clean = self._observe(first=True)
@@ -290,9 +314,15 @@ class DistractingDMCEnv(gym.Env):
 
     def _physics_step(self, action):
         """Action repeat with the reward summed; returns (reward, truncated, extra_info or None)."""
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset(); call reset() first.")
         if self._t >= self.max_steps:
             raise RuntimeError("Episode is over (truncated); call reset() before step().")
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_dim), -1.0, 1.0)
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != self.action_dim:
+            raise ValueError(f"action must have {self.action_dim} elements for {self.spec_task.name} "
+                             f"(shape ({self.action_dim},), values in [-1, 1]), got shape {a.shape}")
+        a = np.clip(a.reshape(self.action_dim), -1.0, 1.0)
         a = self._a_low + (a + 1.0) * self._a_scale
         reward, error = 0.0, None
         ph, task = self._physics, self._task
@@ -332,7 +362,11 @@ class DistractingDMCEnv(gym.Env):
         """(B, *clean_shape) clean observations -> (B, k, *obs_shape): same task state, fresh distraction."""
         if self.obs_type == "state":
             return self.state_distraction.emit(clean_obs, k, rng)
-        return emit_pixels(self.background, clean_obs, k, rng)
+        clean = np.asarray(clean_obs)
+        if clean.ndim != 4 or clean.shape[1:] != self.clean_shape:
+            raise ValueError(f"emit expects clean pixel stacks of shape (B, {', '.join(map(str, self.clean_shape))}) "
+                             f"(info['clean_obs'] batched), got {clean.shape}")
+        return emit_pixels(self.background, clean, k, rng)
 
     def reseed(self, seed: int) -> None:
         self.seed_value = int(seed)
@@ -380,6 +414,7 @@ def emit_pixels(background: D.Background, clean_obs: np.ndarray, k: int, rng: np
 
 
 def make(task: str | Task, obs: str = "state", distraction: str = "none", seed: int = 0, split: str = "train",
-         **settings) -> DistractingDMCEnv:
+         render_mode: str | None = "rgb_array", **settings) -> DistractingDMCEnv:
     """Build one distracting DMC env (see docs/envs.md for the settings)."""
-    return DistractingDMCEnv(task, obs=obs, distraction=distraction, seed=seed, split=split, **settings)
+    return DistractingDMCEnv(task, obs=obs, distraction=distraction, seed=seed, split=split,
+                             render_mode=render_mode, **settings)

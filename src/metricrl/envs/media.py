@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 VIDEO_EXTS = (".mp4", ".avi", ".webm", ".mkv", ".mov")
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+_IMAGE_FROM_CLIP_FRAMES = 1000   # an `images` background drawn from a clip: one of its first 1000 frames
 
 # Fixed offline split (decisions #20). Images: natural photographs from skimage's package data
 # (excluded: synthetic/diagram images, the binary horse silhouette, microscopy and text pages).
@@ -93,30 +94,64 @@ def offline_clips(split: str) -> tuple[Path, ...]:
 
 
 def _check_dir(folder) -> Path:
+    if isinstance(folder, (bytes, bytearray)):
+        folder = os.fsdecode(folder)
+    if not isinstance(folder, (str, os.PathLike)):
+        raise MediaError(f"A background media folder must be a path (str or os.PathLike), got {folder!r} "
+                         f"({type(folder).__name__}). Pass the folder's path, or leave media_dir / media_eval_dir "
+                         "unset (null) for the offline default.")
+    if not str(folder).strip():
+        # Path("") is the working directory: it would be searched recursively (a whole repository, its .venv ...)
+        raise MediaError("The background media folder is an empty string. Pass the folder's path, or leave "
+                         "media_dir / media_eval_dir unset (null, not '') for the offline default.")
     p = Path(folder).expanduser()
+    if p.exists() and not p.is_dir():
+        raise MediaError(f"Background media folder {str(p)!r} is a file, not a folder. Pass the folder that holds "
+                         f"the video clips ({'/'.join(VIDEO_EXTS)}) or images ({'/'.join(IMAGE_EXTS)}), e.g. "
+                         f"{str(p.parent)!r}, or leave media_dir / media_eval_dir unset (null) for the offline default.")
     if not p.is_dir():
         raise MediaError(f"Background media folder {str(p)!r} does not exist. Create it and put video clips "
-                         f"({'/'.join(VIDEO_EXTS)}) or images ({'/'.join(IMAGE_EXTS)}) in it, or pass "
+                         f"({'/'.join(VIDEO_EXTS)}) or images ({'/'.join(IMAGE_EXTS)}) in it, or "
                          "leave media_dir / media_eval_dir unset (null) for the offline default.")
     return p
+
+
+def _hidden(name: str) -> bool:
+    # dot-files/-folders: .ipynb_checkpoints, AppleDouble '._x.jpg' resource forks, .git ...; and __MACOSX
+    return name.startswith(".") or name == "__MACOSX"
+
+
+def _walk(root: Path):
+    """(folder, sorted file names) for ``root`` and every folder below it, in a fixed order.
+
+    Symlinked sub-folders are followed (each real folder once, so link cycles end); hidden entries are skipped.
+    """
+    seen = set()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        real = os.path.realpath(dirpath)
+        if real in seen:
+            dirnames[:] = []
+            continue
+        seen.add(real)
+        dirnames[:] = sorted(d for d in dirnames if not _hidden(d))
+        yield Path(dirpath), sorted(n for n in filenames if not _hidden(n))
 
 
 def list_clips(folder) -> tuple[Path, ...]:
     """Video files below ``folder`` plus folders that hold an image sequence (one clip each), sorted."""
     root = _check_dir(folder)
     clips = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames.sort()
-        names = sorted(filenames)
-        clips += [Path(dirpath) / n for n in names if n.lower().endswith(VIDEO_EXTS)]
-        if Path(dirpath) != root and any(n.lower().endswith(IMAGE_EXTS) for n in names):
-            clips.append(Path(dirpath))
+    for dirpath, names in _walk(root):
+        clips += [dirpath / n for n in names if n.lower().endswith(VIDEO_EXTS)]   # a broken link warns later
+        if dirpath != root and any(n.lower().endswith(IMAGE_EXTS) for n in names):
+            clips.append(dirpath)
     return tuple(clips)
 
 
 def list_images(folder) -> tuple[Path, ...]:
     root = _check_dir(folder)
-    return tuple(sorted(p for p in root.rglob("*") if p.is_file() and p.name.lower().endswith(IMAGE_EXTS)))
+    return tuple(sorted(d / n for d, names in _walk(root) for n in names
+                        if n.lower().endswith(IMAGE_EXTS)))
 
 
 def _to_gray(frames: np.ndarray) -> np.ndarray:
@@ -130,14 +165,24 @@ def _resize_rgb(img: np.ndarray, size: int) -> np.ndarray:
     from skimage.transform import resize
 
     img = np.asarray(img)
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 2, 3, 4))):   # e.g. an animated image
+        raise ValueError(f"expected a single 2-D image (H, W[, 1-4 channels]), got an array of shape {img.shape}")
     if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    if img.shape[2] == 4:
-        img = img[..., :3]
+        img = img[..., None]
+    if img.shape[2] in (2, 4):                   # gray + alpha, RGBA: drop the alpha channel
+        img = img[..., :-1]
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)
-    if img.dtype != np.uint8:
-        img = np.clip(img * 255.0 if img.max() <= 1.0 else img, 0, 255).astype(np.uint8)
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    elif img.dtype != np.uint8 and np.issubdtype(img.dtype, np.integer):
+        # 16-bit images (uint16, or int32 as some Pillow versions read them) span 0..65535: scale to 0..255
+        top = 65535.0 if img.max() <= 65535 else float(np.iinfo(img.dtype).max)
+        img = np.rint(np.clip(img.astype(np.float64), 0, None) * (255.0 / top))
+        img = img.astype(np.uint8)
+    elif img.dtype != np.uint8:                  # float: [0, 1] (skimage convention) or 0..255
+        img = np.nan_to_num(img.astype(np.float64))
+        img = np.clip(np.rint(img * 255.0 if img.max() <= 1.0 else img), 0, 255).astype(np.uint8)
     if img.shape[:2] != (size, size):
         img = resize(img, (size, size), order=1, preserve_range=True, anti_aliasing=True)
         img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
@@ -162,10 +207,18 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
     """Decode one clip to (T, C, size, size) uint8, read-only (cached). Raises on failure."""
     path = Path(path)
     if path.is_dir():   # image-sequence clip
-        files = sorted(p for p in path.iterdir() if p.name.lower().endswith(IMAGE_EXTS))
-        if max_frames is not None:
-            files = files[:max_frames]
-        frames = np.stack([load_image(p, size, False) for p in files]) if files else np.zeros((0, 3, size, size), np.uint8)
+        files = sorted(p for p in path.iterdir() if p.name.lower().endswith(IMAGE_EXTS) and not _hidden(p.name)
+                       and not p.is_dir())
+        imgs = []
+        for f in files:
+            if max_frames is not None and len(imgs) >= max_frames:
+                break
+            try:
+                imgs.append(load_image(str(f), size, False))
+            except Exception as e:   # one bad frame (zero-byte, truncated download) does not drop the sequence
+                warnings.warn(f"Skipping frame {str(f)!r} of background image sequence {str(path)!r}: it could "
+                              f"not be decoded ({type(e).__name__}: {e})", RuntimeWarning, stacklevel=2)
+        frames = np.stack(imgs) if imgs else np.zeros((0, 3, size, size), np.uint8)
     else:
         import av
 
@@ -186,13 +239,19 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
     return frames
 
 
-def _resolve_clips(folder, split) -> tuple[Path, ...]:
+def _resolve_clips(folder, split, for_images: bool = False) -> tuple[Path, ...]:
     if folder is None:
         return offline_clips(split)
     clips = list_clips(folder)
     if not clips:
+        if for_images:
+            raise MediaError(f"Background media folder {str(folder)!r} holds no image ({'/'.join(IMAGE_EXTS)}) and "
+                             f"no video clip ({'/'.join(VIDEO_EXTS)}). Put images in it, or leave media_dir / "
+                             "media_eval_dir unset (null) for the offline default.")
         raise MediaError(f"Background media folder {str(folder)!r} holds no video clip ({'/'.join(VIDEO_EXTS)}) "
-                         "and no image-sequence sub-folder. Put clips in it, or leave media_dir unset (null) for the offline default.")
+                         "and no image-sequence sub-folder (images directly in the folder are not a clip: put each "
+                         "sequence in its own sub-folder). Put clips in it, or leave media_dir / media_eval_dir "
+                         "unset (null) for the offline default.")
     return clips
 
 
@@ -210,7 +269,8 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
         if total >= num_frames:
             break
         try:
-            clip = decode_clip(p, size, gray, None)
+            # at most N frames per clip: a long video is not decoded (and cached) whole for a bank of N
+            clip = decode_clip(p, size, gray, num_frames)
         except Exception as e:   # corrupt clip: skip with a warning naming it
             bad.append(p)
             warnings.warn(f"Skipping background clip {str(p)!r}: it could not be decoded ({type(e).__name__}: {e})",
@@ -241,7 +301,8 @@ def build_frame_bank(folder, split: str, num_frames: int, gray: bool, rng: np.ra
 
     Clips are read in the shuffled order until N frames are filled (the last clip is truncated), as the
     reference does, except that the first clip starts at a random frame (so that envs with their own
-    banks get different frames even from a small folder). Fewer frames than N: one warning, frames cycled (with a warning, except for the offline default). Corrupt clips: skipped with a warning.
+    banks get different frames even from a small folder; of its first N frames: at most N frames of a clip
+    are decoded). Fewer frames than N: one warning, frames cycled (with a warning, except for the offline default). Corrupt clips: skipped with a warning.
     The result is cached by (clip order, N, size, gray), so envs that draw the same order share one array.
     """
     clips = _resolve_clips(folder, split)
@@ -255,7 +316,8 @@ def build_frame_bank(folder, split: str, num_frames: int, gray: bool, rng: np.ra
 def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size: int = 84) -> np.ndarray:
     """One fixed background image (C, size, size) uint8 drawn with ``rng``.
 
-    From the folder's images; a folder with only clips gives a random frame of a random clip.
+    From the folder's images; a folder with only clips (or whose images all fail to decode) gives a random
+    frame (of the first ``_IMAGE_FROM_CLIP_FRAMES``) of a random clip.
     """
     images = _resolve_images(folder, split)
     if images:
@@ -265,11 +327,14 @@ def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size:
             except Exception as e:
                 warnings.warn(f"Skipping background image {str(images[j])!r}: {type(e).__name__}: {e}",
                               RuntimeWarning, stacklevel=2)
-        raise MediaError(f"None of the images in {str(folder)!r} could be decoded. Check the folder.")
-    clips = _resolve_clips(folder, split)
+        if folder is None or not list_clips(folder):
+            raise MediaError(f"None of the {len(images)} images in background media folder {str(folder)!r} could "
+                             "be decoded (see the warnings). Replace them, or leave media_dir / media_eval_dir "
+                             "unset (null) for the offline default.")
+    clips = _resolve_clips(folder, split, for_images=True)
     for j in rng.permutation(len(clips)):
         try:
-            clip = decode_clip(str(clips[j]), size, gray, None)
+            clip = decode_clip(str(clips[j]), size, gray, _IMAGE_FROM_CLIP_FRAMES)
         except Exception as e:
             warnings.warn(f"Skipping background clip {str(clips[j])!r}: {type(e).__name__}: {e}",
                           RuntimeWarning, stacklevel=2)

@@ -17,7 +17,21 @@ NAMESPACE = "metricrl"
 
 
 def gym_id(task: str, obs: str = "state", distraction: str = "none") -> str:
-    t = get_task(task)
+    """The registered id of (task, obs, distraction); raises ``ValueError`` for a combination that is not one.
+
+    Only the paper's benchmarks are registered: a task outside the 20 state / 14 pixel tasks (e.g.
+    point_mass/easy with state observations) has no id; build it with :func:`metricrl.envs.make`.
+    """
+    if obs not in ("state", "pixels"):
+        raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
+    valid = STATE_DISTRACTIONS if obs == "state" else PIXEL_DISTRACTIONS
+    if distraction not in valid:
+        raise ValueError(f"Unknown {obs} distraction {distraction!r}; valid for obs={obs!r}: {', '.join(valid)}")
+    try:
+        t = get_task(task, obs=obs)
+    except ValueError as e:
+        raise ValueError(f"{e}. Only the benchmark's tasks have gymnasium ids; use metricrl.envs.make(...) for "
+                         "other tasks.") from None
     return f"{NAMESPACE}/{t.domain}-{t.task}-{obs}-{distraction}-v0"
 
 

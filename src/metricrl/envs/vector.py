@@ -53,6 +53,7 @@ class DistractingVectorEnv:
             if first:
                 e._dm.reset()
                 e._t = 0
+                e._needs_reset = False
             else:
                 rew[i], trunc[i], infos[i] = e._physics_step(actions[i])
             clean[i] = e._state()
@@ -110,6 +111,9 @@ class DistractingVectorEnv:
         if self.obs_type == "state" or self.shared_background:
             return self.envs[0].emit(clean_obs, k, rng)
         clean = np.asarray(clean_obs)
+        if clean.ndim != 4 or clean.shape[1:] != self.clean_shape:
+            raise ValueError(f"emit expects clean pixel stacks of shape (B, {', '.join(map(str, self.clean_shape))}) "
+                             f"(info['clean_obs']), got {clean.shape}")
         b = clean.shape[0]
         out = np.empty((b, int(k)) + self.obs_shape, np.uint8)
         owner = rng.integers(self.num_envs, size=(b, int(k)))
@@ -146,8 +150,12 @@ def make_vector(task, obs: str = "state", distraction: str = "none", seed: int =
     """
     t = get_task(task)
     s = resolve_settings(obs, distraction, settings)   # fail fast before building anything
-    if int(num_envs) < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if split not in ("train", "eval"):
+        raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
     shared = None
     if obs == "pixels" and split == "train":
         mseed = seed if s["media_seed"] is None else s["media_seed"]

@@ -1,0 +1,225 @@
+"""Odd media folders / images, bad argument values and API misuse: clear errors or correct behaviour."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import struct
+import warnings
+import zlib
+
+import av
+import gymnasium as gym
+import numpy as np
+import pytest
+from PIL import Image
+
+from metricrl.envs import gym_id, make, make_vector, media
+
+
+def _write_clip(path, n=6, size=32, seed=0):
+    rng = np.random.default_rng(seed)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("mpeg4", rate=10)
+        s.width = s.height = size
+        s.pix_fmt = "yuv420p"
+        for _ in range(n):
+            img = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def _write_png16(path, arr):
+    """A 16-bit PNG written by hand (Pillow cannot write 16-bit RGB; gray is enough here)."""
+    arr = np.asarray(arr, np.uint16)
+    h, w = arr.shape
+    raw = b"".join(b"\x00" + arr[y].astype(">u2").tobytes() for y in range(h))
+
+    def chunk(t, d):
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def _seq(folder, n=3, size=20):
+    folder.mkdir(parents=True)
+    for i in range(n):
+        Image.fromarray(np.full((size, size, 3), 40 * (i + 1), np.uint8)).save(folder / f"{i:05d}.png")
+    return folder
+
+
+# ------------------------------------------------------------------------------------------ media folders
+def test_media_dir_that_is_a_file_says_so(tmp_path):
+    clip = tmp_path / "clip.mp4"
+    _write_clip(clip)
+    with pytest.raises(ValueError, match="is a file, not a folder") as e:
+        make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(clip))
+    assert str(tmp_path) in str(e.value)          # names the folder to pass instead
+
+
+def test_empty_media_dir_is_rejected_not_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _seq(tmp_path / "junk")                       # the working directory holds an image sequence
+    with pytest.raises(ValueError, match="media_dir must be a folder path"):
+        make("cartpole/balance", obs="pixels", distraction="video", media_dir="")
+    with pytest.raises(ValueError, match="media_eval_dir must be a folder path"):
+        make("cartpole/balance", obs="pixels", distraction="images", split="eval", media_eval_dir=3)
+    with pytest.raises(media.MediaError, match="empty string"):
+        media.list_clips("")
+
+
+def test_symlinked_sub_folders_are_followed_once(tmp_path):
+    real = tmp_path / "store"
+    real.mkdir()
+    _write_clip(real / "c.mp4")
+    seq = _seq(tmp_path / "seqstore" / "s1")
+    root = tmp_path / "media"
+    root.mkdir()
+    os.symlink(real, root / "clips")
+    os.symlink(seq, root / "davis_seq")
+    os.symlink(root, root / "loop")               # a link cycle must not hang or duplicate clips
+    assert media.list_clips(root) == (root / "clips" / "c.mp4", root / "davis_seq")
+    assert media.list_images(root) == tuple(root / "davis_seq" / f"{i:05d}.png" for i in range(3))
+    env = make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(root), num_frames=9)
+    assert env.background.bank.shape == (9, 3, 84, 84)
+
+
+def test_hidden_entries_are_ignored(tmp_path):
+    _write_clip(tmp_path / "a.mp4")
+    (tmp_path / "._a.mp4").write_bytes(b"\x00\x05\x16\x07AppleDouble")   # macOS resource fork
+    _seq(tmp_path / ".ipynb_checkpoints")
+    _seq(tmp_path / "__MACOSX" / "x")
+    assert media.list_clips(tmp_path) == (tmp_path / "a.mp4",)
+    assert media.list_images(tmp_path) == ()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")           # no "Skipping background clip" warning
+        make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=6)
+
+
+def test_corrupt_frame_of_an_image_sequence_skips_the_frame_not_the_sequence(tmp_path):
+    seq = _seq(tmp_path / "s", n=3)
+    (seq / "00001_b.png").write_bytes(b"")         # zero-byte frame (interrupted download)
+    with pytest.warns(RuntimeWarning, match="00001_b.png"):
+        env = make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=3)
+    bank = env.background.bank
+    assert bank.shape == (3, 3, 84, 84)
+    assert sorted(int(f.mean()) for f in bank) == [40, 80, 120]   # the three good frames
+
+
+def test_images_with_only_broken_images_fall_back_to_clips(tmp_path):
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    _write_clip(tmp_path / "c.mp4", n=4)
+    with pytest.warns(RuntimeWarning, match="bad.png"):
+        env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+    frames = media.decode_clip(str(tmp_path / "c.mp4"), 84, False, None)
+    assert any(np.array_equal(env.background.image, f) for f in frames)
+
+
+def test_images_on_an_empty_folder_asks_for_images(tmp_path):
+    with pytest.raises(ValueError, match=r"holds no image \(.jpg"):
+        make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+
+
+def test_long_clip_is_not_decoded_whole(tmp_path, monkeypatch):
+    _write_clip(tmp_path / "long.mp4", n=40)
+    decoded = []
+    orig = media.decode_clip
+
+    def spy(*a, **k):
+        out = orig(*a, **k)
+        decoded.append(len(out))
+        return out
+
+    monkeypatch.setattr(media, "decode_clip", spy)
+    env = make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=5)
+    assert env.background.bank.shape == (5, 3, 84, 84)
+    assert decoded and max(decoded) <= 5
+
+
+# ------------------------------------------------------------------------------------------------ images
+def test_16bit_png_is_scaled_not_saturated(tmp_path):
+    _write_png16(tmp_path / "g16.png", np.full((30, 40), 30000, np.uint16))
+    img = media.load_image(str(tmp_path / "g16.png"), 84, False)
+    assert img.shape == (3, 84, 84) and img.dtype == np.uint8
+    assert abs(float(img.mean()) - 30000 / 257) <= 1.0          # was 255 (white)
+
+
+def test_gray_alpha_png_gives_an_rgb_background(tmp_path):
+    la = np.zeros((30, 40, 2), np.uint8)
+    la[..., 0], la[..., 1] = 90, 255
+    Image.fromarray(la, mode="LA").save(tmp_path / "la.png")
+    img = media.load_image(str(tmp_path / "la.png"), 84, False)
+    assert img.shape == (3, 84, 84) and np.all(img == 90)
+    env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+    obs, info = env.reset()                      # composites without a broadcasting error
+    assert obs.shape == (9, 84, 84)
+
+
+# ----------------------------------------------------------------------------------------------- settings
+@pytest.mark.parametrize("obs, kw, key", [
+    ("state", dict(distraction="gaussian", noise_dim=2.5), "noise_dim"),
+    ("state", dict(distraction="gaussian", noise_dim="8"), "noise_dim"),
+    ("state", dict(distraction="gaussian", noise_dim=None), "noise_dim"),
+    ("state", dict(distraction="gaussian", noise_dim=True), "noise_dim"),
+    ("state", dict(distraction="none", time_limit=2.5), "time_limit"),
+    ("state", dict(distraction="none", time_limit=None), "time_limit"),
+    ("state", dict(distraction="random_projection", projection_seed=-1), "projection_seed"),
+    ("pixels", dict(distraction="video", num_frames=2.5), "num_frames"),
+    ("pixels", dict(distraction="video", num_frames=None), "num_frames"),
+    ("pixels", dict(distraction="images", media_seed=-1), "media_seed"),
+])
+def test_integer_settings_fail_naming_the_setting(obs, kw, key):
+    with pytest.raises(ValueError, match=rf"^{key} \(.*\) must be an integer >= \d"):
+        make("cheetah/run", obs=obs, **kw)
+
+
+def test_make_vector_checks_seed_and_num_envs_first():
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        make_vector("cheetah/run", obs="pixels", distraction="images", seed=-1, num_envs=2)
+    with pytest.raises(ValueError, match="num_envs must be an integer >= 1, got 2.5"):
+        make_vector("cheetah/run", obs="state", num_envs=2.5)
+
+
+# -------------------------------------------------------------------------------------------- API misuse
+@pytest.mark.parametrize("obs", ["state", "pixels"])
+def test_step_before_reset_raises(obs):
+    env = make("cartpole/balance", obs=obs, distraction="none")
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.step(np.zeros(1))
+    env.reset()
+    env.step(np.zeros(1))
+
+
+def test_action_of_wrong_size_names_the_expected_shape():
+    env = make("cheetah/run", obs="state")
+    env.reset()
+    with pytest.raises(ValueError, match=r"action must have 6 elements .* got shape \(2,\)"):
+        env.step(np.zeros(2))
+
+
+def test_pixel_emit_checks_the_clean_shape():
+    env = make("cartpole/balance", obs="pixels", distraction="noise")
+    with pytest.raises(ValueError, match=r"emit expects clean pixel stacks of shape \(B, 9, 84, 84\)"):
+        env.emit(np.zeros((2, 9, 64, 64), np.uint8), 2, np.random.default_rng(0))
+    ev = make_vector("cartpole/balance", obs="pixels", distraction="images", split="eval", num_envs=2)
+    with pytest.raises(ValueError, match=r"emit expects clean pixel stacks of shape \(B, 9, 84, 84\)"):
+        ev.emit(np.zeros((2, 9, 64, 64), np.uint8), 2, np.random.default_rng(0))
+
+
+def test_gymnasium_make_with_render_mode():
+    env = gym.make("metricrl/cartpole-balance-pixels-none-v0", render_mode="rgb_array", time_limit=8)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (84, 84, 3) and frame.dtype == np.uint8
+    with pytest.raises(ValueError, match="render_mode must be 'rgb_array'"):
+        gym.make("metricrl/cartpole-balance-state-none-v0", render_mode="human")
+
+
+def test_gym_id_rejects_combinations_that_are_not_registered():
+    assert gym_id("cheetah/run", "state", "gaussian") in gym.registry
+    with pytest.raises(ValueError, match="not one of the paper's 20 state tasks"):
+        gym_id("point_mass/easy", "state", "none")
+    with pytest.raises(ValueError, match="Unknown pixels distraction 'gaussian'"):
+        gym_id("cheetah/run", "pixels", "gaussian")
