@@ -277,3 +277,107 @@ def test_ctrl_c_during_a_report_exits_130_with_a_message(tmp_path, monkeypatch, 
     monkeypatch.setattr(rp, "build_report", interrupted)
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o")]) == 130
     assert "interrupted" in capsys.readouterr().err
+
+
+def test_a_run_folder_copied_elsewhere_is_not_counted_twice(tmp_path):
+    for seed, v in ((1, 100), (2, 200), (3, 300)):
+        make_run(tmp_path / "runs" / f"s{seed}", seed=seed, steps=1000, evals=[(1000, v, 0.5)])
+    import shutil
+
+    shutil.copytree(tmp_path / "runs" / "s1", tmp_path / "runs" / "zz_copy_of_s1")
+    out = tmp_path / "rep"
+    rep = rp.build_report([tmp_path / "runs"], out, metrics=["return_id"], reps=50, poi_reps=0, figures=False)
+    pt = rep.per_task.iloc[0]
+    assert pt.n_seeds == 3 and pt.seeds == "1,2,3" and pt["mean"] == pytest.approx(200.0)
+    agg = rep.aggregate.iloc[0]
+    assert agg.n_runs == 3 and agg["mean"] == pytest.approx(200.0)
+    runs = pd.read_csv(out / "runs.csv").set_index("path")
+    copy = runs.loc[str(tmp_path / "runs" / "zz_copy_of_s1")]
+    assert not copy.used and "duplicate of" in copy["flags"] and str(tmp_path / "runs" / "s1") in copy["flags"]
+    assert "1 duplicate(s)" in (out / "report.md").read_text()
+    # a finished run wins over an unfinished one of the same seed, whatever the path order
+    make_run(tmp_path / "runs" / "a_partial_s2", seed=2, steps=1000, evals=[(500, 999, 0.5)], status="running")
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep2", metrics=["return_id"], reps=50, poi_reps=0,
+                          figures=False)
+    assert rep.per_task.iloc[0]["mean"] == pytest.approx(200.0)
+
+
+def test_nan_and_inf_eval_values_are_flagged_and_left_out(tmp_path):
+    make_run(tmp_path / "r" / "s1", seed=1, steps=1000, evals=[(900, 10, 0.5), (1000, float("nan"), float("inf"))])
+    make_run(tmp_path / "r" / "s2", seed=2, steps=1000, evals=[(950, 30, 0.4), (1000, 50, float("inf"))])
+    make_run(tmp_path / "r" / "s3", seed=3, steps=1000, evals=[(1000, 70, 0.6)])
+    out = tmp_path / "rep"
+    rep = rp.build_report([tmp_path / "r"], out, metrics=["return_id", "df_id"], reps=50, poi_reps=0,
+                          figures=False)
+    by_seed = {r.seed: r for r in rep.records}
+    assert math.isnan(by_seed[1].scores["return_id"]) and math.isnan(by_seed[1].scores["df_id"])
+    assert any("return_id: no finite value in the window" in f for f in by_seed[1].flags)
+    assert by_seed[2].scores["df_id"] == pytest.approx(0.4)              # inf is not a value, not a score of inf
+    assert any("df_id: 1 of 2 window points NaN/inf" in f for f in by_seed[2].flags)
+    assert not by_seed[3].flags
+    pt = rep.per_task.set_index("metric")
+    assert pt.loc["return_id", "n_seeds"] == 2 and pt.loc["return_id", "seeds"] == "2,3"   # the seeds scored
+    assert pt.loc["df_id", "seeds"] == "2,3" and pt.loc["df_id", "mean"] == pytest.approx(0.5)
+    assert "no finite value in the window" in (out / "report.md").read_text()
+
+
+def test_curves_of_seeds_with_different_eval_steps_are_aligned():
+    a = pd.DataFrame({"step": [100, 200, 300, 400], "return_id": [10.0, 20.0, 30.0, 40.0]})
+    b = pd.DataFrame({"step": [150, 300, 450], "return_id": [15.0, 30.0, 45.0]})
+    steps, vals = rp._align_curves([a, b], "return_id")
+    assert list(steps) == [100, 150, 200, 300, 400, 450]
+    # both seeds lie on y = x / 10: the mean must too (it alternated between one seed and the other)
+    mean = np.nanmean(vals, axis=0)
+    np.testing.assert_allclose(mean, steps / 10)
+    assert np.isnan(vals[1, 0]) and np.isnan(vals[0, -1])     # no extrapolation outside a run's own range
+    assert (~np.isnan(vals)).sum(axis=0).tolist() == [1, 2, 2, 2, 2, 1]
+
+
+def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypatch):
+    agg = pd.DataFrame([dict(setting=s, method=m, metric="return_ood", mean=100.0, ci_lo=90.0, ci_hi=110.0)
+                        for s in ("pixels/video", "pixels/images") for m in ("sac", "simsr")])
+    panels = []
+    plt = rp._plt()
+    real = plt.subplots
+
+    def spy(*a, **k):
+        fig, axes = real(*a, **k)
+        panels.append(axes.size)
+        return fig, axes
+
+    monkeypatch.setattr(plt, "subplots", spy)
+    rp.fig_bars(agg, "return_ood", "pixels-backgrounds", ["pixels/images", "pixels/none", "pixels/noise",
+                                                          "pixels/video"], tmp_path / "b.png")
+    assert panels == [2]
+    _png_ok(tmp_path / "b.png")
+
+
+def test_a_method_has_the_same_colour_in_every_figure():
+    a = rp._colors(["sac", "sac-ln", "dbc", "simsr"])
+    b = rp._colors(["simsr", "sac", "dbc[lambda_M=0.3]", "dbc[lambda_M=0.5]"])
+    assert a["sac"] == b["sac"] and a["simsr"] == b["simsr"]
+    assert len({a["sac"], a["sac-ln"], a["dbc"], a["simsr"], b["dbc[lambda_M=0.3]"], b["dbc[lambda_M=0.5]"]}) == 6
+
+
+def test_runs_table_does_not_compare_records(tmp_path, monkeypatch):
+    # `r in used` compared whole dataclass records: O(runs²), about a minute for the paper's 20,580 runs
+    for seed in (1, 2):
+        make_run(tmp_path / "r" / f"s{seed}", seed=seed, steps=1000, evals=[(1000, 10.0 * seed, 0.5)])
+
+    def no_eq(self, other):
+        raise AssertionError("RunRecord compared by value")
+
+    monkeypatch.setattr(rp.RunRecord, "__eq__", no_eq)
+    rp.build_report([tmp_path / "r"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=0, figures=False)
+    assert pd.read_csv(tmp_path / "rep" / "runs.csv").used.all()
+
+
+def test_one_folder_reached_twice_is_one_run(tmp_path, monkeypatch):
+    for seed in (1, 2):
+        make_run(tmp_path / "runs" / f"s{seed}", seed=seed, steps=1000, evals=[(1000, 10.0 * seed, 0.5)])
+    monkeypatch.chdir(tmp_path)
+    found = rp.find_run_dirs(["runs", tmp_path / "runs", "runs/s1"])
+    assert len(found) == 2
+    rep = rp.build_report(["runs", tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20,
+                          poi_reps=0, figures=False)
+    assert len(rep.records) == 2 and not any(r.duplicate_of for r in rep.records)

@@ -1,4 +1,5 @@
 import importlib
+import sys
 
 import pytest
 
@@ -173,3 +174,53 @@ def test_cli_list_and_dry_run(capsys, tmp_path):
     assert "would launch 3" in capsys.readouterr().out
     assert main_sweep(["nope"]) == 2
     assert main_sweep(["paper", "launcher=pbs", "dry_run=true"]) == 2
+
+
+def test_a_seed_key_in_a_sweep_file_gives_those_seeds(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cheetah/run}\n"
+                 "grid: {agent: [sac], seed: [1, 2, 3]}\n"
+                 "include:\n  - {agent: dbc, seed: 7}\n")
+    s = load_sweep(str(f))
+    runs = s.runs(tmp_path / "r")
+    assert sorted((r.overrides["agent"], r.seed) for r in runs) == [("dbc", 7), ("sac", 1), ("sac", 2), ("sac", 3)]
+    assert len({r.run_dir for r in runs}) == 4
+    assert len(s.task_configurations()) == 1        # seeds are not task configurations
+    assert [r.seed for r in s.runs(tmp_path / "r", seeds=[5])] == [5, 5]   # the command line's seeds= wins
+
+
+def test_meta_sweep_must_list_its_parts(tmp_path):
+    f = tmp_path / "m.yaml"
+    f.write_text("sweeps: []\n")
+    with pytest.raises(SweepError, match="non-empty list"):
+        load_sweep(str(f))
+    f.write_text("sweeps: ablation_dbc_normed\n")   # one name: not iterated letter by letter
+    assert len(load_sweep(str(f)).runs()) == 288
+    f.write_text("sweeps: [ablation_dbc_normed]\ngrid: {agent: [sac]}\n")
+    with pytest.raises(SweepError, match="meta-sweep"):
+        load_sweep(str(f))
+
+
+@pytest.mark.parametrize("arg, msg", [
+    ("dry_run=flase", "dry_run='flase': expected true or false"),
+    ("progress=nah", "expected true or false"),
+    ("max_runs=-1", "max_runs=-1: expected an integer >= 0"),
+    ("jobs=abc", "jobs='abc': expected an integer >= 1"),
+    ("threads=0", "threads=0: expected an integer >= 1"),
+    ("timeout=-5", "expected a number of seconds > 0"),
+    ("seeds=", "has no runs"),
+])
+def test_bad_sweep_settings_are_errors_before_anything_runs(tmp_path, capsys, arg, msg):
+    # a mistyped dry_run used to launch the whole sweep for real; max_runs=-1 dropped the last run
+    cmd = "train_cmd=" + sys.executable + " -c 'import sys; sys.exit(3)'"
+    assert main_sweep(["ablation_dbc_normed", f"root={tmp_path}", "filter=task=hopper/hop,seed=1", cmd, arg]) == 2
+    assert msg in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_filter_with_a_key_no_run_has_names_the_keys(capsys):
+    assert main_sweep(["ablation_dbc_normed", "dry_run=true", "filter=tsak=walker/run"]) == 2
+    err = capsys.readouterr().err
+    assert "no run has the key 'tsak'" in err and "task" in err and "None" not in err
+    assert main_sweep(["ablation_dbc_normed", "dry_run=true", "filter=seed=1-3"]) == 2
+    assert "seed takes 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12" in capsys.readouterr().err

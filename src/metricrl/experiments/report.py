@@ -169,6 +169,7 @@ class RunRecord:
     scores: dict[str, float]
     method: str = ""
     flags: list[str] = field(default_factory=list)
+    duplicate_of: str = ""   # another run dir with the same setting, task, method and seed (this one is not used)
 
 
 def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
@@ -184,7 +185,12 @@ def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
             if "config.yaml" in files:
                 found.append(Path(root))
                 subdirs[:] = []
-    return sorted(set(found))
+    # one folder reached twice (`report runs runs/x`, a relative and an absolute spelling, a symlinked root) is
+    # one run: keep its first spelling
+    seen: dict[Path, Path] = {}
+    for f in found:
+        seen.setdefault(f.resolve(), f)
+    return sorted(seen.values())
 
 
 def _num(v: Any, default: float = math.nan) -> float:
@@ -253,7 +259,7 @@ def read_eval(path: Path) -> pd.DataFrame:
         return pd.DataFrame()
     for c in df.columns:
         df[c] = pd.to_numeric(df[c], errors="coerce")
-    return df
+    return df.replace([np.inf, -np.inf], np.nan)
 
 
 def load_run(path: str | Path, window: tuple[float, float] | None = None,
@@ -283,10 +289,38 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
         flags.append("no eval points")
     elif fallback:
         flags.append(f"no eval point in window, used last point (step {_fmt_num(last)})")
+    if not ev.empty and "step" in ev:
+        rows = ev[(ev["step"] >= win[0]) & (ev["step"] <= win[1])] if not fallback else ev.sort_values("step").iloc[[-1]]
+        for m in metrics:
+            if m not in ev or not ev[m].notna().any():
+                continue  # a metric this run does not log (no OOD, no DF): not a problem
+            bad = int(rows[m].isna().sum())
+            if bad == len(rows):
+                flags.append(f"{m}: no finite value in the window (NaN/inf), not scored")
+            elif bad:
+                flags.append(f"{m}: {bad} of {len(rows)} window points NaN/inf, left out")
     rec = RunRecord(str(path), str(cfg.get("task", "?")), params["obs"], params["distraction"], setting,
                     params, str(agent), fields, int(_num(cfg.get("seed", 0), 0)), status, budget, last,
                     win, source, npts, fallback, scores, flags=flags)
     return rec, ev
+
+
+def _mark_duplicates(records: list[RunRecord]) -> None:
+    """Runs with the same setting, task, method and seed (a run folder copied elsewhere, two roots that overlap):
+    one is used (finished first, then the longest, then the first path), the others are flagged and not scored,
+    so that a seed is never counted twice."""
+    groups: dict[tuple, list[RunRecord]] = {}
+    for r in records:
+        groups.setdefault((r.setting, r.task, r.method, r.seed), []).append(r)
+    for rs in groups.values():
+        if len(rs) < 2:
+            continue
+        last = lambda r: r.last_step if np.isfinite(r.last_step) else -1.0  # noqa: E731
+        keep = sorted(rs, key=lambda r: (r.status != "finished", -last(r), -r.n_points, r.path))[0]
+        for r in rs:
+            if r is not keep:
+                r.duplicate_of = keep.path
+                r.flags.append(f"duplicate of {keep.path} (same setting, task, method and seed): not used")
 
 
 def _label_methods(records: list[RunRecord]) -> None:
@@ -329,7 +363,8 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                 flags.append("some runs: last point, not window")
             rows.append(dict(setting=setting, obs=rs[0].obs, distraction=rs[0].distraction, task=task,
                              method=method, metric=m, n_seeds=n, mean=mean, ci=half, ci_lo=mean - half,
-                             ci_hi=mean + half, seeds=",".join(str(r.seed) for r in sorted(rs, key=lambda r: r.seed)),
+                             ci_hi=mean + half, seeds=",".join(str(r.seed) for r in sorted(rs, key=lambda r: r.seed)
+                                                              if np.isfinite(r.scores.get(m, math.nan))),
                              flags="; ".join(flags)))
     return pd.DataFrame(rows, columns=["setting", "obs", "distraction", "task", "method", "metric", "n_seeds",
                                        "mean", "ci", "ci_lo", "ci_hi", "seeds", "flags"])
@@ -646,9 +681,21 @@ def _plt():
 
 
 def _colors(methods: Sequence[str]) -> dict[str, Any]:
+    """The same colour for a method in every figure: the paper's 7 methods a fixed tab20 pair each (dark: the
+    method, light: its -ln variant); any other method the next free colour, in the order given."""
     plt = _plt()
-    cmap = plt.get_cmap("tab10" if len(methods) <= 10 else "tab20")
-    return {m: cmap(i % cmap.N) for i, m in enumerate(methods)}
+    tab20, extra = plt.get_cmap("tab20"), plt.get_cmap("tab20b")
+    fixed = {m: tab20(2 * i) for i, m in enumerate(paper.METHODS)}
+    fixed.update({m + "-ln": tab20(2 * i + 1) for i, m in enumerate(paper.METHODS)})
+    spare = [tab20(i) for i in range(2 * len(paper.METHODS), 20)] + [extra(i) for i in range(extra.N)]
+    out, k = {}, 0
+    for m in methods:
+        if m in fixed:
+            out[m] = fixed[m]
+        else:
+            out[m] = spare[k % len(spare)]
+            k += 1
+    return out
 
 
 def _slug(s: str) -> str:
@@ -670,6 +717,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
     """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI)."""
     plt = _plt()
     d = agg[(agg.metric == metric) & agg.setting.isin(settings)]
+    settings = [s for s in settings if (d.setting == s).any()]  # e.g. no OOD for none / noise backgrounds
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
     n = len(settings)
@@ -684,7 +732,8 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
         ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
         for x, v in zip(xs, means):
             if not np.isfinite(v):
-                ax.text(x, 0, "n/a", ha="center", va="bottom", fontsize=6, color="gray", rotation=90)
+                ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
+                        transform=ax.get_xaxis_transform())
         ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
         ax.set_title(s.split("/", 1)[-1], fontsize=8)
         ax.grid(axis="y", alpha=0.3)
@@ -693,6 +742,27 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+def _align_curves(runs: Sequence[pd.DataFrame], metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, runs x steps values): every run's curve on the union of the runs' eval steps, linearly interpolated
+    between its own eval points and NaN outside its own range, so that seeds evaluated at different steps (another
+    eval cadence, a resumed run) are averaged at the same steps instead of alternating between subsets of seeds."""
+    curves = []
+    for r in runs:
+        if metric not in r or "step" not in r:
+            continue
+        c = r[["step", metric]].dropna().groupby("step")[metric].mean()
+        if len(c):
+            curves.append((c.index.to_numpy(float), c.to_numpy(float)))
+    if not curves:
+        return np.array([]), np.zeros((0, 0))
+    steps = np.unique(np.concatenate([x for x, _ in curves]))
+    vals = np.full((len(curves), len(steps)), np.nan)
+    for i, (x, y) in enumerate(curves):
+        inside = (steps >= x[0]) & (steps <= x[-1])
+        vals[i, inside] = np.interp(steps[inside], x, y)
+    return steps, vals
 
 
 def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: str, metric: str,
@@ -712,13 +782,10 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             runs = curves.get((setting, task, m))
             if not runs:
                 continue
-            cat = pd.concat([r[["step", metric]].assign(run=i) for i, r in enumerate(runs) if metric in r])
-            cat = cat.dropna()
-            if cat.empty:
+            steps, per_run = _align_curves(runs, metric)
+            if not len(steps):
                 continue
-            stats = cat.groupby("step")[metric].agg(list)
-            steps = stats.index.to_numpy(float)
-            mci = [t_interval(v) for v in stats]
+            mci = [t_interval(col) for col in per_run.T]
             mean = np.array([a for a, _, _ in mci])
             half = np.nan_to_num(np.array([b for _, b, _ in mci]))
             ax.plot(steps, mean, color=colors[m], label=m, lw=1.2, marker="o" if len(steps) <= 12 else None, ms=2.5)
@@ -954,7 +1021,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
     missing = [str(p) for p in expected if Path(p).resolve() not in found]
     _label_methods(records)
-    used = [r for r in records if (r.status == "finished" or not finished_only)]
+    _mark_duplicates(records)
+    used = [r for r in records if (r.status == "finished" or not finished_only) and not r.duplicate_of]
     present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
     per_task = per_task_table(used, present)
     agg = aggregate_table(used, present, agg_ci, reps, progress)
@@ -971,10 +1039,11 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         return p
 
     # runs table (every run, with its status and window)
+    used_ids = {id(r) for r in used}  # identity: `r in used` compared whole records, O(runs²)
     runs_df = pd.DataFrame([dict(path=r.path, task=r.task, setting=r.setting, method=r.method, seed=r.seed,
                                  status=r.status, budget=r.budget, last_step=r.last_step, window_lo=r.window[0],
                                  window_hi=r.window[1], window_source=r.window_source, n_points=r.n_points,
-                                 used_last_point=r.fallback, used=(r in used),
+                                 used_last_point=r.fallback, used=(id(r) in used_ids),
                                  **{m: r.scores.get(m, math.nan) for m in metrics}, flags="; ".join(r.flags))
                             for r in records]
                            + [dict(path=p, status="unreadable", flags=why, used=False) for p, why in bad]
@@ -1149,8 +1218,11 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             f"[{_fmt_num(lo)}, {_fmt_num(hi)}] steps ({src}, {len(g)} runs)"
             for (lo, hi, src), g in wins.groupby(["window_lo", "window_hi", "window_source"])) + ".")
     n_partial = int(sum(r.fallback for r in records))
+    n_dup = sum(bool(r.duplicate_of) for r in records)
     md.append(f"- **Partial / missing**: {len(records) - n_fin} unfinished, {n_partial} scored from their last "
-              f"eval point (none inside the window), {len(bad)} unreadable, {len(missing)} missing; see "
+              f"eval point (none inside the window), {len(bad)} unreadable, {len(missing)} missing"
+              + (f", {n_dup} duplicate(s) of another run's setting, task, method and seed (not used)" if n_dup else "")
+              + "; see "
               "[Runs needing attention](#runs-needing-attention).")
     err = rliable_error()
     md.append("- **Statistics**: run score = mean of the eval points inside the window; per task: mean over seeds, "

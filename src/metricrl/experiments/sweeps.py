@@ -284,9 +284,11 @@ class Sweep:
         extra = {k: canon(v) for k, v in (overrides or {}).items()}
         for cfg in self.configs():
             cfg = {**cfg, **{k: v for k, v in extra.items() if k != "seed"}}
-            run_seeds = seeds if seeds is not None else (
-                parse_seeds(cfg.pop("seeds")) if "seeds" in cfg else self.seeds)
-            cfg.pop("seeds", None)
+            own = cfg.pop("seeds", None)
+            if "seed" in cfg:  # `seed:` in base / grid / zip / include: that configuration's seed(s)
+                one = cfg.pop("seed")
+                own = one if own is None else [*parse_seeds(own), *parse_seeds(one)]
+            run_seeds = seeds if seeds is not None else (parse_seeds(own) if own is not None else self.seeds)
             for s in run_seeds:
                 ov = {**{k: v for k, v in cfg.items() if k != "seed"}, "seed": int(s)}
                 group = self.group or self.name
@@ -299,7 +301,8 @@ class Sweep:
             return [c for s in self.sweeps for c in s.task_configurations()]
         seen: dict[tuple, dict] = {}
         for cfg in self.configs():
-            c = {k: v for k, v in cfg.items() if k != "agent" and not k.startswith("agent.") and k != "seeds"}
+            c = {k: v for k, v in cfg.items()
+                 if k not in ("agent", "seeds", "seed") and not k.startswith("agent.")}
             seen.setdefault(tuple(sorted((k, fmt(v)) for k, v in c.items())), c)
         return list(seen.values())
 
@@ -346,8 +349,17 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
         raise SweepError(f"{path}: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     name = str(data.get("name", path.stem))
     if "sweeps" in data:
+        refs = data["sweeps"]
+        if isinstance(refs, str):
+            refs = [refs]
+        if not (isinstance(refs, list) and refs and all(isinstance(r, str) for r in refs)):
+            raise SweepError(f"{path}: 'sweeps' must be a non-empty list of sweep names or .yaml files, got {refs!r}")
+        other = sorted(set(data) - {"name", "description", "sweeps"})
+        if other:
+            raise SweepError(f"{path}: a meta-sweep (sweeps:) takes only name and description besides, "
+                             f"not {other}")
         parts = []
-        for part in data["sweeps"] or []:
+        for part in refs:
             p = Path(part)
             ref = str(path.parent / p) if str(part).endswith((".yaml", ".yml")) and not p.is_absolute() else part
             parts.append(load_sweep(ref, _stack + (path.resolve(),)))
@@ -437,8 +449,41 @@ def _parse_kv(items: list[str]) -> tuple[dict[str, str], dict[str, str]]:
     return settings, overrides
 
 
-def _truthy(text: str | None) -> bool:
-    return str(text).strip().lower() in {"1", "true", "yes", "on"}
+def _bool_setting(settings: dict[str, str], key: str, default: bool) -> bool:
+    """A true/false sweep setting; anything else is an error (``dry_run=flase`` must not launch the sweep)."""
+    if key not in settings:
+        return default
+    text = str(settings[key]).strip().lower()
+    if text in {"1", "true", "yes", "on"}:
+        return True
+    if text in {"0", "false", "no", "off"}:
+        return False
+    raise SweepError(f"{key}={settings[key]!r}: expected true or false")
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def _natural(text: str) -> tuple:
+    """Numbers in numeric order (2 before 10), then everything else alphabetically."""
+    v = canon(text)
+    return (0, v, "") if isinstance(v, (int, float)) and not isinstance(v, bool) else (1, 0, str(text))
+
+
+def _int_setting(settings: dict[str, str], key: str, minimum: int) -> int | None:
+    if key not in settings:
+        return None
+    try:
+        value = int(settings[key])
+    except ValueError:
+        raise SweepError(f"{key}={settings[key]!r}: expected an integer >= {minimum}") from None
+    if value < minimum:
+        raise SweepError(f"{key}={value}: expected an integer >= {minimum}")
+    return value
 
 
 def list_sweeps(out=None) -> None:
@@ -480,17 +525,33 @@ def main_sweep(argv: list[str]) -> int:
         if "seed" in overrides:
             seeds = parse_seeds(overrides.pop("seed"))
         root = Path(settings.get("root", "runs")).expanduser()
+        dry_run = _bool_setting(settings, "dry_run", False)
+        progress = _bool_setting(settings, "progress", True)
+        max_runs = _int_setting(settings, "max_runs", 0)
+        threads = _int_setting(settings, "threads", 1) or 1
+        jobs = settings.get("jobs", "auto")
+        if str(jobs) != "auto":
+            jobs = _int_setting(settings, "jobs", 1)
+        timeout = _float(settings["timeout"]) if "timeout" in settings else None
+        if timeout is not None and not timeout > 0:
+            raise SweepError(f"timeout={settings['timeout']!r}: expected a number of seconds > 0")
         runs = sweep.runs(root, overrides, seeds)
+        if not runs:
+            raise SweepError(f"sweep {sweep.name!r} has no runs (an empty seed list?)")
         if "filter" in settings:
             conds = parse_filter(settings["filter"])
             kept = [r for r in runs if matches(r, conds)]
             if runs and not kept:  # a typo in a task or agent name, most likely
                 keys = sorted({k for k, _, _ in conds})
-                seen = {k: sorted({str(r.overrides.get(k)) for r in runs}) for k in keys}
-                raise SweepError(f"filter={settings['filter']!r} matches none of the {len(runs)} runs; " + "; ".join(
-                    f"{k} takes {', '.join(v[:12])}{', ...' if len(v) > 12 else ''}" for k, v in seen.items()))
+                have = sorted({k for r in runs for k in r.overrides})
+                parts = []
+                for k in keys:
+                    vals = sorted({fmt(r.overrides[k]) for r in runs if k in r.overrides}, key=_natural)
+                    parts.append(f"{k} takes {', '.join(vals[:12])}{', ...' if len(vals) > 12 else ''}" if vals
+                                 else f"no run has the key {k!r} (the runs' keys: {', '.join(have)})")
+                raise SweepError(f"filter={settings['filter']!r} matches none of the {len(runs)} runs; "
+                                 + "; ".join(parts))
             runs = kept
-        max_runs = int(settings["max_runs"]) if "max_runs" in settings else None
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
         if train_cmd is None:  # the default `metricrl train`: its config rules are known here
             validate_runs(runs)
@@ -498,13 +559,11 @@ def main_sweep(argv: list[str]) -> int:
         if launcher not in launch_mod.LAUNCHERS:
             raise SweepError(f"launcher={launcher!r}; choose one of {', '.join(launch_mod.LAUNCHERS)}")
         sub = {k.split(".", 1)[1]: canon(v) for k, v in settings.items() if k.startswith(launcher + ".")}
-        threads = int(settings.get("threads", 1))
-        timeout = float(settings["timeout"]) if "timeout" in settings else None
     except (SweepError, ValueError) as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
 
-    if _truthy(settings.get("dry_run")):
+    if dry_run:
         from collections import Counter
 
         status = launch_mod.run_status(runs)
@@ -523,8 +582,7 @@ def main_sweep(argv: list[str]) -> int:
     try:
         summary = launch_mod.launch_sweep(
             runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
-            jobs=settings.get("jobs", "auto"), timeout=timeout, max_runs=max_runs,
-            progress=not settings.get("progress") or _truthy(settings.get("progress")), options=sub)
+            jobs=jobs, timeout=timeout, max_runs=max_runs, progress=progress, options=sub)
     except launch_mod.LaunchError as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
