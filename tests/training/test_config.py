@@ -44,6 +44,9 @@ def test_overrides_are_typed_and_win_over_presets():
     (["max_episode_steps=0"], "max_episode_steps must be positive"),
     (["out=" + __file__], "is a file, not a run folder"),
     (["obs=pixels", "distraction=image"], r"choose one of none, images.*\. Did you mean images"),
+    (["noise_std=-1"], "noise_std must be a finite number >= 0, got -1.0"),  # a sweep validates here only
+    (["distraction=random_projection", "proj_std=0"], "proj_std must be a finite number > 0"),
+    (["obs=pixels", "distraction=noise", "pixel_noise_std=-0.5"], "pixel_noise_std must be a finite number >= 0"),
 ])
 def test_bad_input_fails_with_a_message_naming_the_key(args, match):
     import torch

@@ -135,6 +135,32 @@ def test_settings_that_waste_a_run_are_warned_about(tmp_path, caplog):
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["grad_steps"] == 4
 
 
+def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monkeypatch, caplog):
+    import metricrl.training.trainer as T
+
+    class Stop(Exception):
+        pass
+
+    def stop(*a, **k):  # the warning comes before any env is built: stop there
+        raise Stop
+
+    monkeypatch.setattr(T, "pick_device", stop)
+    a, b = tmp_path / "train", tmp_path / "eval"
+    a.mkdir(), b.mkdir()
+    pix = [*TINY, "obs=pixels", "task=cartpole/balance"]
+    for i, (extra, expect) in enumerate([
+            (["distraction=video", f"media_dir={a}"], f"media_dir={a} is set but media_eval_dir is not: the OOD "
+             "evaluation env uses the built-in offline clips"),
+            (["distraction=images_gray", f"media_eval_dir={b}"], f"media_eval_dir={b} is set but media_dir is "
+             "not: the training env uses the built-in offline clips"),
+            (["distraction=video", f"media_dir={a}", f"media_eval_dir={b}"], None),
+            (["distraction=noise", f"media_dir={a}"], None)]):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="metricrl"), pytest.raises(Stop):
+            Trainer(build_config(parse_overrides([*pix, *extra, f"out={tmp_path / str(i)}"])))._build()
+        assert (expect in caplog.text) if expect else ("media" not in caplog.text), (extra, caplog.text)
+
+
 def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_path, monkeypatch, caplog):
     import metricrl.training.trainer as T
     from metricrl.training import ConfigError

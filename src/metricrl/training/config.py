@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -234,6 +235,12 @@ def validate(cfg: TrainConfig) -> None:
     for key in ("init_steps", "init_updates", "threads", "noise_dim"):
         if getattr(cfg, key) < 0:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
+    for key, low, strict in (("noise_std", 0.0, False), ("pixel_noise_std", 0.0, False), ("proj_std", 0.0, True),
+                             ("noise_mean", -math.inf, False)):
+        v = getattr(cfg, key)  # sweeps validate here: a bad value must not wait for the env of each run
+        if not math.isfinite(v) or v < low or (strict and v == low):
+            raise ConfigError(f"{key} must be a finite number {'>' if strict else '>='} {low:g}, got {v}"
+                              if math.isfinite(low) else f"{key} must be a finite number, got {v}")
     if cfg.replay_ratio < 0:
         raise ConfigError(f"replay_ratio must be >= 0, got {cfg.replay_ratio}")
     if cfg.checkpoint_minutes < 0:

@@ -243,6 +243,14 @@ class Trainer:
         if -(-cfg.steps // cfg.num_envs) * cfg.num_envs < cfg.init_steps:  # the last step count < init_steps
             log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
                         "makes no gradient update", cfg.init_steps, cfg.steps)
+        if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")) and (
+                (cfg.media_dir is None) != (cfg.media_eval_dir is None)):
+            mine, builtin = (("media_dir", "media_eval_dir") if cfg.media_dir is not None
+                             else ("media_eval_dir", "media_dir"))
+            log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline clips instead; pass "
+                        "%s=<folder> of the same kind of media for a %s test", mine, getattr(cfg, mine), builtin,
+                        "OOD evaluation" if builtin == "media_eval_dir" else "training",
+                        builtin, "held-out (OOD)" if builtin == "media_eval_dir" else "matching training/OOD")
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
         self.task = get_task(cfg.task)
