@@ -1,5 +1,6 @@
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -381,3 +382,30 @@ def test_one_folder_reached_twice_is_one_run(tmp_path, monkeypatch):
     rep = rp.build_report(["runs", tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20,
                           poi_reps=0, figures=False)
     assert len(rep.records) == 2 and not any(r.duplicate_of for r in rep.records)
+
+
+def test_report_sweep_takes_the_overrides_the_sweep_was_launched_with(tmp_path, capsys):
+    # a sweep launched with steps=1000 (and a filter) lives at other run folders than the plain sweep
+    from metricrl.experiments.sweeps import resolve_runs
+
+    root = tmp_path / "runs"
+    args = ["ablation_dbc_normed", "steps=1000", "filter=task=walker/run", "seeds=1,2"]
+    _, runs, _ = resolve_runs(args, root)
+    assert len(runs) == 4 * 2 and all(r.overrides["steps"] == 1000 for r in runs)
+    for r in runs[:-1]:  # all but one ran
+        ov = r.overrides
+        make_run(Path(r.run_dir), task=ov["task"], agent=ov["agent"], seed=ov["seed"], steps=1000,
+                 evals=[(1000, 10.0 * ov["seed"], 0.5)])
+    out = tmp_path / "rep"
+    assert rp.main_report([str(root), "--out", str(out), "--no-figures", "--quiet", "--root", str(root),
+                           "--sweep", *args]) == 0
+    status = pd.read_csv(out / "runs.csv").status
+    assert (status == "missing").sum() == 1 and (status == "finished").sum() == len(runs) - 1
+    # without the overrides every run of the plain sweep (2.5M steps, 6 tasks x 4 methods x 12 seeds) is missing
+    out2 = tmp_path / "rep2"
+    assert rp.main_report([str(root), "--out", str(out2), "--no-figures", "--quiet", "--root", str(root),
+                           "--sweep", "ablation_dbc_normed"]) == 0
+    assert (pd.read_csv(out2 / "runs.csv").status == "missing").sum() == 6 * 4 * 12
+    # a mistyped override is named before any run is read
+    assert rp.main_report([str(root), "--out", str(out2), "--sweep", "ablation_dbc_normed", "filter=tsak=x"]) == 2
+    assert "no run has the key 'tsak'" in capsys.readouterr().err

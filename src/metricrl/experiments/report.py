@@ -1354,7 +1354,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars (cluster logs)")
     p.add_argument("--finished-only", action="store_true", help="score only finished runs (others still listed)")
-    p.add_argument("--sweep", help="a sweep name or file: list its runs missing under --root as 'missing'")
+    p.add_argument("--sweep", nargs="+", metavar="SWEEP [KEY=VALUE]",
+                   help="a sweep name or file, with the overrides / seeds= / filter= it was launched with "
+                        "(e.g. --sweep state_noise_std steps=100000): its runs missing under --root are "
+                        "listed as 'missing'")
     p.add_argument("--root", default="runs", help="root of --sweep's run dirs (default: runs)")
     return p
 
@@ -1373,9 +1376,9 @@ def main_report(argv: list[str]) -> int:
     expected: list[str] = []
     try:
         if args.sweep:
-            from metricrl.experiments.sweeps import load_sweep
+            from metricrl.experiments.sweeps import resolve_runs
 
-            expected = [str(r.run_dir) for r in load_sweep(args.sweep).runs(args.root)]
+            expected = [str(r.run_dir) for r in resolve_runs(args.sweep, args.root)[1]]
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
                            expected, args.baseline, args.poi_reps, progress=not args.quiet)

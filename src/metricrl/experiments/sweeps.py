@@ -507,6 +507,35 @@ filter: comma-separated key=glob terms (all must hold), '|' for alternatives, !=
 """
 
 
+def resolve_runs(argv: list[str], root: str | Path = "runs") -> tuple[Sweep, list[Run], dict[str, str]]:
+    """``[name|file.yaml, key=value ...]`` as ``metricrl sweep`` reads it -> (sweep, its runs after overrides,
+    seeds and filter, the sweep settings); ``root`` unless ``root=`` is given. Shared with ``report --sweep``
+    so that a sweep launched with overrides (``steps=100000``) is found at the same run folders."""
+    sweep = load_sweep(argv[0])
+    settings, overrides = _parse_kv(argv[1:])
+    seeds = parse_seeds(settings["seeds"]) if "seeds" in settings else None
+    if "seed" in overrides:
+        seeds = parse_seeds(overrides.pop("seed"))
+    runs = sweep.runs(Path(settings.get("root", root)).expanduser(), overrides, seeds)
+    if not runs:
+        raise SweepError(f"sweep {sweep.name!r} has no runs (an empty seed list?)")
+    if "filter" in settings:
+        conds = parse_filter(settings["filter"])
+        kept = [r for r in runs if matches(r, conds)]
+        if not kept:  # a typo in a task or agent name, most likely
+            keys = sorted({k for k, _, _ in conds})
+            have = sorted({k for r in runs for k in r.overrides})
+            parts = []
+            for k in keys:
+                vals = sorted({fmt(r.overrides[k]) for r in runs if k in r.overrides}, key=_natural)
+                parts.append(f"{k} takes {', '.join(vals[:12])}{', ...' if len(vals) > 12 else ''}" if vals
+                             else f"no run has the key {k!r} (the runs' keys: {', '.join(have)})")
+            raise SweepError(f"filter={settings['filter']!r} matches none of the {len(runs)} runs; "
+                             + "; ".join(parts))
+        runs = kept
+    return sweep, runs, settings
+
+
 def main_sweep(argv: list[str]) -> int:
     """``metricrl sweep ...``; returns the exit status (1 when a run failed)."""
     argv = list(argv)
@@ -519,12 +548,7 @@ def main_sweep(argv: list[str]) -> int:
     from metricrl.experiments import launch as launch_mod
 
     try:
-        sweep = load_sweep(argv[0])
-        settings, overrides = _parse_kv(argv[1:])
-        seeds = parse_seeds(settings["seeds"]) if "seeds" in settings else None
-        if "seed" in overrides:
-            seeds = parse_seeds(overrides.pop("seed"))
-        root = Path(settings.get("root", "runs")).expanduser()
+        sweep, runs, settings = resolve_runs(argv)
         dry_run = _bool_setting(settings, "dry_run", False)
         progress = _bool_setting(settings, "progress", True)
         max_runs = _int_setting(settings, "max_runs", 0)
@@ -535,23 +559,7 @@ def main_sweep(argv: list[str]) -> int:
         timeout = _float(settings["timeout"]) if "timeout" in settings else None
         if timeout is not None and not timeout > 0:
             raise SweepError(f"timeout={settings['timeout']!r}: expected a number of seconds > 0")
-        runs = sweep.runs(root, overrides, seeds)
-        if not runs:
-            raise SweepError(f"sweep {sweep.name!r} has no runs (an empty seed list?)")
-        if "filter" in settings:
-            conds = parse_filter(settings["filter"])
-            kept = [r for r in runs if matches(r, conds)]
-            if runs and not kept:  # a typo in a task or agent name, most likely
-                keys = sorted({k for k, _, _ in conds})
-                have = sorted({k for r in runs for k in r.overrides})
-                parts = []
-                for k in keys:
-                    vals = sorted({fmt(r.overrides[k]) for r in runs if k in r.overrides}, key=_natural)
-                    parts.append(f"{k} takes {', '.join(vals[:12])}{', ...' if len(vals) > 12 else ''}" if vals
-                                 else f"no run has the key {k!r} (the runs' keys: {', '.join(have)})")
-                raise SweepError(f"filter={settings['filter']!r} matches none of the {len(runs)} runs; "
-                                 + "; ".join(parts))
-            runs = kept
+        root = Path(settings.get("root", "runs")).expanduser()
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
         if train_cmd is None:  # the default `metricrl train`: its config rules are known here
             validate_runs(runs)
