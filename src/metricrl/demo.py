@@ -1,6 +1,6 @@
 """The README's main job: a short study on the offline default, then a report.
 
-SAC and SimSR on a state task with IID Gaussian distraction (m = 32, sigma = 1), two seeds each, a small
+SAC and SimSR on a state task with IID Gaussian distraction (m = 32, sigma = 1), three seeds each, a small
 budget; then `metricrl report` writes learning curves of return and DF (PNG) and a markdown table.
 Finishes in a few minutes on a 2-core machine; every run checkpoints, so an interrupted demo resumes.
 """
