@@ -49,6 +49,14 @@ def test_window_mean_and_fallback(tmp_path):
     # a given window
     rec, _ = rp.load_run(d, window=(900, 950))
     assert rec.scores["return_id"] == pytest.approx(4.0) and rec.window_source == "given"
+    # the run's own window= (as its summary.json used), unless --window overrides it; null = the default
+    d = make_run(tmp_path / "w", steps=1000, window=[900, 950], evals=[(900, 1, 0), (950, 7, 0), (1000, 9, 0)])
+    rec, _ = rp.load_run(d)
+    assert rec.window == (900, 950) and rec.scores["return_id"] == pytest.approx(4.0)
+    assert rec.window_source == "the run's window="
+    assert rp.load_run(d, window=(1000, 1000))[0].scores["return_id"] == pytest.approx(9.0)
+    d = make_run(tmp_path / "n", steps=1000, window=None, evals=[(900, 1, 0), (950, 7, 0), (1000, 9, 0)])
+    assert rp.load_run(d)[0].window == (950, 1000)
     # nothing inside -> last point, flagged; unfinished flagged
     d = make_run(tmp_path / "c", steps=1000, evals=[(100, 5, 0), (200, 6, 0)], status="running")
     rec, _ = rp.load_run(d)

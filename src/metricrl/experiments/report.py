@@ -277,7 +277,12 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
         summary = {}
     ev = read_eval(path / "eval.csv") if (path / "eval.csv").is_file() else pd.DataFrame()
     budget = int(_num(summary.get("budget", cfg.get("steps", paper.DEFAULT_BUDGET)), paper.DEFAULT_BUDGET))
-    win, source = window_for(budget, window)
+    own = cfg.get("window")  # the run's own `window=` (its summary.json's): used unless --window is given
+    if window is None and isinstance(own, (list, tuple)) and len(own) == 2 and all(
+            np.isfinite(_num(v)) for v in own):
+        win, source = (_num(own[0]), _num(own[1])), "the run's window="
+    else:
+        win, source = window_for(budget, window)
     scores, npts, fallback = score_run(ev, win, metrics)
     setting, params = setting_of(cfg)
     last = float(ev["step"].max()) if not ev.empty and "step" in ev else math.nan
