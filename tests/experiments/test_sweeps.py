@@ -80,6 +80,10 @@ def test_run_dir_deterministic_and_distinct(tmp_path):
                                        "noise_std": 1.0, "agent": "sac", "agent.lambda_M": 0.3, "seed": 3,
                                        "steps": 1000})
     assert other != d
+    # keys a sweep leaves to the trainer are named by the trainer's defaults, not "default-task/default-default"
+    bare = sw.run_dir(tmp_path, "g", {"agent": "simsr", "seed": 1})
+    assert bare.parts[-4:-1][:2] == ("cheetah-run", "state-gaussian") and bare.parts[-2].startswith("simsr-")
+    assert sw.run_dir(tmp_path, "g", {"obs": "pixels", "seed": 1}).parts[-3] == "pixels-video"
 
 
 def test_file_format(tmp_path):

@@ -207,10 +207,14 @@ def config_hash(overrides: dict[str, Any]) -> str:
 
 def run_dir(root: str | Path, group: str, overrides: dict[str, Any]) -> Path:
     """``<root>/<group>/<task>/<obs>-<distraction>[-k=v...]/<agent>[-agent.k=v...]-<hash>/seed_<n>``."""
+    from metricrl.training.config import DEFAULT_DISTRACTION, TrainConfig
+
     ov = {k: canon(v) for k, v in overrides.items()}
-    task = slug(ov.get("task", "default-task"))
-    setting = [str(ov.get("obs", "default")), str(ov.get("distraction", "default"))]
-    agent_parts = [str(ov.get("agent", "default"))]
+    # keys the sweep leaves to the trainer's defaults are named by those defaults (the hash covers overrides only)
+    obs = str(ov.get("obs", TrainConfig.obs))
+    task = slug(ov.get("task", TrainConfig.task))
+    setting = [obs, str(ov.get("distraction", DEFAULT_DISTRACTION.get(obs, "default")))]
+    agent_parts = [str(ov.get("agent", "sac"))]
     for k in sorted(ov):
         if k in _PATH_KEYS or k in RUNTIME_KEYS or k in _UNLABELLED:
             continue
