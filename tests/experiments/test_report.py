@@ -251,6 +251,7 @@ include:
 
 
 def test_report_bad_args(tmp_path, capsys):
+    make_run(tmp_path / "r", evals=[(2_000_000, 1, 0)])
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o"), "--update-times",
                            str(tmp_path / "nope.csv")]) == 2
     # a mistyped run folder is an error, not an empty report
@@ -258,6 +259,10 @@ def test_report_bad_args(tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err and not (tmp_path / "o2").exists()
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o3"), "--window", "20", "10"]) == 2
     assert "LO <= HI" in capsys.readouterr().err
+    # a folder without runs (a wrong root) is an error with the fix, and no empty report is written
+    (tmp_path / "empty").mkdir()
+    assert rp.main_report([str(tmp_path / "empty"), "--out", str(tmp_path / "o4")]) == 1
+    assert "no run directories" in capsys.readouterr().err and not (tmp_path / "o4").exists()
 
 
 def test_method_label_from_varying_agent_fields(tmp_path):
@@ -284,6 +289,7 @@ def test_ctrl_c_during_a_report_exits_130_with_a_message(tmp_path, monkeypatch, 
         raise KeyboardInterrupt
 
     monkeypatch.setattr(rp, "build_report", interrupted)
+    make_run(tmp_path / "r", evals=[(2_000_000, 1, 0)])
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o")]) == 130
     assert "interrupted" in capsys.readouterr().err
 

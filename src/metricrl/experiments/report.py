@@ -1384,6 +1384,10 @@ def main_report(argv: list[str]) -> int:
             from metricrl.experiments.sweeps import resolve_runs
 
             expected = [str(r.run_dir) for r in resolve_runs(args.sweep, args.root)[1]]
+        if not expected and not find_run_dirs(args.dirs):  # nothing to report: say so, write no empty report
+            print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}; "
+                  "pass the folder your runs were written to (train's out=, sweep's root=)", file=sys.stderr)
+            return 1
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
                            expected, args.baseline, args.poi_reps, progress=not args.quiet)
@@ -1400,11 +1404,9 @@ def main_report(argv: list[str]) -> int:
     if len(rep.unreadable) > 5:
         print(f"metricrl report: ... and {len(rep.unreadable) - 5} more unreadable runs (runs.csv lists them)",
               file=sys.stderr)
-    if not rep.records and not rep.unreadable:
-        print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}",
-              file=sys.stderr)
     bad = f", {len(rep.unreadable)} unreadable" if rep.unreadable else ""
-    print(f"report: {len(rep.records)} runs ({n_unf} unfinished{bad}) -> {args.out}/report.md "
+    print(f"report: {len(rep.records)} run{'s' * (len(rep.records) != 1)} ({n_unf} unfinished{bad}) -> "
+          f"{args.out}/report.md "
           f"({len(rep.files)} files)")
     return 0
 
