@@ -76,6 +76,12 @@ def test_run_dir_deterministic_and_distinct(tmp_path):
                                       "distraction": "gaussian", "noise_std": "1", "agent.lambda_M": "0.3",
                                       "threads": 4})
     assert d == same  # order, 1 vs 1.0, runtime keys do not matter
+    # every key a run may resume with changed (the trainer's runtime keys) leaves the folder as is
+    for extra in ({"precision": "bf16"}, {"tensorboard": True}, {"log_every": 100}, {"checkpoint_minutes": 5},
+                  {"wandb": True, "wandb_project": "x"}, {"flush_denormal": False}, {"progress": False}):
+        assert sw.run_dir(tmp_path, "g", {"task": "cheetah/run", "obs": "state", "distraction": "gaussian",
+                                          "noise_std": 1.0, "agent": "sac", "agent.lambda_M": 0.3, "seed": 3,
+                                          **extra}) == d, extra
     other = sw.run_dir(tmp_path, "g", {"task": "cheetah/run", "obs": "state", "distraction": "gaussian",
                                        "noise_std": 1.0, "agent": "sac", "agent.lambda_M": 0.3, "seed": 3,
                                        "steps": 1000})

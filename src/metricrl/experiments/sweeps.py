@@ -38,6 +38,7 @@ from typing import Any, Iterable
 import yaml
 
 from metricrl import yamlio
+from metricrl.training.config import RUNTIME_KEYS as _TRAIN_RUNTIME_KEYS
 
 SWEEP_DIR = Path(__file__).with_name("sweeps")
 
@@ -71,8 +72,10 @@ NAMED_LISTS: dict[str, list] = {
     "pixel_seeds": PIXEL_SEEDS,
 }
 
-#: keys that never change results: excluded from the run-dir hash and label.
-RUNTIME_KEYS = frozenset({"device", "threads", "quiet", "out"})
+#: keys a run may resume with changed (the trainer's RUNTIME_KEYS: device, threads, precision, sinks, logging ...):
+#: excluded from the run-dir hash and label, so relaunching with another one resumes the same runs. `steps` is
+#: the exception: a short test sweep must never mix with the full one.
+RUNTIME_KEYS = _TRAIN_RUNTIME_KEYS - {"steps"}
 #: keys shown elsewhere in the path (or paths, which are only hashed).
 _PATH_KEYS = ("task", "obs", "distraction", "agent", "seed")
 _UNLABELLED = frozenset({"media_dir", "media_eval_dir"})
