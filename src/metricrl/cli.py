@@ -8,6 +8,7 @@
     metricrl evaluate <run dir> [key=value ...] [eval_seed=k] [json=path]   # score its latest checkpoint
     metricrl report <run dirs...> --out <dir>
     metricrl demo [out=demo_out]  # the README's main job
+    metricrl envdemo [out_dir] [task=cheetah/run]   # PNGs of every distraction setting of a task
     metricrl --version
 """
 
@@ -197,14 +198,70 @@ def cmd_tasks(args: list[str]) -> int:
     return 0
 
 
+DEMO_USAGE = """usage: metricrl demo [key=value ...]
+
+The README's main job: SAC and SimSR on cartpole/balance (state, 32 Gaussian noise dims, sigma 1), three seeds
+each, 20,000 transitions, then `metricrl report` into <out>/report (learning curves of return and DF, a markdown
+table). Rerun to resume. Keys: task, steps, seeds (1,2,3), agents (sac,simsr), out (demo_out); any other
+key=value goes to every run (see `metricrl train --help`)."""
+
+ENVDEMO_USAGE = """usage: metricrl envdemo [out_dir] [task=<domain/task>] [seed=<n>]
+
+Writes one PNG per distraction setting of the task (pixels: none, images, video, gray, noise, train and held-out
+split; state: clean vs observed vector) into out_dir (default demo_out/gallery) and prints the paths."""
+
+
 def cmd_demo(args: list[str]) -> int:
     from metricrl.demo import main as demo_main
 
+    if any(a in ("-h", "--help", "help") for a in args):
+        print(DEMO_USAGE)
+        return 0
     _setup_logging(quiet=True)
     return demo_main(args)
 
 
+def cmd_envdemo(args: list[str]) -> int:
+    if any(a in ("-h", "--help", "help") for a in args):
+        print(ENVDEMO_USAGE)
+        return 0
+    out, kw = "demo_out/gallery", {}
+    for a in args:
+        key, eq, value = a.partition("=")
+        if not eq:
+            if a.startswith("-"):
+                print(f"metricrl envdemo: unknown option {a!r}\n{ENVDEMO_USAGE}", file=sys.stderr)
+                return 2
+            out = a
+        elif key == "task":
+            kw["task"] = value
+        elif key == "seed" and value.isdigit():
+            kw["seed"] = int(value)
+        else:
+            print(f"metricrl envdemo: {a!r}: expected out_dir, task=<domain/task> or seed=<n >= 0>", file=sys.stderr)
+            return 2
+    from metricrl.envs.demo import write_gallery
+
+    try:
+        paths = write_gallery(out_dir=out, **kw)
+    except ValueError as e:  # an unknown task: the env's message names the valid ones
+        print(f"metricrl envdemo: {e}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(p)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # `metricrl sweep ... dry_run=true | head`: the reader left; stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush does not fail again
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by the broken pipe
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
@@ -239,12 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "demo":
         return cmd_demo(rest)
     if cmd == "envdemo":
-        from metricrl.envs.demo import write_gallery
-
-        out = rest[0] if rest else "demo_out/gallery"
-        for p in write_gallery(out_dir=out):
-            print(p)
-        return 0
+        return cmd_envdemo(rest)
     print(f"metricrl: unknown command {cmd!r}\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -34,7 +34,7 @@ def test_overrides_are_typed_and_win_over_presets():
     (["obs=pixels", "distraction=random_projection"], "random_projection"),
     (["steps=-5"], "steps must be positive"),
     (["seed=abc"], "seed must be an integer"),
-    (["media_dir=/no/such/folder"], "media_dir.*not a folder"),
+    (["obs=pixels", "media_dir=/no/such/folder"], "media_dir.*not a folder"),  # state runs: a warning
     (["device=cuda"], "CUDA"),
     (["window=[10,5]"], "window"),
     (["obs=pixels", "distraction=clean", "precision=fp16"], "precision='fp16'.*fp32, bf16"),

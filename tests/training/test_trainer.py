@@ -154,11 +154,17 @@ def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monke
             (["distraction=images_gray", f"media_eval_dir={b}"], f"media_eval_dir={b} is set but media_dir is "
              "not: the training env uses the built-in offline clips"),
             (["distraction=video", f"media_dir={a}", f"media_eval_dir={b}"], None),
-            (["distraction=noise", f"media_dir={a}"], None)]):
+            (["distraction=noise", f"media_dir={a}"], None),
+            # settings of the other obs type (a sweep-wide override reaching every run) are warned, not refused
+            (["obs=state", "distraction=gaussian", "media_dir=/no/such/folder"],
+             "media_dir=/no/such/folder has no effect with obs=state (a pixel setting)"),
+            (["distraction=video", "noise_std=4", "noise_dim=8"],
+             "noise_dim=8, noise_std=4.0 have no effect with obs=pixels (state settings)")]):
         caplog.clear()
         with caplog.at_level("WARNING", logger="metricrl"), pytest.raises(Stop):
             Trainer(build_config(parse_overrides([*pix, *extra, f"out={tmp_path / str(i)}"])))._build()
-        assert (expect in caplog.text) if expect else ("media" not in caplog.text), (extra, caplog.text)
+        assert (expect in caplog.text) if expect else ("media" not in caplog.text and "no effect" not in
+                                                        caplog.text), (extra, caplog.text)
 
 
 def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_path, monkeypatch, caplog):

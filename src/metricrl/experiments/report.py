@@ -1406,7 +1406,7 @@ def main_report(argv: list[str]) -> int:
               file=sys.stderr)
     bad = f", {len(rep.unreadable)} unreadable" if rep.unreadable else ""
     print(f"report: {len(rep.records)} run{'s' * (len(rep.records) != 1)} ({n_unf} unfinished{bad}) -> "
-          f"{args.out}/report.md "
+          f"{Path(args.out) / 'report.md'} "
           f"({len(rep.files)} files)")
     return 0
 

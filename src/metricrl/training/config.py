@@ -263,7 +263,7 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"action_repeat must be positive, got {cfg.action_repeat}")
     for key in ("media_dir", "media_eval_dir"):
         path = getattr(cfg, key)
-        if path is not None and not Path(os.path.expanduser(path)).is_dir():
+        if cfg.obs == "pixels" and path is not None and not Path(os.path.expanduser(path)).is_dir():
             raise ConfigError(f"{key}={path!r} is not a folder; pass a folder of clips or images "
                               f"(mp4/avi/webm/jpg/png), or leave it unset for the offline default")
     resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
@@ -279,6 +279,18 @@ def _validate_distraction(cfg: TrainConfig) -> None:
             if cfg.distraction in other else ""
         raise ConfigError(f"distraction={cfg.distraction!r} is not valid for obs={cfg.obs}{hint}; "
                           f"choose one of {', '.join(valid)}.{_suggest(cfg.distraction, valid)}")
+
+
+STATE_ONLY_KEYS = ("noise_dim", "noise_std", "noise_mean", "proj_std")
+PIXEL_ONLY_KEYS = ("media_dir", "media_eval_dir", "num_frames", "pixel_noise_std", "render_quality")
+
+
+def inert_env_settings(cfg: TrainConfig) -> list[str]:
+    """Env settings changed from their defaults that this run's obs type does not use (a state run given a
+    media_dir, e.g. by a sweep-wide override that also reaches the pixel runs): warned about, not refused."""
+    keys = PIXEL_ONLY_KEYS if cfg.obs == "state" else STATE_ONLY_KEYS
+    defaults = TrainConfig()
+    return [k for k in keys if getattr(cfg, k) != getattr(defaults, k)]
 
 
 def env_settings(cfg: TrainConfig) -> dict[str, Any]:

@@ -24,8 +24,8 @@ import torch
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    ConfigError, TrainConfig, config_differences, default_out, env_settings, load_run_config, resolve_agent_spec,
-    save_yaml, to_dict,
+    ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
+    resolve_agent_spec, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -243,6 +243,11 @@ class Trainer:
         if -(-cfg.steps // cfg.num_envs) * cfg.num_envs < cfg.init_steps:  # the last step count < init_steps
             log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
                         "makes no gradient update", cfg.init_steps, cfg.steps)
+        inert_env = inert_env_settings(cfg)
+        if inert_env:
+            kind, one = "pixel" if cfg.obs == "state" else "state", len(inert_env) == 1
+            log.warning("%s %s no effect with obs=%s (%s)", ", ".join(f"{k}={getattr(cfg, k)}" for k in inert_env),
+                        "has" if one else "have", cfg.obs, f"a {kind} setting" if one else f"{kind} settings")
         if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")) and (
                 (cfg.media_dir is None) != (cfg.media_eval_dir is None)):
             mine, builtin = (("media_dir", "media_eval_dir") if cfg.media_dir is not None
@@ -596,7 +601,7 @@ class Trainer:
                     while c.next_eval <= c.step:
                         c.next_eval += self.eval_every
                     bar.set_postfix(ret_id=f"{row.get('return_id', float('nan')):.0f}",
-                                    df_id=f"{row.get('df_id') if row.get('df_id') is not None else float('nan'):.2f}")
+                                    df_id=f"{row.get('df_id') if row.get('df_id') is not None else float('nan'):.3g}")
                 if self._signal is not None:
                     c.update_acc += c.deferred_updates
                     c.deferred_updates = 0

@@ -1,0 +1,43 @@
+"""The `metricrl` command line: help of every command, bad arguments as messages, no stray output files."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from metricrl.cli import main
+
+
+@pytest.mark.parametrize("cmd", ["demo", "envdemo", "evaluate", "sweep", "train"])
+def test_every_command_has_help_and_writes_nothing(cmd, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main([cmd, "--help"]) == 0
+    assert "usage: metricrl " + cmd in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []  # envdemo took '--help' for its output folder and wrote 15 PNGs there
+
+
+def test_top_level_usage_lists_every_command(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for cmd in ("train", "presets", "tasks", "config", "sweep", "evaluate", "report", "demo", "envdemo"):
+        assert f"metricrl {cmd}" in out, cmd
+
+
+def test_envdemo_arguments(tmp_path, capsys):
+    assert main(["envdemo", "-x"]) == 2 and "unknown option '-x'" in capsys.readouterr().err
+    assert main(["envdemo", str(tmp_path), "seed=x"]) == 2 and "'seed=x'" in capsys.readouterr().err
+    assert main(["envdemo", str(tmp_path), "task=cheetah/runn"]) == 2
+    assert "Did you mean 'cheetah/run'" in capsys.readouterr().err
+    assert main(["envdemo", str(tmp_path / "g"), "task=acrobot/swingup"]) == 0  # a state-only task: 3 PNGs
+    assert sorted(p.name for p in (tmp_path / "g").iterdir()) == [
+        "acrobot-swingup_state_gaussian.png", "acrobot-swingup_state_none.png",
+        "acrobot-swingup_state_random_projection.png"]
+
+
+def test_output_into_a_closed_pipe_is_not_a_traceback():
+    # `metricrl sweep ... dry_run=true | head -1`: the reader goes away; the listing must stop quietly
+    p = subprocess.run(f"{sys.executable} -m metricrl sweep state_noise_std dry_run=true | head -1",
+                       shell=True, capture_output=True, text=True, timeout=120)
+    assert p.stdout.startswith("[new") and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr
