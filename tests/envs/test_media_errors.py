@@ -1,24 +1,11 @@
 import warnings
 
-import av
 import numpy as np
 import pytest
 
 from metricrl.envs import make, media
 
-
-def _write_clip(path, n=6, size=32, seed=0):
-    rng = np.random.default_rng(seed)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=10)
-        s.width = s.height = size
-        s.pix_fmt = "yuv420p"
-        for _ in range(n):
-            img = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
-            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
+from clipgen import write_clip
 
 
 def test_missing_folder(tmp_path):
@@ -44,7 +31,7 @@ def test_nothing_decodable(tmp_path):
 
 def test_corrupt_clip_skipped_and_short_bank_cycled(tmp_path):
     (tmp_path / "a_corrupt.mp4").write_bytes(np.random.default_rng(0).bytes(4096))
-    _write_clip(tmp_path / "b_good.mp4", n=6)
+    write_clip(tmp_path / "b_good.mp4", n=6)
     with pytest.warns(RuntimeWarning) as rec:
         env = make("cheetah/run", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=9, seed=0)
     msgs = [str(w.message) for w in rec]
@@ -91,7 +78,7 @@ def test_short_bank_warning_is_one_log_line_in_the_cli_and_silent_for_the_offlin
 
     media = tmp_path / "clips"
     media.mkdir()
-    _write_clip(media / "a.mp4", n=6)
+    write_clip(media / "a.mp4", n=6)
     tiny = ["agent=sac", "task=cartpole/balance", "obs=pixels", "distraction=video", "steps=20", "num_envs=2",
             "eval_episodes=2", "max_episode_steps=10", "init_steps=20", "init_updates=1", "batch_size=8", "quiet=true",
             "threads=1"]

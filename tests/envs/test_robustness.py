@@ -7,7 +7,6 @@ import struct
 import warnings
 import zlib
 
-import av
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -15,19 +14,7 @@ from PIL import Image
 
 from metricrl.envs import gym_id, make, make_vector, media
 
-
-def _write_clip(path, n=6, size=32, seed=0):
-    rng = np.random.default_rng(seed)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=10)
-        s.width = s.height = size
-        s.pix_fmt = "yuv420p"
-        for _ in range(n):
-            img = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
-            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
+from clipgen import write_clip
 
 
 def _write_png16(path, arr):
@@ -53,7 +40,7 @@ def _seq(folder, n=3, size=20):
 # ------------------------------------------------------------------------------------------ media folders
 def test_media_dir_that_is_a_file_says_so(tmp_path):
     clip = tmp_path / "clip.mp4"
-    _write_clip(clip)
+    write_clip(clip)
     with pytest.raises(ValueError, match="is a file, not a folder") as e:
         make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(clip))
     assert str(tmp_path) in str(e.value)          # names the folder to pass instead
@@ -73,7 +60,7 @@ def test_empty_media_dir_is_rejected_not_the_working_directory(tmp_path, monkeyp
 def test_symlinked_sub_folders_are_followed_once(tmp_path):
     real = tmp_path / "store"
     real.mkdir()
-    _write_clip(real / "c.mp4")
+    write_clip(real / "c.mp4")
     seq = _seq(tmp_path / "seqstore" / "s1")
     root = tmp_path / "media"
     root.mkdir()
@@ -87,7 +74,7 @@ def test_symlinked_sub_folders_are_followed_once(tmp_path):
 
 
 def test_hidden_entries_are_ignored(tmp_path):
-    _write_clip(tmp_path / "a.mp4")
+    write_clip(tmp_path / "a.mp4")
     (tmp_path / "._a.mp4").write_bytes(b"\x00\x05\x16\x07AppleDouble")   # macOS resource fork
     _seq(tmp_path / ".ipynb_checkpoints")
     _seq(tmp_path / "__MACOSX" / "x")
@@ -110,7 +97,7 @@ def test_corrupt_frame_of_an_image_sequence_skips_the_frame_not_the_sequence(tmp
 
 def test_images_with_only_broken_images_fall_back_to_clips(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"not a png")
-    _write_clip(tmp_path / "c.mp4", n=4)
+    write_clip(tmp_path / "c.mp4", n=4)
     with pytest.warns(RuntimeWarning, match="bad.png"):
         env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
     frames = media.decode_clip(str(tmp_path / "c.mp4"), 84, False, None)
@@ -123,7 +110,7 @@ def test_images_on_an_empty_folder_asks_for_images(tmp_path):
 
 
 def test_long_clip_is_not_decoded_whole(tmp_path, monkeypatch):
-    _write_clip(tmp_path / "long.mp4", n=40)
+    write_clip(tmp_path / "long.mp4", n=40)
     decoded = []
     orig = media.decode_clip
 
