@@ -256,6 +256,43 @@ def test_incremental_save_load(tmp_path):
     _same(buf, ReplayBuffer.from_checkpoint(tmp_path))  # other segmentation: still loads
 
 
+def test_the_generation_before_is_kept_until_the_next_save_and_load_can_roll_back_to_it(tmp_path):
+    """A trainer state records the replay save_id it goes with; a newer replay save (the state that goes with
+    it never written) must not cost the older one."""
+    new = lambda: ReplayBuffer(90, 3, (9, 4, 4), 2, frame_stack=3, obs_dtype=np.uint8,  # noqa: E731
+                               min_episode_len=6, segment_bytes=512)
+    buf, env, rng, _ = _filled(steps=40)  # 40 vector steps > 30 slots per env: the ring has wrapped
+    buf.save(tmp_path)
+    first = buf.save_id
+    snapshot = new()
+    snapshot.load(tmp_path)
+    run_stream(buf, env, 12, rng)  # overwrites slots the first generation still holds
+    buf.save(tmp_path)
+    assert buf.save_id == first + 1
+    assert json.loads((tmp_path / "manifest.prev.json").read_text())["save_id"] == first
+
+    newest = new()
+    newest.load(tmp_path, save_id=first + 1)
+    _same(buf, newest)
+    back = new()
+    back.load(tmp_path, save_id=first)  # the state on disk is the older one: restore exactly that
+    _same(snapshot, back)
+    assert json.loads((tmp_path / "manifest.json").read_text())["save_id"] == first  # made current again
+    again = new()
+    again.load(tmp_path)
+    _same(snapshot, again)  # the newer generation's files are gone, the older one is complete
+    # saving on from the rolled-back buffer is incremental and loads back exactly
+    run_stream(back, env, 2, rng)
+    back.save(tmp_path)
+    last = new()
+    last.load(tmp_path, save_id=back.save_id)
+    _same(back, last)
+    # a generation that is not kept: the newest one is loaded (the trainer rewinds its counters)
+    other = new()
+    other.load(tmp_path, save_id=first - 5)
+    _same(back, other)
+
+
 def test_load_rejects_other_config(tmp_path):
     buf, *_ = _filled()
     buf.save(tmp_path)

@@ -261,8 +261,89 @@ def test_sigkill_resume_equals_uninterrupted(tmp_path):
     assert len(tr.buffer) == 400
 
 
+# 50 slots per env for 200 transitions per env: the replay ring wraps four times
+WRAPPED = [*RESUME, "replay_capacity=100"]
+
+
+def test_a_kill_between_the_replay_save_and_the_state_save_resumes_exactly_in_a_wrapped_ring(tmp_path, monkeypatch):
+    """The replay generation the committed state refers to is kept until the next save: a kill after the new
+    replay manifest but before the new state.pt restores that exact buffer (the rewind fallback dropped the
+    overwritten transitions of a wrapped ring, and every batch after the resume differed)."""
+    from metricrl.training import checkpoint as ckpt
+
+    ref = train(build_config(parse_overrides([*WRAPPED, f"out={tmp_path / 'ref'}"])))
+    out = tmp_path / "killed"
+
+    class Killed(BaseException):
+        pass
+
+    real, calls = ckpt.save_state, []
+
+    def killed_in_the_8th(obj, folder):
+        calls.append(1)
+        if len(calls) == 8:  # the replay of this checkpoint is saved, its state is not
+            raise Killed
+        real(obj, folder)
+
+    monkeypatch.setattr(ckpt, "save_state", killed_in_the_8th)
+    with pytest.raises(Killed):
+        train(build_config(parse_overrides([*WRAPPED, f"out={out}"])))
+    monkeypatch.undo()
+    train(build_config(parse_overrides([*WRAPPED, f"out={out}"])))
+    assert _strip(_rows(out / "eval.csv")) == _strip(_rows(ref / "eval.csv"))
+    assert _strip(_rows(out / "train.csv")) == _strip(_rows(ref / "train.csv"))
+    _assert_same_tensors(ckpt.load(out / "checkpoint" / "state.pt")["agent"],
+                         ckpt.load(ref / "checkpoint" / "state.pt")["agent"])
+    # the superseded generation was dropped again: two manifests' worth of segment files at most
+    names = sorted(p.name for p in (out / "checkpoint" / "replay").iterdir())
+    assert "manifest.json" in names and len([n for n in names if n.endswith(".npz")]) <= 4, names
+
+
+def _tb_steps(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tb"))
+    acc.Reload()
+    return [e.step for e in acc.Scalars(tag)]
+
+
+@pytest.mark.parametrize("resumable", [False, True], ids=["before the first checkpoint", "after a checkpoint"])
+def test_rows_and_tensorboard_events_of_a_killed_attempt_are_not_doubled(tmp_path, monkeypatch, resumable):
+    """Killed before its first checkpoint, a rerun starts over: the attempt's eval/train rows used to stay in
+    front of the new ones (each row twice). TensorBoard hides the events past the step a run continues from."""
+    args = [*RESUME, "tensorboard=true", f"checkpoint_minutes={0 if resumable else 1000}"]
+    ref = train(build_config(parse_overrides([*args, f"out={tmp_path / 'ref'}"])))
+    out = tmp_path / "killed"
+
+    class Killed(BaseException):
+        pass
+
+    real, evals = Trainer.evaluate, []
+
+    def killed_after_the_3rd_eval(self):
+        row = real(self)
+        evals.append(row["step"])
+        if len(evals) == 3:
+            self.sinks.close()  # the events reach the disk, as a writer's periodic flush would have done
+            raise Killed
+        return row
+
+    monkeypatch.setattr(Trainer, "evaluate", killed_after_the_3rd_eval)
+    with pytest.raises(Killed):
+        train(build_config(parse_overrides([*args, f"out={out}"])))
+    monkeypatch.undo()
+    assert len(_rows(out / "eval.csv")) == 3
+    train(build_config(parse_overrides([*args, f"out={out}"])))
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+    assert _strip(_rows(out / "eval.csv")) == _strip(_rows(ref / "eval.csv"))
+    assert _strip(_rows(out / "train.csv")) == _strip(_rows(ref / "train.csv"))
+    assert _tb_steps(out, "eval/return_id") == [100, 200, 300, 400]
+
+
+@pytest.mark.parametrize("ring", [RESUME, WRAPPED], ids=["ring not full", "wrapped ring"])
 def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_and_still_equals_uninterrupted(
-        tmp_path, monkeypatch, caplog):
+        tmp_path, monkeypatch, caplog, ring):
+    RESUME = ring  # noqa: N806 - the test body below runs with either ring
     ref = train(build_config(parse_overrides([*RESUME, f"out={tmp_path / 'ref'}"])))
     out = tmp_path / "crashed"
     saves = []
@@ -356,7 +437,9 @@ def test_an_unreadable_replay_segment_stops_the_resume_with_a_clear_error(tmp_pa
     from metricrl.training import ConfigError
 
     run = _run(tmp_path, "task=cartpole/balance")
-    seg = sorted((run / "checkpoint" / "replay").glob("frames-*.npz"))[0]
+    replay = run / "checkpoint" / "replay"
+    seg_no, version = next(iter(json.loads((replay / "manifest.json").read_text())["segments"]["frames"].items()))
+    seg = replay / f"frames-{int(seg_no):06d}.v{version}.npz"  # one the latest generation uses
     seg.write_bytes(b"not a zip")
     with pytest.raises(ConfigError, match=f"replay segment .*{seg.name} cannot be read"):
         _run(tmp_path, "task=cartpole/balance", "steps=120")

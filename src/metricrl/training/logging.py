@@ -94,10 +94,11 @@ class CsvLog:
 
 
 class TensorBoardSink:
-    def __init__(self, logdir: Path):
+    def __init__(self, logdir: Path, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(str(logdir))
+        # purge_step: events of earlier writers at steps >= it are hidden (a resumed run logs them again)
+        self.writer = SummaryWriter(str(logdir), purge_step=purge_step)
 
     def log(self, metrics: dict, step: int) -> None:
         for k, v in metrics.items():
@@ -157,11 +158,11 @@ class WandbSink:
 class Sinks:
     """Fan-out to the optional sinks; a failing sink is disabled with one warning."""
 
-    def __init__(self, run_dir: Path, cfg, config_dict: dict):
+    def __init__(self, run_dir: Path, cfg, config_dict: dict, purge_step: int | None = None):
         self.sinks = []
         if cfg.tensorboard:
             try:
-                self.sinks.append(TensorBoardSink(Path(run_dir) / "tb"))
+                self.sinks.append(TensorBoardSink(Path(run_dir) / "tb", purge_step))
             except Exception as e:
                 log.warning("TensorBoard disabled: %s", e)
         if cfg.wandb:

@@ -61,6 +61,7 @@ class ReplayCheckpointError(ValueError):
 
 
 _MANIFEST = "manifest.json"
+_PREV_MANIFEST = "manifest.prev.json"  # the generation before: what a not-yet-replaced trainer state refers to
 _FORMAT = 1
 _SEG_RE = re.compile(r"^(frames|trans)-(\d{6})\.v(\d+)\.npz$")
 _DEFAULT_SEGMENT_BYTES = 64 * 1024 * 1024
@@ -473,12 +474,8 @@ class ReplayBuffer:
         folder.mkdir(parents=True, exist_ok=True)
         key = str(folder.resolve())
         manifest_path = folder / _MANIFEST
-        incremental = False
-        if self._ckpt_folder == key and manifest_path.exists():
-            try:
-                incremental = json.loads(manifest_path.read_text()).get("token") == self._ckpt_token
-            except (OSError, ValueError):
-                incremental = False
+        old = _read_manifest_or_none(manifest_path)
+        incremental = self._ckpt_folder == key and old is not None and old.get("token") == self._ckpt_token
         if incremental:
             versions = {k: dict(v) for k, v in self._seg_versions.items()}
             todo_f = np.flatnonzero(self._dirty_f & self._written_f)
@@ -488,7 +485,6 @@ class ReplayBuffer:
             versions = {"frames": {}, "trans": {}}
             todo_f = np.flatnonzero(self._written_f)
             todo_t = np.flatnonzero(self._written_t)
-            old = _read_manifest_or_none(manifest_path)
             save_id = max(self._save_id, int(old["save_id"]) if old else 0) + 1
         written = 0
         for kind, todo in (("frames", todo_f), ("trans", todo_t)):
@@ -507,15 +503,14 @@ class ReplayBuffer:
             "segments": {k: {str(s): v for s, v in sorted(d.items())} for k, d in versions.items()},
         }
         _fsync_dir(folder)
+        # The trainer state that refers to the old generation is replaced only after this save returns: keep
+        # that generation (its manifest and segment files) until the next save, so that a kill in between, or
+        # a fallback to state.prev.pt, finds the exact buffer it refers to (load(save_id=...)).
+        if old is not None:
+            _atomic_write(folder / _PREV_MANIFEST, lambda f: f.write(json.dumps(old, indent=1).encode()))
         _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
         _fsync_dir(folder)
-        # the new manifest is durable: superseded / orphaned segment files can go
-        for p in folder.iterdir():
-            m = _SEG_RE.match(p.name)
-            if m and versions[m.group(1)].get(int(m.group(2))) != int(m.group(3)):
-                p.unlink(missing_ok=True)
-            elif p.name.startswith(".") and p.name.endswith(".tmp"):
-                p.unlink(missing_ok=True)
+        self._remove_unreferenced(folder, [versions, _versions_of(old)])
         self._dirty_f[:] = False
         self._dirty_t[:] = False
         self._ckpt_folder, self._ckpt_token = key, token
@@ -523,10 +518,35 @@ class ReplayBuffer:
         self._seg_versions = versions
         return written
 
-    def load(self, folder: str | os.PathLike) -> None:
-        """Restore contents and counters from ``folder`` (written by :meth:`save`) into this buffer."""
+    @property
+    def save_id(self) -> int:
+        """The generation of the last :meth:`save` / :meth:`load` (record it with the state that goes with it)."""
+        return self._save_id
+
+    @staticmethod
+    def _remove_unreferenced(folder: Path, keep: list[dict]) -> None:
+        """Delete segment files that none of the ``keep`` generations ({kind: {seg: version}}) uses, and temps."""
+        for p in folder.iterdir():
+            m = _SEG_RE.match(p.name)
+            if m and not any(k.get(m.group(1), {}).get(int(m.group(2))) == int(m.group(3)) for k in keep):
+                p.unlink(missing_ok=True)
+            elif p.name.startswith(".") and p.name.endswith(".tmp"):
+                p.unlink(missing_ok=True)
+
+    def load(self, folder: str | os.PathLike, save_id: int | None = None) -> None:
+        """Restore contents and counters from ``folder`` (written by :meth:`save`) into this buffer.
+
+        ``save_id``: the generation to restore (the one recorded with the trainer state). When the folder is one
+        save ahead (a kill between the replay save and the state save, or a fallback to the state before), the
+        kept previous generation is restored and made current again; if it is not there, the newest one is
+        loaded (the caller then rewinds the counters, losing the overwritten transitions)."""
         folder = Path(folder)
         manifest = _read_manifest_or_none(folder / _MANIFEST)
+        rolled_back = False
+        if save_id is not None and (manifest is None or int(manifest.get("save_id", -1)) != int(save_id)):
+            prev = _read_manifest_or_none(folder / _PREV_MANIFEST)
+            if prev is not None and int(prev.get("save_id", -1)) == int(save_id):
+                manifest, rolled_back = prev, True
         if manifest is None:
             raise ReplayCheckpointError(f"no readable replay checkpoint manifest in {folder}: the replay buffer of "
                                         "this checkpoint is lost. Restore the checkpoint folder from a copy, or "
@@ -574,6 +594,10 @@ class ReplayBuffer:
         self._ckpt_token = manifest["token"]
         self._save_id = int(manifest["save_id"])
         self._seg_versions = versions
+        if rolled_back:  # the newer generation belongs to no trainer state: drop it, so saves build on this one
+            _atomic_write(folder / _MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+            _fsync_dir(folder)
+            self._remove_unreferenced(folder, [versions])
 
     @classmethod
     def from_checkpoint(cls, folder: str | os.PathLike, **kwargs: Any) -> "ReplayBuffer":
@@ -588,6 +612,12 @@ class ReplayBuffer:
         )
         buf.load(folder)
         return buf
+
+
+def _versions_of(manifest: dict | None) -> dict[str, dict[int, int]]:
+    if not manifest:
+        return {}
+    return {k: {int(seg): int(v) for seg, v in d.items()} for k, d in manifest.get("segments", {}).items()}
 
 
 def _read_manifest_or_none(path: Path) -> dict | None:

@@ -304,7 +304,6 @@ class Trainer:
         self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
-        self.sinks = Sinks(self.run_dir, cfg, self.config_dict)
 
     def _check_resources(self, capacity: int) -> None:
         """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""
@@ -343,6 +342,7 @@ class Trainer:
             "env": self.env.get_state(),
             "train_episode_returns": list(self.recent_returns),
             "buffer": self.buffer.state_dict(),
+            "replay_save_id": self.buffer.save_id,  # the replay generation this state goes with
             "train_window": self.window.state_dict(),
         }
 
@@ -380,7 +380,7 @@ class Trainer:
         from metricrl.training.replay import ReplayCheckpointError
 
         try:
-            self.buffer.load(self.ckpt_dir / "replay")
+            self.buffer.load(self.ckpt_dir / "replay", save_id=state.get("replay_save_id"))
         except ReplayCheckpointError as e:
             raise ConfigError(str(e)) from None
         self._rewind_buffer(state["buffer"])
@@ -394,10 +394,12 @@ class Trainer:
         return True
 
     def _rewind_buffer(self, saved: dict) -> None:
-        """A kill between the replay save and the state save leaves the replay one checkpoint ahead.
+        """The last resort when the replay generation of the state is gone (e.g. a checkpoint of an older
+        version, or state.pt lost after two more replay saves): the replay is ahead of the state.
 
         Rewind its counters to the state's; transitions whose slots the newer save overwrote are dropped
-        from the valid range (never served corrupted), and the deterministic rerun re-adds the rest.
+        from the valid range (never served corrupted), and the deterministic rerun re-adds the rest (exact
+        only while the ring has not wrapped). Normally ``buffer.load(save_id=...)`` restores the exact one.
         """
         now = self.buffer.state_dict()
         if now["t_count"] == saved["t_count"]:
@@ -545,6 +547,14 @@ class Trainer:
         self.window = LossWindow()  # partial train.csv row (restored on resume)
         resumed = self._try_resume()
         self._last_ckpt_step = self.counters.step if resumed else None
+        if not resumed and (self.eval_log.rows or self.train_log.rows):
+            # an attempt killed before its first checkpoint: its rows would otherwise stay, doubled by this one
+            log.warning("%s holds %d eval.csv / %d train.csv rows of an attempt stopped before its first checkpoint; "
+                        "the run starts over and rewrites them", self.run_dir, self.eval_log.rows, self.train_log.rows)
+            self.eval_log.truncate(0)
+            self.train_log.truncate(0)
+        # TensorBoard hides the events a killed attempt logged after the step this one continues from
+        self.sinks = Sinks(self.run_dir, cfg, self.config_dict, purge_step=self.counters.step + 1 if resumed else 0)
         if not resumed:  # where to look (eval.csv, train.csv, tb/) while it runs, not only at the end
             log.info("training %s on %s (%s, %s) for %d transitions in %s", cfg.agent["name"], cfg.task, cfg.obs,
                      cfg.distraction, cfg.steps, self.run_dir)
