@@ -315,6 +315,13 @@ def test_a_run_folder_copied_elsewhere_is_not_counted_twice(tmp_path):
     rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep2", metrics=["return_id"], reps=50, poi_reps=0,
                           figures=False)
     assert rep.per_task.iloc[0]["mean"] == pytest.approx(200.0)
+    # a short pilot of seed 3 next to the full run: the full run's budget wins, the pilot is flagged with both
+    make_run(tmp_path / "runs" / "pilot_s3", seed=3, steps=200, evals=[(200, 5, 0.5)])
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep3", metrics=["return_id"], reps=50, poi_reps=0,
+                          figures=False)
+    assert rep.per_task.iloc[0]["mean"] == pytest.approx(200.0)
+    pilot = pd.read_csv(tmp_path / "rep3" / "runs.csv").set_index("path").loc[str(tmp_path / "runs" / "pilot_s3")]
+    assert not pilot.used and "budget 200 vs 1,000" in pilot["flags"]
 
 
 def test_nan_and_inf_eval_values_are_flagged_and_left_out(tmp_path):

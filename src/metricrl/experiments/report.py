@@ -311,9 +311,9 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
 
 
 def _mark_duplicates(records: list[RunRecord]) -> None:
-    """Runs with the same setting, task, method and seed (a run folder copied elsewhere, two roots that overlap):
-    one is used (finished first, then the longest, then the first path), the others are flagged and not scored,
-    so that a seed is never counted twice."""
+    """Runs with the same setting, task, method and seed (a run folder copied elsewhere, two roots that overlap,
+    a short pilot next to the full run): one is used (the largest budget, then finished, then the longest, then
+    the first path), the others are flagged and not scored, so that a seed is never counted twice."""
     groups: dict[tuple, list[RunRecord]] = {}
     for r in records:
         groups.setdefault((r.setting, r.task, r.method, r.seed), []).append(r)
@@ -321,11 +321,12 @@ def _mark_duplicates(records: list[RunRecord]) -> None:
         if len(rs) < 2:
             continue
         last = lambda r: r.last_step if np.isfinite(r.last_step) else -1.0  # noqa: E731
-        keep = sorted(rs, key=lambda r: (r.status != "finished", -last(r), -r.n_points, r.path))[0]
+        keep = sorted(rs, key=lambda r: (-r.budget, r.status != "finished", -last(r), -r.n_points, r.path))[0]
         for r in rs:
             if r is not keep:
                 r.duplicate_of = keep.path
-                r.flags.append(f"duplicate of {keep.path} (same setting, task, method and seed): not used")
+                other = f"; budget {r.budget:,} vs {keep.budget:,}" if r.budget != keep.budget else ""
+                r.flags.append(f"duplicate of {keep.path} (same setting, task, method and seed{other}): not used")
 
 
 def _label_methods(records: list[RunRecord]) -> None:
