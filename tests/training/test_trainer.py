@@ -185,6 +185,35 @@ def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
 
 
+def test_the_disk_warning_counts_only_the_replay_generation_in_use(tmp_path, monkeypatch, caplog):
+    import shutil
+    from collections import namedtuple
+
+    from metricrl.training.replay import ReplayBuffer
+
+    run = _run(tmp_path, "task=cheetah/run", "distraction=gaussian", "replay_capacity=40")  # a wrapped ring
+    replay = run / "checkpoint" / "replay"
+    in_use = ReplayBuffer.checkpoint_bytes(replay)
+    all_files = sum(f.stat().st_size for f in replay.glob("*.npz"))
+    assert 0 < in_use < all_files  # the generation before is kept next to it
+    tr = Trainer(build_config(parse_overrides([*TINY, "task=cheetah/run", "distraction=gaussian", "replay_capacity=40",
+                                               "steps=120", f"out={run}"])))
+    tr._build()
+    need = tr.buffer.nbytes
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use - 1))
+    with caplog.at_level("WARNING", logger="metricrl"):
+        tr._check_resources(40)
+    assert "checkpoints will write the replay buffer" in caplog.text  # 1 byte short of what is still to write
+    caplog.clear()
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use))
+    with caplog.at_level("WARNING", logger="metricrl"):
+        tr._check_resources(40)
+    assert "checkpoints will write" not in caplog.text
+    for env in (tr.env, tr.eval_id):
+        env.close()
+
+
 def test_memory_limits_reads_this_machine():
     from metricrl.training.trainer import memory_limits
 

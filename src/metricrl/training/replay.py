@@ -518,6 +518,20 @@ class ReplayBuffer:
         self._seg_versions = versions
         return written
 
+    @staticmethod
+    def checkpoint_bytes(folder: str | os.PathLike) -> int:
+        """Bytes of the segment files the current manifest of ``folder`` uses (not the kept generation before)."""
+        folder = Path(folder)
+        manifest = _read_manifest_or_none(folder / _MANIFEST)
+        total = 0
+        for kind, segs in _versions_of(manifest).items():
+            for seg, ver in segs.items():
+                try:
+                    total += (folder / f"{kind}-{seg:06d}.v{ver}.npz").stat().st_size
+                except OSError:
+                    pass
+        return total
+
     @property
     def save_id(self) -> int:
         """The generation of the last :meth:`save` / :meth:`load` (record it with the state that goes with it)."""

@@ -325,8 +325,7 @@ class Trainer:
             free = shutil.disk_usage(self.run_dir).free
         except OSError:
             return
-        replay = self.ckpt_dir / "replay"
-        written = sum(f.stat().st_size for f in replay.glob("*.npz")) if replay.is_dir() else 0
+        written = self.buffer.checkpoint_bytes(self.ckpt_dir / "replay")  # what a resumed run already has
         if need - written > free:
             log.warning("checkpoints will write the replay buffer to %s (up to %s more) and %s is free there: a "
                         "checkpoint will fail once the disk is full; free space or pass another out=",
