@@ -38,6 +38,11 @@ PIXEL_SETTINGS = {"media_dir": None, "media_eval_dir": None, "num_frames": 1000,
                   "render_quality": "fast", "media_seed": None}
 
 
+def is_int(v, low: int) -> bool:
+    """An integer (not a bool, not a float) >= ``low``."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low
+
+
 def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
     """Validate ``settings`` for (obs, distraction) and fill in the defaults."""
     if obs not in ("state", "pixels"):
@@ -69,7 +74,7 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
         v = out[key]
         if v is None and none_ok:
             continue
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+        if not is_int(v, low):
             extra = " or None (default: the env's seed)" if none_ok else ""
             raise ValueError(f"{key} ({what}) must be an integer >= {low}{extra}, got {v!r}")
         out[key] = int(v)
@@ -81,7 +86,7 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
                                  f"default, got {v!r}" + (" (an empty path would search the working directory)"
                                                           if isinstance(v, str) else ""))
     ar = out["action_repeat"]
-    if ar is not None and not (isinstance(ar, (int, np.integer)) and not isinstance(ar, bool) and ar >= 1):
+    if ar is not None and not is_int(ar, 1):
         raise ValueError(f"action_repeat must be an integer >= 1 (or None for the task's own), got {ar!r}")
     checks = {"noise_std": "nonneg", "noise_mean": "finite", "proj_std": "positive"} if obs == "state" else \
         {"pixel_noise_std": "nonneg"}
@@ -204,7 +209,7 @@ class DistractingDMCEnv(gym.Env):
                              "(84, 84, 3) uint8 frame")
         s = resolve_settings(obs, distraction, settings)
         self.settings, self.obs_type, self.distraction, self.split = s, obs, distraction, split
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        if not is_int(seed, 0):
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed_value = int(seed)
         # validated by resolve_settings (None: the task's own)

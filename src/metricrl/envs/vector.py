@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dmc import IMAGE_SIZE, DistractingDMCEnv, emit_pixels, resolve_settings
+from .dmc import IMAGE_SIZE, DistractingDMCEnv, emit_pixels, is_int, resolve_settings
 from . import distractions as D
 from .tasks import get_task
 
@@ -150,9 +150,9 @@ def make_vector(task, obs: str = "state", distraction: str = "none", seed: int =
     """
     t = get_task(task)
     s = resolve_settings(obs, distraction, settings)   # fail fast before building anything
-    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+    if not is_int(num_envs, 1):
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+    if not is_int(seed, 0):
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if split not in ("train", "eval"):
         raise ValueError(f"split must be 'train' or 'eval', got {split!r}")

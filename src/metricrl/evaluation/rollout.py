@@ -74,8 +74,9 @@ def collect_rollout(
 
     More episodes than envs run several vector episodes; with fewer, only envs ``0..num_episodes-1`` of
     the last vector episode count. ``seed``: the first reset reseeds env i with seed + i (gym's
-    ``reset(seed=...)``), so the episodes depend on ``seed`` alone, not on what the env ran before. An env that ends before the others (not expected: all envs truncate
-    together) contributes no rewards or anchors after its end.
+    ``reset(seed=...)``), so the episodes depend on ``seed`` alone, not on what the env ran before. An env
+    that ends before the others (not expected: all envs truncate together) contributes no rewards or anchors
+    after its end.
     """
     n = int(venv.num_envs)
     num_episodes = n if num_episodes is None else int(num_episodes)

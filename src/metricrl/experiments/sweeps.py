@@ -38,6 +38,7 @@ from typing import Any, Iterable
 import yaml
 
 from metricrl import yamlio
+from metricrl.training.config import DEFAULT_DISTRACTION, TrainConfig
 from metricrl.training.config import RUNTIME_KEYS as _TRAIN_RUNTIME_KEYS
 
 SWEEP_DIR = Path(__file__).with_name("sweeps")
@@ -210,8 +211,6 @@ def config_hash(overrides: dict[str, Any]) -> str:
 
 def run_dir(root: str | Path, group: str, overrides: dict[str, Any]) -> Path:
     """``<root>/<group>/<task>/<obs>-<distraction>[-k=v...]/<agent>[-agent.k=v...]-<hash>/seed_<n>``."""
-    from metricrl.training.config import DEFAULT_DISTRACTION, TrainConfig
-
     ov = {k: canon(v) for k, v in overrides.items()}
     # keys the sweep leaves to the trainer's defaults are named by those defaults (the hash covers overrides only)
     obs = str(ov.get("obs", TrainConfig.obs))

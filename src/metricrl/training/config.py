@@ -11,7 +11,6 @@ import dataclasses
 import difflib
 import hashlib
 import json
-import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -235,12 +234,6 @@ def validate(cfg: TrainConfig) -> None:
     for key in ("init_steps", "init_updates", "threads", "noise_dim"):
         if getattr(cfg, key) < 0:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
-    for key, low, strict in (("noise_std", 0.0, False), ("pixel_noise_std", 0.0, False), ("proj_std", 0.0, True),
-                             ("noise_mean", -math.inf, False)):
-        v = getattr(cfg, key)  # sweeps validate here: a bad value must not wait for the env of each run
-        if not math.isfinite(v) or v < low or (strict and v == low):
-            raise ConfigError(f"{key} must be a finite number {'>' if strict else '>='} {low:g}, got {v}"
-                              if math.isfinite(low) else f"{key} must be a finite number, got {v}")
     if cfg.replay_ratio < 0:
         raise ConfigError(f"replay_ratio must be >= 0, got {cfg.replay_ratio}")
     if cfg.checkpoint_minutes < 0:
@@ -261,6 +254,12 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"window must be [lo, hi] with lo <= hi, got {cfg.window}")
     if cfg.action_repeat is not None and cfg.action_repeat <= 0:
         raise ConfigError(f"action_repeat must be positive, got {cfg.action_repeat}")
+    from metricrl.envs.dmc import resolve_settings
+
+    try:  # the env's own checks (noise / projection ranges, ...): sweeps validate here, before any env exists
+        resolve_settings(cfg.obs, cfg.distraction, env_settings(cfg))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     for key in ("media_dir", "media_eval_dir"):
         path = getattr(cfg, key)
         if cfg.obs == "pixels" and path is not None and not Path(os.path.expanduser(path)).is_dir():

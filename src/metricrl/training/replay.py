@@ -461,7 +461,7 @@ class ReplayBuffer:
                 "rewards": self._rewards[sl],
                 "obs_frame": self._obs_frame[sl],
             }
-        path = folder / f"{kind}-{seg:06d}.v{version}.npz"
+        path = folder / _seg_name(kind, seg, version)
         _atomic_write(path, lambda f: np.savez(f, **arrays))
 
     def save(self, folder: str | os.PathLike) -> int:
@@ -507,8 +507,8 @@ class ReplayBuffer:
         # that generation (its manifest and segment files) until the next save, so that a kill in between, or
         # a fallback to state.prev.pt, finds the exact buffer it refers to (load(save_id=...)).
         if old is not None:
-            _atomic_write(folder / _PREV_MANIFEST, lambda f: f.write(json.dumps(old, indent=1).encode()))
-        _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+            _write_manifest(folder / _PREV_MANIFEST, old)
+        _write_manifest(manifest_path, manifest)
         _fsync_dir(folder)
         self._remove_unreferenced(folder, [versions, _versions_of(old)])
         self._dirty_f[:] = False
@@ -527,7 +527,7 @@ class ReplayBuffer:
         for kind, segs in _versions_of(manifest).items():
             for seg, ver in segs.items():
                 try:
-                    total += (folder / f"{kind}-{seg:06d}.v{ver}.npz").stat().st_size
+                    total += (folder / _seg_name(kind, seg, ver)).stat().st_size
                 except OSError:
                     pass
         return total
@@ -582,7 +582,7 @@ class ReplayBuffer:
                 seg = int(seg_s)
                 sl = self._seg_rows(kind, seg, rows[kind])
                 own = np.arange(sl.start, sl.stop) // (self._seg_f if kind == "frames" else self._seg_t)
-                path = folder / f"{kind}-{seg:06d}.v{ver}.npz"
+                path = folder / _seg_name(kind, seg, ver)
                 try:
                     with np.load(path) as z:
                         if kind == "frames":
@@ -609,7 +609,7 @@ class ReplayBuffer:
         self._save_id = int(manifest["save_id"])
         self._seg_versions = versions
         if rolled_back:  # the newer generation belongs to no trainer state: drop it, so saves build on this one
-            _atomic_write(folder / _MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+            _write_manifest(folder / _MANIFEST, manifest)
             _fsync_dir(folder)
             self._remove_unreferenced(folder, [versions])
 
@@ -626,6 +626,14 @@ class ReplayBuffer:
         )
         buf.load(folder)
         return buf
+
+
+def _seg_name(kind: str, seg: int, version: int) -> str:
+    return f"{kind}-{seg:06d}.v{version}.npz"  # matched by _SEG_RE
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    _atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
 
 
 def _versions_of(manifest: dict | None) -> dict[str, dict[int, int]]:

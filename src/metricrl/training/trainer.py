@@ -248,14 +248,16 @@ class Trainer:
             kind, one = "pixel" if cfg.obs == "state" else "state", len(inert_env) == 1
             log.warning("%s %s no effect with obs=%s (%s)", ", ".join(f"{k}={getattr(cfg, k)}" for k in inert_env),
                         "has" if one else "have", cfg.obs, f"a {kind} setting" if one else f"{kind} settings")
-        if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")) and (
-                (cfg.media_dir is None) != (cfg.media_eval_dir is None)):
-            mine, builtin = (("media_dir", "media_eval_dir") if cfg.media_dir is not None
-                             else ("media_eval_dir", "media_dir"))
-            log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline clips instead; pass "
-                        "%s=<folder> of the same kind of media for a %s test", mine, getattr(cfg, mine), builtin,
-                        "OOD evaluation" if builtin == "media_eval_dir" else "training",
-                        builtin, "held-out (OOD)" if builtin == "media_eval_dir" else "matching training/OOD")
+        if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")):
+            unpaired = None
+            if cfg.media_dir is not None and cfg.media_eval_dir is None:
+                unpaired = ("media_dir", "media_eval_dir", "OOD evaluation")
+            elif cfg.media_dir is None and cfg.media_eval_dir is not None:
+                unpaired = ("media_eval_dir", "media_dir", "training")
+            if unpaired:
+                given, missing, env = unpaired
+                log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline clips instead; pass "
+                            "%s=<folder> of the same kind of media", given, getattr(cfg, given), missing, env, missing)
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
         self.task = get_task(cfg.task)
