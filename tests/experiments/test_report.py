@@ -430,3 +430,107 @@ def test_report_sweep_takes_the_overrides_the_sweep_was_launched_with(tmp_path, 
     # a mistyped override is named before any run is read
     assert rp.main_report([str(root), "--out", str(out2), "--sweep", "ablation_dbc_normed", "filter=tsak=x"]) == 2
     assert "no run has the key 'tsak'" in capsys.readouterr().err
+
+
+def _rec(task, method, seed, value, setting="s", window=(0, 1), obs="state", **scores):
+    return rp.RunRecord("p", task, obs, "gaussian", setting, {"obs": obs, "distraction": "gaussian"}, method, {},
+                        seed, "finished", 1, 1, window, "", 1, False, {"return_id": value, **scores}, method=method)
+
+
+def test_score_matrix_uses_n_seeds_per_task_when_few_are_common():
+    """Seeds {1,2,3} / {3,4}: one seed in common, but every task has two runs: the matrix keeps two per task
+    (the common seed first), so the CI exists and the probability of improvement uses 4 runs, not 2."""
+    mat, tasks, dropped = rp.score_matrix({"a": {1: 1.0, 2: 2.0, 3: 3.0}, "b": {3: 30.0, 4: 40.0}})
+    assert dropped == 1 and mat.tolist() == [[3.0, 30.0], [1.0, 40.0]]
+    recs = [_rec(t, a, sd, v + (0.5 if a == "simsr" and sd == 1 else 0.0))
+            for a in ("sac", "simsr") for t, d in (("a", {1: 1.0, 2: 2.0, 3: 3.0}), ("b", {3: 30.0, 4: 40.0}))
+            for sd, v in d.items()]
+    agg = rp.aggregate_table(recs, ["return_id"], reps=200).set_index("method")
+    assert np.isfinite(agg.loc["sac", "ci_lo"]) and "one seed" not in agg.loc["sac", "flags"]
+    poi = rp.poi_table(recs, ["return_id"], reps=0)
+    x = np.array([[3.0, 30.0], [1.5, 40.0]])      # simsr: seeds 3, 1 in task a; 3, 4 in task b
+    y = np.array([[3.0, 30.0], [1.0, 40.0]])
+    assert poi.n_runs.iloc[0] == 4 and poi.poi.iloc[0] == pytest.approx(oracle_poi(x, y))
+
+
+def test_cells_mixing_reporting_windows_are_flagged():
+    recs = [_rec("a", "sac", 1, 1.0, window=(1.95e6, 2.05e6)), _rec("a", "sac", 2, 2.0, window=(1.9e5, 2e5))]
+    pt = rp.per_task_table(recs, ["return_id"])
+    assert "mixed reporting windows: [190000, 200000], [1950000, 2050000]" in pt["flags"].iloc[0]
+    agg = rp.aggregate_table(recs, ["return_id"], reps=0)
+    assert "mixed reporting windows" in agg["flags"].iloc[0]
+    same = rp.per_task_table([_rec("a", "sac", 1, 1.0), _rec("a", "sac", 2, 2.0)], ["return_id"])
+    assert "mixed" not in same["flags"].iloc[0]
+
+
+def test_setting_label_keys_on_the_noise_parameters_that_apply():
+    px = {"obs": "pixels", "distraction": "noise"}
+    assert rp.setting_of({**px, "pixel_noise_std": 0.5, "noise_std": 1.0})[0] == "pixels/noise std=0.5"
+    assert rp.setting_of({**px, "pixel_noise_std": 1.0, "noise_std": 2.0})[0] == "pixels/noise"  # inert noise_std
+    st = {"obs": "state", "distraction": "gaussian", "noise_std": 1.0, "noise_dim": 32}
+    assert rp.setting_of(st)[0] == rp.setting_of({**st, "noise_mean": 0.0})[0] == "state/gaussian std=1 dim=32"
+    label, params = rp.setting_of({**st, "noise_mean": 3})
+    assert label == "state/gaussian std=1 dim=32 mean=3" and params["noise_mean"] == 3.0
+
+
+def test_figure_groups_put_each_study_in_its_own_figure():
+    ms = ["sac", "simsr", "my-method", "sac-ln", "dbc-ln", "dbc-normed", "dbc-normed-ln", "dbc-normed-huber-ln",
+          "dbc-normed-target-ln", "simsr-basic", "simsr-withrp", "isolated-dbc", "isolated-zp", "isolated-dbc-ln",
+          "isolated-zp-ln", "isolated-mico-zp-ln", "isolated-dbc-normed-zp-ln-nobaseln", "dbc[lambda_M=0.3]"]
+    g = rp.figure_groups(ms)
+    assert list(g) == ["", "ln", "dbc-normed-variants", "isolated", "isolated-ln", "isolated-zp-ln",
+                       "isolated-zp-ln-nobaseln", "simsr-variants"]
+    assert set(g[""]) == {"sac", "simsr", "dbc-normed", "my-method", "dbc[lambda_M=0.3]"}
+    assert set(g["ln"]) == {"sac-ln", "dbc-ln", "dbc-normed-ln"}
+    assert set(g["dbc-normed-variants"]) == {"dbc-normed-ln", "dbc-normed-huber-ln", "dbc-normed-target-ln"}
+    assert set(g["simsr-variants"]) == {"simsr", "simsr-basic", "simsr-withrp"}
+    assert set(g["isolated"]) == {"sac-ln", "isolated-dbc", "isolated-zp"}
+    assert set(g["isolated-ln"]) == {"sac-ln", "isolated-dbc-ln", "isolated-zp-ln"}
+    assert set(g["isolated-zp-ln"]) == {"sac-ln", "isolated-mico-zp-ln"}
+    assert set(g["isolated-zp-ln-nobaseln"]) == {"sac", "isolated-dbc-normed-zp-ln-nobaseln"}
+    assert rp.figure_groups(["sac", "simsr"]) == {"": ["sac", "simsr"]}
+
+
+def test_levels_use_the_compared_methods_and_ln_pairs_skip_isolated():
+    recs = [_rec(t, m, sd, v + sd) for t in ("cartpole/balance", "walker/run")
+            for m, v in (("sac", 500.0), ("simsr", 900.0), ("isolated-dbc", 10.0), ("isolated-dbc-ln", 20.0),
+                         ("sac-ln", 600.0), ("dbc-normed-huber-ln", 5.0))
+            for sd in (1, 2)]
+    pt = rp.per_task_table(recs, ["return_id"])
+    lv = rp.task_levels_table(pt).set_index("task")
+    assert (lv.n_methods == 2).all()
+    assert lv.loc["walker/run", "min"] == pytest.approx(501.5) and lv.loc["walker/run", "max"] == pytest.approx(901.5)
+    assert lv.loc["walker/run", "avg"] == pytest.approx(701.5)
+    ln = rp.ln_table(pt)
+    assert set(ln.method) == {"sac"} and ln["diff"].tolist() == pytest.approx([100.0, 100.0])
+
+
+def test_fig51_rows_split_the_sigma_and_m_sweeps():
+    params = {f"s{sd}-{m}": {"obs": "state", "distraction": "gaussian", "noise_std": sd, "noise_dim": m}
+              for sd, m in ((0.2, 32), (1.0, 32), (8.0, 32), (1.0, 2), (1.0, 128), (4.0, 64))}
+    rows = rp._setting_rows(list(params), params)
+    assert rows == [["s0.2-32", "s1.0-32", "s8.0-32"], ["s1.0-2", "s1.0-32", "s1.0-128"], ["s4.0-64"]]
+
+
+def test_methods_filter_labels_gap_curves_and_ablation_figures(tmp_path):
+    root = tmp_path / "runs"
+    for agent, base in (("sac", 100), ("simsr", 300), ("isolated-dbc", 50), ("sac-ln", 150)):
+        for seed in (1, 2):
+            d = make_run(root / agent / f"s{seed}", agent=agent, seed=seed, steps=1000,
+                         evals=[(500, base, 0.2), (1000, base + seed, 0.3)])
+            ev = pd.read_csv(d / "eval.csv")
+            ev["return_ood"] = ev["return_id"] - 40
+            ev.to_csv(d / "eval.csv", index=False)
+    out = tmp_path / "rep"
+    rep = rp.build_report([root], out, reps=0, poi_reps=0)
+    names = {p.name for p in rep.files}
+    assert "bars_state-gaussian_return_id.png" in names and "bars_state-gaussian_isolated_return_id.png" in names
+    assert "curves_state_gaussian_std_1_dim_32_gap_id_ood.png" in names
+    tex = (out / "tables.tex").read_text()
+    assert r"\label{tab:state_gaussian_std_1_dim_32_return_id}" in tex
+    only = rp.build_report([root], tmp_path / "rep2", reps=0, poi_reps=0, figures=False, methods=["s*c", "simsr"])
+    assert sorted({r.method for r in only.records}) == ["sac", "simsr"]
+    assert "4 runs of other methods left out" in (tmp_path / "rep2" / "report.md").read_text()
+    with pytest.raises(ValueError, match="matches no run's method.*isolated-dbc"):
+        rp.build_report([root], tmp_path / "rep3", reps=0, figures=False, methods=["dbc"])
+    assert rp.main_report([str(root), "--out", str(tmp_path / "rep4"), "--no-figures", "--methods", "nope"]) == 2

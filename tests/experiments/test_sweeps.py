@@ -234,3 +234,18 @@ def test_filter_with_a_key_no_run_has_names_the_keys(capsys):
     assert "no run has the key 'tsak'" in err and "task" in err and "None" not in err
     assert main_sweep(["ablation_dbc_normed", "dry_run=true", "filter=seed=1-3"]) == 2
     assert "seed takes 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12" in capsys.readouterr().err
+
+
+def test_dbc_normed_ablation_is_on_layernorm():
+    """Fig. 5.2DBC-normed is "DBC-normed with LayerNorm and its variants": every agent of the sweep has LN, and
+    the variants differ from dbc-normed-ln only by the metric loss / target trick."""
+    from metricrl.agents import get_preset
+
+    agents = sorted({r.overrides["agent"] for r in load_sweep("ablation_dbc_normed").runs()})
+    assert agents == ["dbc-normed-huber-ln", "dbc-normed-huber-target-ln", "dbc-normed-ln", "dbc-normed-target-ln"]
+    base = get_preset("dbc-normed-ln")
+    for a in agents:
+        spec = get_preset(a)
+        assert spec.layer_norm
+        assert spec.metric_loss == ("huber" if "huber" in a else base.metric_loss)
+        assert spec.target_trick == ("target" in a)

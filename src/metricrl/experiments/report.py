@@ -37,7 +37,7 @@ CI_LEVEL = 0.95
 
 
 # Possible values: DMC episode returns lie in [0, 1000]; DF = (neg - pos)/(neg + pos) in [-1, 1].
-_METRIC_RANGE = {"return": (0.0, 1000.0), "df": (-1.0, 1.0)}
+_METRIC_RANGE = {"return": (0.0, 1000.0), "df": (-1.0, 1.0), "gap": (-1000.0, 1000.0)}
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -86,16 +86,17 @@ def rliable_error() -> str:
 
 
 def score_matrix(per_task: dict[str, dict[int, float]]) -> tuple[np.ndarray, list[str], int]:
-    """rliable's (runs x tasks) matrix from task -> {seed: score}: the seeds present in every task (or, when
-    no seed is common to all, the first n of each task's seeds, n = the smallest count). Returns the matrix,
-    its task order and the number of runs left out."""
+    """rliable's (runs x tasks) matrix from task -> {seed: score}: n = the smallest seed count of a task, and per
+    task n of its seeds, the seeds present in every task first (then the lowest others). With the same seeds in
+    every task that is all of them. rliable's stratified bootstrap and probability of improvement resample each
+    task on its own, so which seed shares a row does not matter. Returns the matrix, its task order and the
+    number of runs left out."""
     tasks = sorted(per_task)
-    common = sorted(set.intersection(*(set(per_task[t]) for t in tasks))) if tasks else []
-    if common:
-        cols = [[per_task[t][s] for s in common] for t in tasks]
-    else:
-        n = min(len(per_task[t]) for t in tasks)
-        cols = [[per_task[t][s] for s in sorted(per_task[t])[:n]] for t in tasks]
+    if not tasks:
+        return np.zeros((0, 0)), tasks, 0
+    common = set.intersection(*(set(per_task[t]) for t in tasks))
+    n = min(len(per_task[t]) for t in tasks)
+    cols = [[per_task[t][s] for s in sorted(per_task[t], key=lambda s: (s not in common, s))[:n]] for t in tasks]
     mat = np.array(cols, float).T.reshape(-1, len(tasks))
     return mat, tasks, int(sum(len(per_task[t]) for t in tasks) - mat.size)
 
@@ -209,22 +210,28 @@ def _fmt_num(v: Any) -> str:
 
 
 def setting_of(cfg: dict) -> tuple[str, dict]:
-    """A setting label and its parameters: obs, distraction and the noise parameters that apply."""
+    """A setting label and its parameters: obs, distraction and the noise parameters that apply (state: noise_std,
+    noise_dim, a non-zero noise_mean, a non-default proj_std; pixel noise: a non-default pixel_noise_std)."""
     obs = str(cfg.get("obs", "state"))
     dist = str(cfg.get("distraction", "none"))
     params: dict[str, Any] = {"obs": obs, "distraction": dist}
     label = f"{obs}/{dist}"
+
+    def add(key: str, short: str) -> None:
+        nonlocal label
+        params[key] = _num(cfg[key])
+        label += f" {short}={_fmt_num(cfg[key])}"
+
     if dist in ("gaussian", "random_projection"):
         for key, short in (("noise_std", "std"), ("noise_dim", "dim")):
             if key in cfg and cfg[key] is not None:
-                params[key] = _num(cfg[key])
-                label += f" {short}={_fmt_num(cfg[key])}"
+                add(key, short)
+        if cfg.get("noise_mean") not in (None, 0, 0.0):
+            add("noise_mean", "mean")
         if dist == "random_projection" and cfg.get("proj_std") not in (None, 1, 1.0):
-            params["proj_std"] = _num(cfg["proj_std"])
-            label += f" proj_std={_fmt_num(cfg['proj_std'])}"
-    elif dist == "noise" and cfg.get("noise_std") not in (None, 1, 1.0) and obs == "pixels":
-        params["noise_std"] = _num(cfg["noise_std"])
-        label += f" std={_fmt_num(cfg['noise_std'])}"
+            add("proj_std", "proj_std")
+    elif dist == "noise" and obs == "pixels" and cfg.get("pixel_noise_std") not in (None, 1, 1.0):
+        add("pixel_noise_std", "std")
     return label, params
 
 
@@ -367,6 +374,9 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                 flags.append("includes unfinished runs")
             if any(r.fallback for r in rs):
                 flags.append("some runs: last point, not window")
+            wins = {tuple(r.window) for r in rs if np.isfinite(r.scores.get(m, math.nan))}
+            if len(wins) > 1:
+                flags.append(_mixed_windows(wins))
             rows.append(dict(setting=setting, obs=rs[0].obs, distraction=rs[0].distraction, task=task,
                              method=method, metric=m, n_seeds=n, mean=mean, ci=half, ci_lo=mean - half,
                              ci_hi=mean + half, seeds=",".join(str(r.seed) for r in sorted(rs, key=lambda r: r.seed)
@@ -374,6 +384,11 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                              flags="; ".join(flags)))
     return pd.DataFrame(rows, columns=["setting", "obs", "distraction", "task", "method", "metric", "n_seeds",
                                        "mean", "ci", "ci_lo", "ci_hi", "seeds", "flags"])
+
+
+def _mixed_windows(wins: Iterable[tuple[float, float]]) -> str:
+    """Flag for a cell whose runs were scored in different windows (e.g. a short pilot next to full runs)."""
+    return "mixed reporting windows: " + ", ".join(f"[{_fmt_num(a)}, {_fmt_num(b)}]" for a, b in sorted(wins))
 
 
 def _bar(total: int, desc: str, progress: bool):
@@ -419,7 +434,10 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
                 flags.append(f"unequal seeds across tasks: IQM and bootstrap CIs use {mat.shape[0]} seed(s) per "
                              f"task ({dropped} run(s) left out)")
             if mat.shape[0] < 2:
-                flags.append("one seed per task: no CI")
+                flags.append("a task with one seed: no CI" if n_runs > len(per_task) else "one seed per task: no CI")
+            wins = {tuple(r.window) for rs in by_task.values() for r in rs if np.isfinite(r.scores.get(m, math.nan))}
+            if len(wins) > 1:
+                flags.append(_mixed_windows(wins))
             rows.append(dict(setting=setting, method=meth, metric=m, n_tasks=len(per_task),
                              n_runs=n_runs, mean=boot["mean"], ci_lo=lo, ci_hi=hi,
                              ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],
@@ -496,9 +514,14 @@ def gap_records(records: list[RunRecord]) -> list[RunRecord]:
 
 def task_levels_table(per_task: pd.DataFrame) -> pd.DataFrame:
     """Reproduction of tab:state_levels / tab:pixel_levels: per task, Avg over (settings x methods) of the
-    return_id task means, Max / Min over methods of their average over settings, with the paper's."""
+    return_id task means, Max / Min over methods of their average over settings, with the paper's. Methods: the
+    paper's 7 compared methods (tab:cand_summary) where any of them ran, so that the ablation, -ln and isolated
+    runs of the same folder do not count; else every method."""
     rows = []
     pt = per_task[per_task.metric == "return_id"]
+    base = pt.method.str.split("[").str[0]
+    if base.isin(paper.METHODS).any():
+        pt = pt[base.isin(paper.METHODS)]
     for obs, df in pt.groupby("obs"):
         if obs == "state":
             df = df[df.distraction == "gaussian"]
@@ -520,7 +543,8 @@ def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
     pt = per_task[per_task.metric == "return_id"].set_index(["setting", "task", "method"])
     rows = []
     for (setting, task, meth), row in pt.iterrows():
-        if meth.endswith("-ln") or (setting, task, meth + "-ln") not in pt.index:
+        # isolated-<m>-ln puts LayerNorm on phi~, not on the acting agent's representation: not an R / R' pair
+        if meth.endswith("-ln") or meth.startswith("isolated-") or (setting, task, meth + "-ln") not in pt.index:
             continue
         ln = pt.loc[(setting, task, meth + "-ln")]
         pr = paper.ln_paper(task, meth, False) or (math.nan, math.nan)
@@ -591,6 +615,7 @@ def latex_per_task(per_task: pd.DataFrame, setting: str, metric: str) -> str:
     tasks = list(dict.fromkeys(d.task))
     lines = [r"\begin{table}[htbp]", r"\centering",
              f"\\caption{{{_tex(metric)} per task, setting {_tex(setting)} (mean $\\pm$ 95\\% CI over seeds).}}",
+             f"\\label{{tab:{_slug(setting)}_{metric}}}",
              r"\begin{adjustbox}{max width=\linewidth}", r"\begin{tabular}{l" + "c" * len(methods) + "}",
              r"\toprule", "Task & " + " & ".join(_tex(m) for m in methods) + r" \\", r"\midrule"]
     idx = d.set_index(["task", "method"])
@@ -619,8 +644,9 @@ def latex_ln_table(ln: pd.DataFrame, setting: str, paper_rows: bool = True) -> s
              r"\begin{table}[t]", r"\centering",
              f"\\caption{{Reward without ($R$) and with LayerNorm ($R'$), setting {_tex(setting)}. "
              r"$R'$ cells: \colorbox{red!20}{red} if $R'-R>0$, \colorbox{blue!20}{blue} if $R'-R<0$, darker for "
-             r"larger magnitude." + (r" Rows marked (paper) are the published tab:5.2ln." if paper_rows else "")
-             + "}", r"\begin{adjustbox}{max width=\linewidth}",
+             r"larger magnitude." + (r" Rows marked (paper) are the published tab:5.2ln values, shaded by the "
+                                    r"same rule as ours (not the paper's own shades)." if paper_rows else "")
+             + "}", f"\\label{{tab:ln_{_slug(setting)}}}", r"\begin{adjustbox}{max width=\linewidth}",
              r"\begin{tabular}{ll" + "c" * len(methods) + "}", r"\toprule",
              r"\textbf{Task} & & " + " & ".join(r"\textbf{" + _tex(paper.METHOD_LABELS.get(m, m)) + "}"
                                                 for m in methods) + r" \\", r"\midrule"]
@@ -676,6 +702,62 @@ def _order_methods(methods: Iterable[str]) -> list[str]:
     return sorted(set(methods), key=key)
 
 
+def figure_groups(methods: Iterable[str]) -> dict[str, list[str]]:
+    """Which methods share a figure, so that one folder with every sweep's runs still draws the paper's figures:
+    ``""`` the paper's 7 methods and any other method (a user's), ``"ln"`` their ``-ln`` variants (Fig. 5.2RP),
+    ``"dbc-normed-variants"`` / ``"simsr-variants"`` the ablations with the method they vary (Fig. 5.2DBC-normed,
+    5.2simsr), ``"isolated[-zp][-ln][-nobaseln]"`` one row of Fig. 5.3compared each, with the acting agent
+    (``sac-ln``, or ``sac`` for ``-nobaseln``) whose own encoder is "phi~ trained by the Q loss"."""
+    methods = list(dict.fromkeys(methods))
+    base = {m: m.split("[")[0] for m in methods}
+    groups: dict[str, list[str]] = {}
+    refs: dict[str, tuple[str, ...]] = {}
+    for m in methods:
+        b = base[m]
+        if b.startswith("isolated-"):
+            rest, suffix = b[len("isolated-"):], ""
+            for tok in ("-nobaseln", "-ln", "-zp"):  # isolated-<objective>[-zp][-ln][-nobaseln]
+                if rest.endswith(tok) and rest != tok[1:]:
+                    rest, suffix = rest[: -len(tok)], tok + suffix
+            g = "isolated" + suffix
+            refs[g] = ("sac",) if suffix.endswith("-nobaseln") else ("sac-ln",)
+        else:
+            stem = b.removesuffix("-ln")
+            ln = "-ln" if b.endswith("-ln") else ""
+            if b in paper.METHODS:
+                g = ""
+            elif stem in paper.METHODS:
+                g = "ln"
+            elif stem.startswith("dbc-normed-") or stem.startswith("simsr-"):
+                g = stem.split("-")[0] + ("-normed" if stem.startswith("dbc-normed-") else "") + "-variants"
+                refs[g] = refs.get(g, ()) + (g.removesuffix("-variants") + ln,)
+            else:
+                g = ""
+        groups.setdefault(g, []).append(m)
+    for g, rs in refs.items():
+        groups[g] = list(dict.fromkeys(groups[g] + [m for m in methods if base[m] in rs]))
+    order = {"": 0, "ln": 1}
+    return {g: _order_methods(ms) for g, ms in sorted(groups.items(), key=lambda kv: (order.get(kv[0], 2), kv[0]))}
+
+
+def _setting_rows(settings: list[str], params: dict[str, dict]) -> list[list[str]]:
+    """Fig. 5.1's rows: the settings that vary sigma at a fixed m (sorted by sigma), those that vary m at a fixed
+    sigma, and one last row of the rest; a setting can sit in two rows (sigma = 1, m = 32 is in both sweeps)."""
+    rows, placed = [], set()
+    for param in ("noise_std", "noise_dim"):
+        groups: dict[tuple, list[str]] = {}
+        for s in settings:
+            if param in params[s]:
+                fixed = tuple(sorted((k, v) for k, v in params[s].items() if k != param))
+                groups.setdefault(fixed, []).append(s)
+        for ss in groups.values():
+            if len({params[s][param] for s in ss}) > 1:
+                rows.append(sorted(ss, key=lambda s: params[s][param]))
+                placed.update(ss)
+    rest = [s for s in settings if s not in placed]
+    return rows + [rest] if rest else rows or [settings]
+
+
 # ----------------------------------------------------------------------------- figures
 def _plt():
     import matplotlib
@@ -719,31 +801,39 @@ def _steps_formatter():
     return FuncFormatter(f)
 
 
-def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path) -> None:
-    """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI)."""
+def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path,
+             rows: list[list[str]] | None = None) -> None:
+    """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI); ``rows`` puts the
+    settings on rows of panels (default: one row of ``settings``)."""
     plt = _plt()
     d = agg[(agg.metric == metric) & agg.setting.isin(settings)]
-    settings = [s for s in settings if (d.setting == s).any()]  # e.g. no OOD for none / noise backgrounds
+    # a panel only where the metric exists (e.g. no OOD for none / noise backgrounds)
+    rows = [[s for s in r if (d.setting == s).any()] for r in (rows or [settings])]
+    rows = [r for r in rows if r]
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
-    n = len(settings)
-    fig, axes = plt.subplots(1, n, figsize=(max(5.0, 2.6 * n), 3.2), squeeze=False, sharey=True)
-    for ax, s in zip(axes[0], settings):
-        ds = d[d.setting == s].set_index("method")
-        xs = np.arange(len(methods))
-        means = [ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
-        lo = [ds.loc[m, "mean"] - ds.loc[m, "ci_lo"] if m in ds.index else np.nan for m in methods]
-        hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
-        err = np.nan_to_num(np.array([lo, hi], float))
-        ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
-        for x, v in zip(xs, means):
-            if not np.isfinite(v):
-                ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
-                        transform=ax.get_xaxis_transform())
-        ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
-        ax.set_title(s.split("/", 1)[-1], fontsize=8)
-        ax.grid(axis="y", alpha=0.3)
-    axes[0][0].set_ylabel(metric)
+    ncol = max(len(r) for r in rows)
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(max(5.0, (0.6 + 0.28 * len(methods)) * ncol), 3.2 * len(rows)),
+                             squeeze=False, sharey=True)
+    for i, row in enumerate(rows):
+        for j in range(len(row), ncol):
+            axes[i][j].axis("off")
+        for ax, s in zip(axes[i], row):
+            ds = d[d.setting == s].set_index("method")
+            xs = np.arange(len(methods))
+            means = [ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
+            lo = [ds.loc[m, "mean"] - ds.loc[m, "ci_lo"] if m in ds.index else np.nan for m in methods]
+            hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
+            err = np.nan_to_num(np.array([lo, hi], float))
+            ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
+            for x, v in zip(xs, means):
+                if not np.isfinite(v):
+                    ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
+                            transform=ax.get_xaxis_transform())
+            ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
+            ax.set_title(s.split("/", 1)[-1], fontsize=8)
+            ax.grid(axis="y", alpha=0.3)
+        axes[i][0].set_ylabel(metric)
     fig.suptitle(f"{family}: {metric}, mean over tasks (95% CI)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -776,6 +866,8 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     """Per-task learning curves of ``metric``: mean over seeds with a 95% t-band."""
     plt = _plt()
     keys = [k for k in curves if k[0] == setting]
+    if not keys:
+        return False
     tasks = list(dict.fromkeys(k[1] for k in keys))
     methods = _order_methods({k[2] for k in keys})
     colors = _colors(methods)
@@ -999,8 +1091,9 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
                  finished_only: bool = False, expected: Sequence[str | Path] = (), baseline: str = "sac",
-                 poi_reps: int = 500, progress: bool = False) -> Report:
-    """Read every run under ``dirs`` and write the report files into ``out``."""
+                 poi_reps: int = 500, progress: bool = False, methods: Sequence[str] | None = None) -> Report:
+    """Read every run under ``dirs`` and write the report files into ``out``. ``methods``: glob patterns
+    (``sac``, ``dbc-normed*``); only the runs whose method (or agent preset) matches one are reported."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     metrics = list(metrics or METRICS)
@@ -1027,6 +1120,19 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
     missing = [str(p) for p in expected if Path(p).resolve() not in found]
     _label_methods(records)
+    left_out = 0
+    if methods:
+        from fnmatch import fnmatchcase
+
+        keep = [r for r in records if any(fnmatchcase(r.method, p) or fnmatchcase(r.agent, p) for p in methods)]
+        unmatched = [p for p in methods if not any(fnmatchcase(r.method, p) or fnmatchcase(r.agent, p)
+                                                   for r in records)]
+        if unmatched and records:
+            raise ValueError(f"--methods {' '.join(unmatched)} matches no run's method; the methods found: "
+                             + ", ".join(_order_methods({r.method for r in records})))
+        left_out, records = len(records) - len(keep), keep
+        kept = {Path(r.path).resolve() for r in records}
+        curves_src = [(r, ev) for r, ev in curves_src if Path(r.path).resolve() in kept]
     _mark_duplicates(records)
     used = [r for r in records if (r.status == "finished" or not finished_only) and not r.duplicate_of]
     present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
@@ -1108,7 +1214,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
 
     # markdown
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
-                                 window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs))
+                                 window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
+                                 (methods, left_out) if methods else None))
     return Report(records, per_task, agg, files, bad)
 
 
@@ -1120,50 +1227,67 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
         p = params[s]
         fams.setdefault(f"{p['obs']}-{p['distraction'] if p['distraction'] in ('gaussian', 'random_projection') else 'backgrounds'}",
                         []).append(s)
-    for fam, settings in fams.items():
-        settings = sorted(settings, key=lambda s: (params[s].get("noise_dim", 0), params[s].get("noise_std", 0), s))
-        for m in metrics:
-            if (agg.setting.isin(settings) & (agg.metric == m)).any():
-                p = fdir / f"bars_{_slug(fam)}_{m}.png"
-                fig_bars(agg, m, fam, settings, p)
-                figs.append(p)
-                if agg[agg.setting.isin(settings) & (agg.metric == m)].iqm.notna().any():
-                    p = fdir / f"intervals_{_slug(fam)}_{m}.png"
-                    fig_intervals(agg, m, fam, settings, p)
+    groups = figure_groups(r.method for r in used)
+    for group, members in groups.items():
+        tag = f"_{group}" if group else ""     # the main group keeps the plain file names
+        g_agg = agg[agg.method.isin(members)]
+        g_poi = poi[poi.method.isin(members)] if poi is not None and not poi.empty else None
+        for fam, settings in fams.items():
+            settings = [s for s in settings if (g_agg.setting == s).any()]
+            if not settings:
+                continue
+            settings = sorted(settings, key=lambda s: (params[s].get("noise_dim", 0), params[s].get("noise_std", 0), s))
+            title = fam + (f" ({group})" if group else "")
+            name = _slug(fam) + tag
+            for m in metrics:
+                if (g_agg.setting.isin(settings) & (g_agg.metric == m)).any():
+                    p = fdir / f"bars_{name}_{m}.png"
+                    fig_bars(g_agg, m, title, settings, p, rows=_setting_rows(settings, params))
                     figs.append(p)
-            if poi is not None and not poi.empty and (poi.setting.isin(settings) & (poi.metric == m)).any():
-                p = fdir / f"poi_{_slug(fam)}_{m}.png"
-                fig_poi(poi, m, fam, settings, p)
-                figs.append(p)
-        # sensitivity to sigma / m with the other parameter fixed
-        for param in ("noise_std", "noise_dim"):
-            groups: dict[tuple, list[str]] = {}
-            for s in settings:
-                if param not in params[s]:
-                    continue
-                fixed = tuple(sorted((k, v) for k, v in params[s].items()
-                                     if k not in (param, "obs", "distraction")))
-                groups.setdefault(fixed, []).append(s)
-            for fixed, ss in groups.items():
-                if len({params[s][param] for s in ss}) < 2:
-                    continue
-                for m in metrics:
-                    if not (agg.setting.isin(ss) & (agg.metric == m)).any():
+                    if g_agg[g_agg.setting.isin(settings) & (g_agg.metric == m)].iqm.notna().any():
+                        p = fdir / f"intervals_{name}_{m}.png"
+                        fig_intervals(g_agg, m, title, settings, p)
+                        figs.append(p)
+                if g_poi is not None and not g_poi.empty and (g_poi.setting.isin(settings) & (g_poi.metric == m)).any():
+                    p = fdir / f"poi_{name}_{m}.png"
+                    fig_poi(g_poi, m, title, settings, p)
+                    figs.append(p)
+            # sensitivity to sigma / m with the other parameter fixed
+            for param in ("noise_std", "noise_dim"):
+                by_fixed: dict[tuple, list[str]] = {}
+                for s in settings:
+                    if param not in params[s]:
                         continue
-                    tag = "_".join(f"{k}={_fmt_num(v)}" for k, v in fixed)
-                    p = fdir / f"sensitivity_{_slug(fam)}_{param}_{_slug(tag)}_{m}.png"
-                    fig_sensitivity(agg, params, m, fam, param, fixed, ss, p)
-                    figs.append(p)
+                    fixed = tuple(sorted((k, v) for k, v in params[s].items()
+                                         if k not in (param, "obs", "distraction")))
+                    by_fixed.setdefault(fixed, []).append(s)
+                for fixed, ss in by_fixed.items():
+                    if len({params[s][param] for s in ss}) < 2:
+                        continue
+                    for m in metrics:
+                        if not (g_agg.setting.isin(ss) & (g_agg.metric == m)).any():
+                            continue
+                        ftag = "_".join(f"{k}={_fmt_num(v)}" for k, v in fixed)
+                        p = fdir / f"sensitivity_{name}_{param}_{_slug(ftag)}_{m}.png"
+                        fig_sensitivity(g_agg, params, m, title, param, fixed, ss, p)
+                        figs.append(p)
+    # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
+    # ID - OOD reward gap over training (Fig. gengap_*)
     curves: dict[tuple, list[pd.DataFrame]] = {}
     used_paths = {r.path for r in used}
     for rec, ev in curves_src:
         if rec.path in used_paths and not ev.empty:
+            if {"return_id", "return_ood"} <= set(ev.columns) and ev["return_ood"].notna().any():
+                ev = ev.assign(gap_id_ood=ev["return_id"] - ev["return_ood"])
             curves.setdefault((rec.setting, rec.task, rec.method), []).append(ev)
+    curve_metrics = list(metrics) + (["gap_id_ood"] if {"return_id", "return_ood"} <= set(metrics) else [])
     for s in dict.fromkeys(k[0] for k in curves):
-        for m in metrics:
-            p = fdir / f"curves_{_slug(s)}_{m}.png"
-            if fig_curves(curves, s, m, p):
-                figs.append(p)
+        for group, members in groups.items():
+            sub = {k: v for k, v in curves.items() if k[2] in members}
+            for m in curve_metrics:
+                p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
+                if fig_curves(sub, s, m, p):
+                    figs.append(p)
     if agg_gap is not None and not agg_gap.empty:
         p = fdir / "gap_id_ood.png"
         fig_gap(agg_gap, p)
@@ -1188,7 +1312,7 @@ def _common_root(paths: Sequence[str]) -> str:
 
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
-              missing, finished_only, poi=None, fig_error="", files=(), dirs=()) -> str:
+              missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1204,6 +1328,9 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                                                                 if missing else "")
               + (" (unfinished runs excluded from scores: --finished-only)" if finished_only else
                  " (unfinished runs are included in scores and flagged)") + ".")
+    if method_filter:
+        md.append(f"- **Methods**: only those matching `{' '.join(method_filter[0])}` (--methods); "
+                  f"{_n(method_filter[1], 'run')} of other methods left out.")
     if records:
         md.append(f"- **Coverage**: {_n(len({r.task for r in records}), 'task')}, "
                   f"{_n(len({r.setting for r in records}), 'setting')}, {_n(len({r.method for r in records}), 'method')} "
@@ -1306,6 +1433,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
         md.append(markdown_table(agg_gap[["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi"]]))
         figlinks("gap_")
+        figlinks("curves_", "gap_id_ood")
     if ln is not None and not ln.empty:
         md.append("## LayerNorm table (tab:5.2ln): R, R' and the paper's\n")
         show = ln.assign(R=[_pm(a, b) for a, b in zip(ln.R, ln.R_ci)],
@@ -1357,6 +1485,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="baseline of the probability of improvement (default sac; else the first method)")
     p.add_argument("--poi-reps", type=int, default=500,
                    help="bootstrap resamples of the probability of improvement (default 500; 0: no CI)")
+    p.add_argument("--methods", nargs="+", metavar="PATTERN",
+                   help="report only these methods (glob patterns on the method or agent preset name, e.g. "
+                        "--methods sac simsr 'dbc-normed*'); default: every method found")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars (cluster logs)")
     p.add_argument("--finished-only", action="store_true", help="score only finished runs (others still listed)")
@@ -1391,7 +1522,8 @@ def main_report(argv: list[str]) -> int:
             return 1
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
-                           expected, args.baseline, args.poi_reps, progress=not args.quiet)
+                           expected, args.baseline, args.poi_reps, progress=not args.quiet,
+                           methods=args.methods)
     except (ValueError, OSError) as e:
         print(f"metricrl report: {e}", file=sys.stderr)
         return 2
