@@ -52,3 +52,15 @@ def test_pixel_default_is_layer_norm_and_simsr_ln_is_l2_then_ln():
     assert make_agent("dbc-normed-ln", (56,), 6, 4).encoder.head.tokens == ("layer_norm", "max_norm")
     assert make_agent("dbc-normed", (9, 84, 84), 6, 4).encoder.head[1].tokens == ("layer_norm", "max_norm")
     assert get_preset("rap").feature_dim == 100
+
+
+def test_sac_ae_tanh_after_layer_norm_is_an_override():
+    """encoder_post=layer_norm+tanh: tanh(LN(h)), SAC-AE's encoder output (the reference has LN only)."""
+    agent = make_agent(get_preset("sac").replace(encoder_post="layer_norm+tanh"), (9, 84, 84), 6, 4)
+    head = agent.encoder.head[1]
+    assert head.tokens == ("layer_norm", "tanh")
+    h = torch.randn(8, 50) * 5
+    torch.testing.assert_close(head(h), torch.tanh(torch.nn.functional.layer_norm(h, (50,), head.ln.weight,
+                                                                                  head.ln.bias, head.ln.eps)))
+    out = agent.encoder(torch.randint(0, 256, (4, 9, 84, 84), dtype=torch.uint8).float())
+    assert out.abs().max() < 1

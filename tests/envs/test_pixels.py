@@ -143,3 +143,51 @@ def test_gallery(tmp_path):
     paths = write_gallery("cartpole/balance", out_dir=tmp_path, seed=0, steps=1, num_frames=10)
     assert len(paths) == 6 * 2 + 3
     assert all(p.is_file() and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+def test_standard_quality_is_dm_control_render():
+    """render_quality="standard" gives exactly dm_control's physics.render(84, 84, camera_id) frame."""
+    env = make("walker/walk", obs="pixels", distraction="none", seed=3, render_quality="standard")
+    obs, info = env.reset()
+    ours = env.render()
+    u = env.unwrapped
+    ref = u._physics.render(84, 84, camera_id=u.spec_task.camera_id)
+    assert ours.shape == (84, 84, 3) and np.array_equal(ours, ref)
+    assert np.array_equal(info["clean_obs"][-3:], ref.transpose(2, 0, 1))
+    env.close()
+
+
+def test_fast_standard_and_state_render_in_one_process():
+    """Envs of both render qualities and a state env's render() in one process each keep drawing their own
+    frames (dm_control's renderer used to draw into the last-used context: ~10 % background after a fast env)."""
+    task = "walker/walk"
+    std = make(task, obs="pixels", distraction="none", seed=1, render_quality="standard")
+    first = std.reset(seed=1)[1]["clean_obs"][-3:]
+    assert abs(100 * _mask(first).mean() - NOISE_RATIOS[task]) <= 1.0
+    fast = make(task, obs="pixels", distraction="none", seed=1, render_quality="fast")
+    state = make("cheetah/run", obs="state", seed=0)
+    state.reset()
+    for _ in range(2):
+        assert abs(100 * _mask(fast.reset(seed=1)[1]["clean_obs"][-3:]).mean() - NOISE_RATIOS[task]) <= 1.0
+        again = std.reset(seed=1)[1]["clean_obs"][-3:]
+        assert np.array_equal(again, first)
+        assert state.render().shape == (84, 84, 3)
+        assert np.array_equal(std.reset(seed=1)[1]["clean_obs"][-3:], first)
+    for e in (std, fast, state):
+        e.close()
+
+
+def test_offline_video_bank_is_cycled_to_num_frames():
+    """The offline clips are shorter than N = 1000: the bank still has N frames (cycled), as config.yaml says."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # the offline default cycles without a warning
+        env = make("cartpole/balance", obs="pixels", distraction="video", seed=0)
+    bank = env.unwrapped.background.bank
+    assert bank.shape == (1000, 3, 84, 84)
+    period = next(p for p in range(1, 1000) if np.array_equal(bank[p], bank[0]) and np.array_equal(bank[p:], bank[:-p]))
+    assert period < 1000 and np.array_equal(bank[:1000 - period], bank[period:])
+    ood = make("cartpole/balance", obs="pixels", distraction="video_gray", seed=0, split="eval")
+    assert ood.unwrapped.background.bank.shape == (1000, 1, 84, 84)
+    env.close(), ood.close()

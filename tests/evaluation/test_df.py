@@ -272,3 +272,24 @@ def test_auto_batch_size_caps_the_float_input_bytes():
     assert auto_batch_size((9, 84, 84)) == 128  # 32 MiB // (4 * 63504) = 132 -> power of two below
     assert auto_batch_size((3, 84, 84)) == 256
     assert auto_batch_size((10**8,)) == 1  # larger than the cap: one at a time, never 0
+
+
+def test_id_df_on_a_fixed_image_background_is_exactly_one_for_any_encoder():
+    """decisions #12: the ID env shows the run's one image, so emit's positives equal their anchors (pos = 0) and
+    DF = 1 for an untrained agent; the OOD env (each env its own held-out image) does not give 1."""
+    import warnings
+
+    from metricrl.agents import make_agent
+    from metricrl.training.config import build_config, env_settings, parse_overrides, resolve_agent_spec
+    from metricrl.training.trainer import make_eval_envs, score_agent
+
+    cfg = build_config(parse_overrides(["obs=pixels", "task=cartpole/balance", "distraction=images", "agent=sac",
+                                        "eval_episodes=2", "max_episode_steps=6", "df_max_anchors=8", "df_k=4"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ei, eo = make_eval_envs(cfg, env_settings(cfg))
+    agent = make_agent(resolve_agent_spec(cfg), ei.obs_shape, ei.action_dim, 4)
+    row = score_agent(agent, ei, eo, cfg, "cpu", step=0)
+    assert row["pos_id"] == 0.0 and row["df_id"] == 1.0 and row["neg_id"] > 0
+    assert row["pos_ood"] > 0 and row["df_ood"] < 1.0
+    ei.close(), eo.close()

@@ -534,3 +534,15 @@ def test_methods_filter_labels_gap_curves_and_ablation_figures(tmp_path):
     with pytest.raises(ValueError, match="matches no run's method.*isolated-dbc"):
         rp.build_report([root], tmp_path / "rep3", reps=0, figures=False, methods=["dbc"])
     assert rp.main_report([str(root), "--out", str(tmp_path / "rep4"), "--no-figures", "--methods", "nope"]) == 2
+
+
+def test_id_df_on_a_fixed_image_is_flagged_as_trivial():
+    recs = [rp.RunRecord("p", "cheetah/run", "pixels", dist, f"pixels/{dist}", {}, "sac", {}, sd, "finished", 1, 1,
+                         (0, 1), "", 1, False, {"df_id": 1.0, "df_ood": 0.2}, method="sac")
+            for dist in ("images", "video") for sd in (1, 2)]
+    pt = rp.per_task_table(recs, ["df_id", "df_ood"]).set_index(["setting", "metric"])
+    assert "by construction" in pt.loc[("pixels/images", "df_id"), "flags"]
+    assert "by construction" not in pt.loc[("pixels/images", "df_ood"), "flags"]
+    assert "by construction" not in pt.loc[("pixels/video", "df_id"), "flags"]
+    agg = rp.aggregate_table(recs, ["df_id"], reps=0).set_index("setting")
+    assert "by construction" in agg.loc["pixels/images", "flags"] and "by construction" not in agg.loc["pixels/video", "flags"]

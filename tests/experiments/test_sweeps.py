@@ -40,6 +40,7 @@ def test_named_sweep_run_counts():
     assert counts["ablation_ln"] == 6 * 7 * 2 * 12
     assert counts["ablation_dbc_normed"] == 6 * 4 * 12
     assert counts["ablation_simsr_zp"] == 6 * 4 * 12
+    assert counts["isolated_pixels"] == 6 * 2 * (1 + 6 + 4) * 5     # tasks x {video_gray, video} x agents x seeds
     # shared runs are trained once: sigma=1/m=32 in both state sweeps, pixel OOD = pixel ID runs
     assert counts["paper"] == 2 * 8400 - 20 * 7 * 12 + 2520 + 2940
     seeds = {r.seed for r in load_sweep("pixel_id").runs()}

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 import torch
 
 from metricrl.training import build_config, parse_overrides
@@ -58,6 +59,12 @@ def test_state_run_writes_documented_files(tmp_path, agent):
     assert summary["status"] == "finished" and summary["step"] == 80
     # grad steps: 4 burst updates at step 40, then 0.2 per transition for 40 more transitions = 8
     assert summary["grad_steps"] == 4 + 8
+    # what config.yaml's nulls became: cheetah/run's action repeat 4, state hidden 256, DBC-normed's radius
+    resolved = yaml.safe_load((run / "resolved.yaml").read_text())
+    assert resolved["action_repeat"] == 4 and resolved["eval_every"] == 40 and resolved["episode_steps"] == 10
+    assert resolved["agent"]["hidden_dim"] == 256 and resolved["obs_shape"] == [17 + 32]
+    assert resolved["agent"].get("max_norm_radius") == (pytest.approx(50 * 4) if agent == "dbc-normed" else None)
+    assert resolved["agent"]["encoder_post"] == {"simsr": "l2_norm", "dbc-normed": "max_norm"}.get(agent, "none")
 
 
 @pytest.mark.parametrize("agent", BENCHMARKED)

@@ -127,6 +127,7 @@ class Agent:
 
         s = spec
         hidden = s.hidden_dim if s.hidden_dim is not None else (1024 if self.pixel else 256)
+        self.hidden_dim = hidden
         # rewards lie in [0, action_repeat] (DMC reward in [0, 1] summed over the repeat)
         self.metric_bound = metric_bound(s.c_R, s.c_T, 0.0, self.action_repeat) if s.c_T < 1 else math.inf
         self.max_norm_radius = s.max_norm_radius if s.max_norm_radius is not None else self.metric_bound / 2
@@ -224,6 +225,20 @@ class Agent:
                                list(self.metric_encoder.parameters()), s.encoder_tau))
 
     # ------------------------------------------------------------------------------------------------
+    def resolved(self) -> dict[str, Any]:
+        """The values this agent resolved from the spec's ``None`` (auto) fields, the obs type and the action
+        repeat (written to a run's resolved.yaml)."""
+        s = self.spec
+        out: dict[str, Any] = {"hidden_dim": self.hidden_dim, "action_repeat": self.action_repeat,
+                               "precision": self.precision, "encoder_post": s.resolved_post(self.pixel)}
+        if s.isolated:
+            out["iso_encoder_post"] = s.resolved_post(self.pixel, isolated_encoder=True)
+        if s.max_norm or s.iso_max_norm:
+            out["max_norm_radius"] = float(self.max_norm_radius)
+        if math.isfinite(self.metric_bound):
+            out["metric_bound"] = float(self.metric_bound)
+        return out
+
     @property
     def eval_encoder(self) -> nn.Module:
         """phi for ordinary agents, phi_tilde for isolated ones: raw obs tensor -> features."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 from metricrl.metrics.distances import get_distance, list_distances
 from metricrl.metrics.metric_loss import METRIC_LOSSES
 
-ENCODER_POSTS = ("auto", "none", "layer_norm", "l2_norm", "l2_norm+layer_norm")
+ENCODER_POSTS = ("auto", "none", "layer_norm", "l2_norm", "l2_norm+layer_norm", "layer_norm+tanh")  # last: SAC-AE
 TRANSITIONS = ("none", "deterministic", "probabilistic", "ensemble")
 RP_KINDS = ("none", "next_latent", "state_action")
 NEXT_LATENTS = ("transition_gaussian", "transition_mean", "transition_sample", "ema_encoder")

@@ -132,46 +132,45 @@ def _gl_renderer_string() -> str | None:
 
 
 class _Renderer:
-    """Renders camera ``camera_id`` at 84x84 to a channel-first (3, H, W) uint8 frame.
+    """Renders camera ``camera_id`` at 84x84 to a channel-first (3, H, W) uint8 frame with a ``mujoco.Renderer``.
 
-    fast: a reused ``mujoco.Renderer`` on the physics' model/data, offscreen buffer sized to the image,
-    no MSAA, no shadows, no reflections. standard: dm_control's ``physics.render`` (default look).
+    fast: offscreen buffer sized to the image, no MSAA, no shadows, no reflections. standard: the model's own
+    visual settings (640x480 buffer, 4x MSAA, shadows, reflections), bit-identical to dm_control's
+    ``physics.render(84, 84, camera_id)`` (tested). Both through mujoco.Renderer because it makes its GL context
+    current on every call: dm_control's renderer remembers which context it made current and would draw into
+    another renderer's context after one was used in the same thread (fast and standard envs, or a gym
+    ``render()``, in one process gave frames with 10-20 % background instead of ~93 %).
     """
 
     def __init__(self, physics, camera_id: int, size: int, quality: str, share: "_Renderer | None" = None):
-        self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
-        self._owner = share is None
-        if share is not None and share._r is not None and quality == "fast":
-            # Same task => identical models: one GL context / mujoco.Renderer serves every env of a vector
-            # env (the scene is rebuilt from each env's own MjData), which avoids GL context switches.
-            self._mj, self._r, self._opt, self._buf, self._flags = (share._mj, share._r, share._opt,
-                                                                   share._buf, share._flags)
-        elif quality == "fast":
-            import mujoco
+        import mujoco
 
+        self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
+        self._owner = share is None or share._r is None or share.quality != quality
+        if not self._owner:
+            # Same task and quality => identical models: one GL context / mujoco.Renderer serves every env of a
+            # vector env (the scene is rebuilt from each env's own MjData), which avoids GL context switches.
+            self._r, self._opt, self._buf, self._flags = share._r, share._opt, share._buf, share._flags
+            return
+        if quality == "fast":
             vis = physics.model.vis
             vis.global_.offwidth = size
             vis.global_.offheight = size
             vis.quality.offsamples = 0
-            self._mj = mujoco
-            self._r = mujoco.Renderer(physics.model.ptr, size, size)
-            _report_gl_once(_gl_renderer_string())
-            self._opt = mujoco.MjvOption()
-            self._buf = np.empty((size, size, 3), np.uint8)
             self._flags = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
         else:
-            self._r = None
+            self._flags = ()
+        self._r = mujoco.Renderer(physics.model.ptr, size, size)
+        _report_gl_once(_gl_renderer_string())
+        self._opt = mujoco.MjvOption()
+        self._buf = np.empty((size, size, 3), np.uint8)
 
     def render(self) -> np.ndarray:
-        if self._r is None:
-            img = self.physics.render(self.size, self.size, camera_id=self.camera_id)
-            _report_gl_once(_gl_renderer_string())
-        else:
-            self._r.update_scene(self.physics.data.ptr, camera=self.camera_id, scene_option=self._opt)
-            flags = self._r.scene.flags
-            for f in self._flags:
-                flags[f] = 0
-            img = self._r.render(out=self._buf)
+        self._r.update_scene(self.physics.data.ptr, camera=self.camera_id, scene_option=self._opt)
+        flags = self._r.scene.flags
+        for f in self._flags:
+            flags[f] = 0
+        img = self._r.render(out=self._buf)
         return np.ascontiguousarray(img.transpose(2, 0, 1))
 
     def close(self):
@@ -353,8 +352,8 @@ class DistractingDMCEnv(gym.Env):
         return reward, self._t >= self.max_steps, None
 
     def render(self):
-        if self._renderer is None:
-            return self._physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self.spec_task.camera_id)
+        if self._renderer is None:  # a state env: render on demand, in the standard look
+            self._renderer = _Renderer(self._physics, self.spec_task.camera_id, IMAGE_SIZE, "standard")
         return self._renderer.render().transpose(1, 2, 0)
 
     def close(self):

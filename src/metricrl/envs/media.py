@@ -285,10 +285,11 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
         raise MediaError(f"None of the {len(paths)} background clips could be decoded "
                          f"(e.g. {str(paths[0])!r}). Check the media folder, or leave media_dir unset (null) for the offline default.")
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
-    if total < num_frames and warn_short:
-        warnings.warn(f"Background clips give only {total} frames, fewer than num_frames={num_frames}; "
-                      f"the {total} frames are cycled (add clips to the media folder, or pass "
-                      f"num_frames={total} to silence this).", RuntimeWarning, stacklevel=4)
+    if total < num_frames:   # always N frames (the recorded num_frames holds); the offline default silently
+        if warn_short:
+            warnings.warn(f"Background clips give only {total} frames, fewer than num_frames={num_frames}; "
+                          f"the {total} frames are cycled (add clips to the media folder, or pass "
+                          f"num_frames={total} to silence this).", RuntimeWarning, stacklevel=4)
         bank = bank[np.arange(num_frames) % total]
     bank = np.ascontiguousarray(bank)
     bank.setflags(write=False)

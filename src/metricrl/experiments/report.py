@@ -377,6 +377,8 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
             wins = {tuple(r.window) for r in rs if np.isfinite(r.scores.get(m, math.nan))}
             if len(wins) > 1:
                 flags.append(_mixed_windows(wins))
+            if _trivial_df(m, rs[0].distraction):
+                flags.append(_TRIVIAL_DF)
             rows.append(dict(setting=setting, obs=rs[0].obs, distraction=rs[0].distraction, task=task,
                              method=method, metric=m, n_seeds=n, mean=mean, ci=half, ci_lo=mean - half,
                              ci_hi=mean + half, seeds=",".join(str(r.seed) for r in sorted(rs, key=lambda r: r.seed)
@@ -384,6 +386,14 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                              flags="; ".join(flags)))
     return pd.DataFrame(rows, columns=["setting", "obs", "distraction", "task", "method", "metric", "n_seeds",
                                        "mean", "ci", "ci_lo", "ci_hi", "seeds", "flags"])
+
+
+#: a fixed image in the ID env makes every positive equal its anchor (pos = 0, decisions #12): see docs
+_TRIVIAL_DF = "ID DF = 1 by construction (one fixed image: positives equal their anchors; use df_ood)"
+
+
+def _trivial_df(metric: str, distraction: str) -> bool:
+    return metric == "df_id" and distraction in ("images", "images_gray")
 
 
 def _mixed_windows(wins: Iterable[tuple[float, float]]) -> str:
@@ -438,6 +448,8 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
             wins = {tuple(r.window) for rs in by_task.values() for r in rs if np.isfinite(r.scores.get(m, math.nan))}
             if len(wins) > 1:
                 flags.append(_mixed_windows(wins))
+            if _trivial_df(m, next(iter(by_task.values()))[0].distraction):
+                flags.append(_TRIVIAL_DF)
             rows.append(dict(setting=setting, method=meth, metric=m, n_tasks=len(per_task),
                              n_runs=n_runs, mean=boot["mean"], ci_lo=lo, ci_hi=hi,
                              ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],

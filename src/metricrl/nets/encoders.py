@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-POST_TOKENS = ("layer_norm", "l2_norm", "max_norm")
+POST_TOKENS = ("layer_norm", "l2_norm", "max_norm", "tanh")
 
 
 def max_norm(z: torch.Tensor, p: float, radius: float) -> torch.Tensor:
@@ -98,6 +98,8 @@ class PostProcess(nn.Module):
         for t in self.tokens:
             if t == "layer_norm":
                 z = self.ln(z)
+            elif t == "tanh":   # SAC-AE's squashing after LayerNorm (the reference omits it)
+                z = torch.tanh(z)
             elif t == "l2_norm":
                 # F.normalize's values (x / max(||x||, 1e-12)) without its Python-level norm wrapper
                 z = z / torch.linalg.vector_norm(z, 2.0, -1, keepdim=True).clamp_min(1e-12)

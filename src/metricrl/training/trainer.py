@@ -306,6 +306,14 @@ class Trainer:
         self.counters = Counters(next_eval=0 if cfg.eval_at_start else self.eval_every)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
+        # config.yaml keeps what was asked (null = auto, so that a resume compares like with like); this is what
+        # the nulls / auto values became for this task, obs type and machine
+        save_yaml({"action_repeat": int(self.action_repeat) if float(self.action_repeat).is_integer()
+                   else float(self.action_repeat), "episode_steps": self.episode_len,
+                   "eval_every": self.eval_every, "replay_capacity": int(capacity),
+                   "threads": torch.get_num_threads(), "device": str(self.device),
+                   "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
+                   "agent": self.agent.resolved()}, self.run_dir / "resolved.yaml")
 
     def _check_resources(self, capacity: int) -> None:
         """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""

@@ -1,0 +1,16 @@
+# Paper App. (fig:5.3iso_id_vidgray_agent - fig:5.3iso_ood_vid): the isolated setting on "six pixel-based DMC
+# tasks" with gray and colour video, DF of phi~ (and of the agent's phi) in ID and OOD evaluation. The paper does
+# not name the six tasks: metricrl uses the three case-study tasks that are pixel tasks (cartpole/balance,
+# walker/run, hopper/hop) and cheetah/run, walker/walk, finger/spin; change them with filter= or your own file.
+# On pixels the encoders already end in LayerNorm, so the "-ln" rows of the state sweep are the same agents.
+description: "isolated metric estimation on pixels: video_gray / video, 6 pixel tasks, base SAC (LN), phi~ objectives"
+group: pixel
+base: {obs: pixels}
+grid:
+  task: [cartpole/balance, walker/run, hopper/hop, cheetah/run, walker/walk, finger/spin]
+  distraction: [video_gray, video]
+  agent:
+    - sac-ln
+    - [isolated-dbc, isolated-dbc-normed, isolated-mico, isolated-simsr, isolated-zp, isolated-deepmdp]
+    - [isolated-dbc-zp, isolated-dbc-normed-zp, isolated-mico-zp, isolated-simsr-zp]
+seeds: "1-5"
