@@ -192,6 +192,31 @@ def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
 
 
+def test_the_memory_check_comes_before_the_allocation_and_a_failed_start_leaves_no_config(tmp_path, monkeypatch):
+    """Without a cgroup limit the kernel refuses an oversized np.empty itself: the capacity advice must come
+    before the buffer exists, an allocation failure is a ConfigError too, and neither leaves a config.yaml that
+    would refuse the corrected command in the same out=."""
+    import metricrl.training.replay as R
+    import metricrl.training.trainer as T
+    from metricrl.training import ConfigError
+
+    def refuse(self, *a, **k):
+        raise MemoryError("Unable to allocate 25.7 GiB for an array")
+
+    monkeypatch.setattr(R.ReplayBuffer, "__init__", refuse)
+    monkeypatch.setattr(T, "memory_limits", lambda: (1000, 1000))
+    with pytest.raises(ConfigError, match=r"more than this machine's .* pass replay_capacity="):
+        _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
+    assert not (tmp_path / "config.yaml").exists()
+    monkeypatch.setattr(T, "memory_limits", lambda: (None, None))
+    with pytest.raises(ConfigError, match="cannot be allocated .* smaller replay_capacity="):
+        _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
+    assert not (tmp_path / "config.yaml").exists()
+    monkeypatch.undo()
+    run = _run(tmp_path, "task=cheetah/run", "distraction=gaussian", "replay_capacity=500")  # the corrected command
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
 def test_the_disk_warning_counts_only_the_replay_generation_in_use(tmp_path, monkeypatch, caplog):
     import shutil
     from collections import namedtuple
@@ -210,12 +235,12 @@ def test_the_disk_warning_counts_only_the_replay_generation_in_use(tmp_path, mon
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use - 1))
     with caplog.at_level("WARNING", logger="metricrl"):
-        tr._check_resources(40)
+        tr._check_disk()
     assert "checkpoints will write the replay buffer" in caplog.text  # 1 byte short of what is still to write
     caplog.clear()
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use))
     with caplog.at_level("WARNING", logger="metricrl"):
-        tr._check_resources(40)
+        tr._check_disk()
     assert "checkpoints will write" not in caplog.text
     for env in (tr.env, tr.eval_id):
         env.close()
@@ -441,6 +466,49 @@ def test_a_full_disk_stops_the_run_with_a_message_and_it_resumes_once_space_is_b
     assert json.loads((out / "summary.json").read_text())["status"] == "finished"
 
 
+def test_a_full_disk_inside_torch_save_is_the_same_clear_stop(tmp_path, monkeypatch):
+    """On a full disk torch.save raises RuntimeError("... unexpected pos ...") with the file's OSError as its
+    context: the run still stops with DiskFullError, and no partial temp file is left."""
+    import errno
+    import io
+
+    import metricrl.training.checkpoint as C
+    import metricrl.training.trainer as T
+
+    real_save, calls = C.torch.save, []
+
+    class Full(io.RawIOBase):  # a file that takes 1,000 bytes, then ENOSPC, as a full tmpfs does
+        def __init__(self, f):
+            self.f, self.n = f, 0
+
+        def writable(self):
+            return True
+
+        def write(self, b):
+            self.n += len(b)
+            if self.n > 1000:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return self.f.write(b)
+
+    def save(obj, f, *a, **k):
+        if isinstance(obj, dict) and "counters" in obj:
+            calls.append(obj["counters"]["step"])
+            if len(calls) == 3:
+                return real_save(obj, Full(f), *a, **k)
+        return real_save(obj, f, *a, **k)
+
+    monkeypatch.setattr(C.torch, "save", save)
+    out = tmp_path / "run"
+    with pytest.raises(T.DiskFullError, match="No space left on device") as e:
+        train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    assert f"last complete checkpoint (step {calls[1]}) is intact" in str(e.value)
+    assert json.loads((out / "summary.json").read_text())["status"] == "failed"
+    assert not list((out / "checkpoint").glob("*.tmp*"))
+    monkeypatch.undo()
+    train(build_config(parse_overrides([*RESUME, f"out={out}"])))
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
+
+
 def test_damaged_run_files_get_messages_not_tracebacks(tmp_path, caplog, capsys):
     from metricrl.experiments.report import main_report
     from metricrl.training import ConfigError
@@ -620,6 +688,36 @@ def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoi
     assert all(np.isfinite(float(v)) for r in _rows(tmp_path / "train.csv") for k, v in r.items() if v)
 
 
+def test_weights_that_overflow_under_a_finite_loss_are_never_checkpointed(tmp_path):
+    """A step can overflow the weights while every logged loss is still finite (a huge lr): the checkpoint at
+    the next episode boundary refuses them, and the checkpoint on disk stays the last finite one."""
+    cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", f"out={tmp_path}"]))
+    trainer = Trainer(cfg)
+    build = trainer._build
+
+    def patched_build():
+        build()
+        update = trainer.agent.update
+
+        def overflowing_update(batch):
+            terms = update(batch)
+            if trainer.agent.grad_steps == 12:   # the last update before the step-80 boundary (gs 8 at step 60)
+                with torch.no_grad():
+                    trainer.agent.actor.mlp[0].weight[0, 0] = float("inf")
+            return terms
+
+        trainer.agent.update = overflowing_update
+
+    trainer._build = patched_build
+    with pytest.raises(DivergenceError, match=r"non-finite weights \['actor\.mlp\.0\.weight'\] at step 80 .*"
+                                              r"last checkpoint .* is from before the divergence"):
+        trainer.run()
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
+    state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["step"] == 60
+    assert all(torch.isfinite(v).all() for v in state["agent"]["nets"].values())
+
+
 def test_rerun_with_other_config_in_same_dir_is_refused(tmp_path):
     _run(tmp_path, "agent=sac", "task=cheetah/run")
     from metricrl.training import ConfigError
@@ -666,3 +764,54 @@ def test_checkpoint_of_incompatible_networks_is_refused_clearly(tmp_path):
     torch.save(state, path)
     with pytest.raises(ConfigError, match="incompatible metricrl version"):
         _run(tmp_path, *args, "steps=120")
+
+
+@pytest.mark.parametrize("when", ["burst", "last_episode", "before_an_eval"])
+def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when):
+    """SIGTERM (as Slurm sends it) during the 20-update burst, in the run's last episode, or in the episode that
+    ends at an evaluation: the run stops at the episode's end without finishing the burst or evaluating, and
+    the resumed run does the owed updates before the evaluation, so it ends with the uninterrupted run's
+    gradient steps, eval rows and final train.csv row."""
+    from metricrl.training.trainer import Preempted
+
+    args = [*RESUME, "steps=200", "checkpoint_minutes=100"]
+    ref = train(build_config(parse_overrides([*args, f"out={tmp_path / 'ref'}"])))
+    ref_summary = json.loads((ref / "summary.json").read_text())
+    out = tmp_path / "run"
+    trainer = Trainer(build_config(parse_overrides([*args, f"out={out}"])))
+    build = trainer._build
+
+    def patched_build():
+        build()
+        update, step = trainer.agent.update, trainer.env.step
+
+        def update_then_signal(batch):   # the signal lands inside the burst, after its 5th update
+            terms = update(batch)
+            if when == "burst" and trainer.agent.grad_steps == 5:
+                trainer._on_signal(signal.SIGTERM, None)
+            return terms
+
+        def step_then_signal(a):
+            out_ = step(a)
+            at = {"last_episode": 186, "before_an_eval": 86}.get(when)
+            if trainer.counters.step + trainer.cfg.num_envs == at:
+                trainer._on_signal(signal.SIGTERM, None)
+            return out_
+
+        trainer.agent.update, trainer.env.step = update_then_signal, step_then_signal
+
+    trainer._build = patched_build
+    with pytest.raises(Preempted):
+        trainer.run()
+    stopped = json.loads((out / "summary.json").read_text())
+    assert stopped["status"] == "preempted" and stopped["grad_steps"] < ref_summary["grad_steps"]
+    if when == "burst":
+        assert stopped["grad_steps"] == 5   # the burst stopped at the signal; its other 15 updates are owed
+    evals = [r["step"] for r in _rows(out / "eval.csv")] if (out / "eval.csv").exists() else []
+    assert evals == {"burst": [], "last_episode": ["100"], "before_an_eval": []}[when]  # no eval while stopping
+    train(build_config(parse_overrides([*args, f"out={out}"])))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "finished" and s["grad_steps"] == ref_summary["grad_steps"]
+    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200"]
+    assert [r["grad_steps"] for r in _rows(out / "eval.csv")] == [r["grad_steps"] for r in _rows(ref / "eval.csv")]
+    assert _rows(out / "train.csv")[-1]["step"] == _rows(ref / "train.csv")[-1]["step"] == "200"

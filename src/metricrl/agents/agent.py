@@ -508,6 +508,16 @@ class Agent:
         return terms
 
     # ------------------------------------------------------------------------------------------------
+    def nonfinite_parameters(self) -> list[str]:
+        """Names of the parameters (and log_alpha) holding a NaN or inf: a finite loss can still take a step that
+        overflows the weights (a huge lr, an inf gradient of a finite loss). One host sync."""
+        named = [(n, p) for n, p in self.nets.named_parameters()] + [("log_alpha", self.log_alpha)]
+        with torch.no_grad():
+            ok = torch.stack(torch._foreach_norm([p.detach() for _, p in named], float("inf"))).isfinite()  # max |w|
+        if bool(ok.all()):
+            return []
+        return [n for (n, _), good in zip(named, ok.tolist()) if not good]
+
     def checkpoint_state(self) -> dict:
         """Everything needed to continue training bit-identically: nets (incl. targets), optimizers, log_alpha,
         grad_steps. The agent owns no RNG of its own (it draws from the global torch RNG, which the runner

@@ -11,13 +11,28 @@ import torch
 
 
 def atomic_save(obj, path: Path) -> None:
-    """torch.save to a temp file, fsync, then rename: a kill mid-write leaves the old file intact."""
+    """torch.save to a temp file, fsync, then rename: a kill mid-write leaves the old file intact. A failed
+    write (a full disk) raises the file's OSError and removes the partial temp file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            try:
+                torch.save(obj, f)
+            except RuntimeError as e:
+                # torch's zip writer turns the file's OSError (ENOSPC, EDQUOT, EIO) into "[enforce fail at
+                # inline_container.cc] unexpected pos": give the caller the OSError, which says what happened
+                if isinstance(e.__context__, OSError):
+                    raise e.__context__ from e
+                raise
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     os.replace(tmp, path)
 
 

@@ -216,6 +216,7 @@ class Trainer:
             raise ConfigError(f"out={cfg.out or self.run_dir}: cannot create the run folder {self.run_dir} "
                               f"({e.strerror or e}); pass an out=<dir> you can write to") from None
         cfg_path = self.run_dir / "config.yaml"
+        self._new_config = not cfg_path.exists()  # removed again if the start-up fails (see _run)
         if cfg_path.exists():
             diffs = config_differences(load_run_config(cfg_path), self.config_dict)
             if diffs:
@@ -293,12 +294,18 @@ class Trainer:
                 log.warning("resuming with the checkpoint's replay capacity %d (this budget would use %d)",
                             old, capacity)
                 capacity = old
-        self.buffer = ReplayBuffer(
-            capacity=capacity, num_envs=cfg.num_envs,
-            obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
-            frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
-            min_episode_len=self.episode_len)
-        self._check_resources(capacity)
+        geometry = dict(num_envs=cfg.num_envs, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
+                        frame_stack=3 if pixels else 1, obs_dtype=np.uint8 if pixels else np.float32,
+                        min_episode_len=self.episode_len)
+        # before the arrays exist: without a cgroup limit the kernel refuses an np.empty over RAM + swap
+        # outright (a MemoryError traceback), so the check that suggests a capacity must come first
+        self._check_memory(capacity, ReplayBuffer.nbytes_for(capacity, **geometry))
+        try:
+            self.buffer = ReplayBuffer(capacity=capacity, **geometry)
+        except MemoryError as e:
+            raise ConfigError(f"the replay buffer of {capacity:,} transitions cannot be allocated ({e}); pass a "
+                              "smaller replay_capacity=") from None
+        self._check_disk()
         # batches per replay draw on CPU (~64 MB at most); CUDA keeps its pinned per-batch double buffer
         per_batch = 2 * cfg.batch_size * int(np.prod(self.env.obs_shape)) * (1 if pixels else 4)
         self._batches_per_draw = 1 if self.device.type == "cuda" else max(1, (64 << 20) // per_batch)
@@ -315,11 +322,8 @@ class Trainer:
                    "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
                    "agent": self.agent.resolved()}, self.run_dir / "resolved.yaml")
 
-    def _check_resources(self, capacity: int) -> None:
+    def _check_memory(self, capacity: int, need: int) -> None:
         """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""
-        import shutil
-
-        need = self.buffer.nbytes  # its arrays once full (np.empty: nothing is committed yet)
         total, avail = memory_limits()
         per = need / max(1, capacity)
         if total is not None and need > total:
@@ -331,10 +335,15 @@ class Trainer:
         if avail is not None and need + (1 << 30) > avail:
             log.warning("the replay buffer needs %s once full and %s of memory is available now: the run may "
                         "be killed for memory late; free memory or lower replay_capacity", _gb(need), _gb(avail))
+
+    def _check_disk(self) -> None:
+        import shutil
+
         try:
             free = shutil.disk_usage(self.run_dir).free
         except OSError:
             return
+        need = self.buffer.nbytes
         written = self.buffer.checkpoint_bytes(self.ckpt_dir / "replay")  # what a resumed run already has
         if need - written > free:
             log.warning("checkpoints will write the replay buffer to %s (up to %s more) and %s is free there: a "
@@ -356,6 +365,9 @@ class Trainer:
         }
 
     def save_checkpoint(self) -> None:
+        bad = self.agent.nonfinite_parameters()
+        if bad:  # never checkpoint a diverged agent: the last checkpoint stays the last good one
+            self._raise_diverged(f"non-finite weights {bad[:6]}{' ...' if len(bad) > 6 else ''}")
         t = time.time()
         self.ckpt_dir.mkdir(exist_ok=True)
         # bank this process's training time and restart its clock (else later _wall() counts it twice)
@@ -477,28 +489,53 @@ class Trainer:
         c.update_acc -= n
         return n
 
-    def _updates(self, n: int) -> None:
-        """n gradient updates; on CPU their batches come from one draw and one gather (i.i.d. uniform either
-        way), at most ~64 MB of batch at a time."""
+    def _updates(self, n: int) -> int:
+        """Up to n gradient updates; on CPU their batches come from one draw and one gather (i.i.d. uniform either
+        way), at most ~64 MB of batch at a time. A pre-emption signal stops them (a 1,000-update pixel burst takes
+        minutes, more than a cluster's grace period): returns how many were done."""
         B, chunk = self.cfg.batch_size, self._batches_per_draw
+        done = 0
         for i0 in range(0, n, chunk):
+            if self._signal is not None:
+                break
             m = min(chunk, n - i0)
             b = self.buffer.sample_torch(m * B, self.rng, self.device)
             for j in range(m):
+                if self._signal is not None:
+                    break
                 sl = slice(j * B, (j + 1) * B)
                 terms = self.agent.update(Batch(b["obs"][sl], b["action"][sl], b["reward"][sl], b["next_obs"][sl]))
                 self.window.add(terms)
+                done += 1
+        return done
+
+    def _settle_preemption(self) -> None:
+        """A pre-empted attempt stopped at an episode boundary owing that episode's updates (carried in the
+        accumulator) and maybe its evaluation: do them first, in the uninterrupted run's order (updates, then
+        the evaluation), so that a SIGTERM in the last episode does not end the run short of updates."""
+        c = self.counters
+        owed = int(c.update_acc)
+        if owed:
+            c.update_acc -= owed
+            done = self._updates(owed)
+            c.update_acc += owed - done
+        if c.step > 0 and c.next_eval <= c.step and c.last_eval_step != c.step and self._signal is None:
+            self.evaluate()
+            while c.next_eval <= c.step:
+                c.next_eval += self.eval_every
 
     def _raise_if_diverged(self) -> None:
         w = self.window
         if w.groups and not w.finite():
-            bad = w.nonfinite_terms()
-            where = (f"the last checkpoint in {self.ckpt_dir} is from before the divergence"
-                     if ckpt.has_state(self.ckpt_dir) else
-                     "it diverged before its first checkpoint, so none was written")
-            raise DivergenceError(
-                f"non-finite loss terms {bad} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
-                f"{where}. Lower the learning rates or check the inputs, then rerun with a new out=")
+            self._raise_diverged(f"non-finite loss terms {w.nonfinite_terms()}")
+
+    def _raise_diverged(self, what: str) -> None:
+        where = (f"the last checkpoint in {self.ckpt_dir} is from before the divergence"
+                 if ckpt.has_state(self.ckpt_dir) else
+                 "it diverged before its first checkpoint, so none was written")
+        raise DivergenceError(
+            f"{what} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
+            f"{where}. Lower the learning rates or check the inputs, then rerun with a new out=")
 
     def _log_train(self, t_window: float, steps_window: int):
         self._raise_if_diverged()
@@ -551,6 +588,10 @@ class Trainer:
         try:
             self._build()
         except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible spec, ...: say what
+            if self._new_config and not ckpt.has_state(self.ckpt_dir):
+                # nothing ran: leave no config.yaml behind, or the corrected command would be refused as a
+                # different configuration in this out=
+                (self.run_dir / "config.yaml").unlink(missing_ok=True)
             raise ConfigError(str(e)) from e
         self.recent_returns: list[float] = []
         self.window = LossWindow()  # partial train.csv row (restored on resume)
@@ -579,6 +620,8 @@ class Trainer:
             if c.step == 0 and cfg.eval_at_start and c.eval_rows == 0:
                 self.evaluate()
                 c.next_eval = self.eval_every
+            if resumed:
+                self._settle_preemption()
             obs, info = self.env.reset()
             first = True
             ep_return = np.zeros(cfg.num_envs)
@@ -600,7 +643,7 @@ class Trainer:
                 if self._signal is not None:  # pre-empted: finish the episode fast, owe the updates
                     c.deferred_updates += n
                     n = 0
-                self._updates(n)
+                c.deferred_updates += n - self._updates(n)  # a signal during a burst: the rest is owed
                 obs = next_obs
                 ended = bool(np.any(truncated) or np.any(terminated))
                 if ended:  # before the log row, so that a row at an episode's last step has its return
@@ -615,7 +658,9 @@ class Trainer:
                     continue
                 # ---- episode boundary: every env truncates together
                 self._raise_if_diverged()  # before this boundary's checkpoint
-                if c.step >= c.next_eval or c.step >= cfg.steps:
+                # pre-empted: no evaluation now (a pixel one takes a minute); the resume does it after the owed
+                # updates (_settle_preemption)
+                if self._signal is None and (c.step >= c.next_eval or c.step >= cfg.steps):
                     row = self.evaluate()
                     while c.next_eval <= c.step:
                         c.next_eval += self.eval_every
@@ -661,7 +706,10 @@ class Trainer:
                                     "same command to resume") from e
             raise
         except BaseException:
-            self._write_summary("failed")
+            try:
+                self._write_summary("failed")
+            except OSError:
+                pass  # e.g. a full disk: the error that brought us here is the one to show
             raise
         finally:
             bar.close()
