@@ -43,7 +43,7 @@ def test_csv_widens_its_header_for_keys_that_appear_later(tmp_path):
     assert (tmp_path / "f.csv").read_text().split() == ["step", "1"]
 
 
-def test_hung_wandb_never_blocks(monkeypatch, tmp_path):
+def test_hung_wandb_never_blocks(monkeypatch, tmp_path, caplog):
     release = threading.Event()
     fake = types.ModuleType("wandb")
     fake.init = lambda **kw: release.wait(60)  # a W&B that never comes up
@@ -52,9 +52,34 @@ def test_hung_wandb_never_blocks(monkeypatch, tmp_path):
     t = time.time()
     for i in range(5000):  # more than the queue holds
         sink.log({"x": float(i)}, i)
-    sink.close(timeout=0.2)
+    with caplog.at_level("WARNING", logger="metricrl"):
+        sink.close(timeout=0.2)
     assert time.time() - t < 2.0
+    assert "did not finish within 0 s" in caplog.text and "4000 log calls dropped" in caplog.text
     release.set()
+
+
+def test_wandb_run_id_is_per_run_folder_and_kept_for_the_resume(monkeypatch, tmp_path):
+    """The id is random per folder (not derived from a possibly relative path) and the same after a resume."""
+    seen = []
+    fake = types.ModuleType("wandb")
+
+    class Run:
+        def log(self, *a, **k):
+            pass
+
+        def finish(self):
+            pass
+
+    fake.init = lambda **kw: seen.append(kw["id"]) or Run()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    a, b = tmp_path / "a" / "runs" / "x", tmp_path / "b" / "runs" / "x"   # the same out=runs/x from two folders
+    for d in (a, b, a):
+        d.mkdir(parents=True, exist_ok=True)
+        sink = WandbSink("p", d, {}, name="runs/x")
+        sink.close(timeout=5)
+    assert seen[0] == seen[2] != seen[1] and len(seen[0]) == 16
+    assert (a / "wandb_id").read_text().strip() == seen[0]
 
 
 def test_crashing_wandb_is_disabled(monkeypatch, tmp_path):

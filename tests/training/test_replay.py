@@ -461,3 +461,16 @@ def test_sample_torch_cuda_matches_numpy():
         assert t["obs"].device.type == "cuda"
         for k in n:
             np.testing.assert_array_equal(t[k].cpu().numpy(), n[k])
+
+
+def test_checkpoint_files_get_the_usual_permissions(tmp_path):
+    """Segment files and manifests have the mode open() gives (0666 minus the umask), not mkstemp's 0600,
+    so that a lab's shared run folders stay readable to the group like state.pt and the CSVs."""
+    import stat
+
+    buf = _filled()[0]
+    buf.save(tmp_path)
+    (tmp_path / "plain").write_text("x")   # what open() gives in this process
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir() if p.is_file()}
+    want = modes.pop("plain")
+    assert want & 0o044 and set(modes.values()) == {want}, modes

@@ -287,7 +287,8 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
     if total < num_frames:   # always N frames (the recorded num_frames holds); the offline default silently
         if warn_short:
-            warnings.warn(f"Background clips give only {total} frames, fewer than num_frames={num_frames}; "
+            where = os.path.commonpath([str(p) for p in paths]) if len(paths) > 1 else str(paths[0])
+            warnings.warn(f"Background clips in {where} give only {total} frames, fewer than num_frames={num_frames}; "
                           f"the {total} frames are cycled (add clips to the media folder, or pass "
                           f"num_frames={total} to silence this).", RuntimeWarning, stacklevel=4)
         bank = bank[np.arange(num_frames) % total]

@@ -115,16 +115,38 @@ class WandbSink:
     def __init__(self, project: str, run_dir: Path, config: dict, name: str):
         self.q: queue.Queue = queue.Queue(maxsize=1000)
         self.failed = False
+        self.dropped = 0
         os.environ.setdefault("WANDB_MODE", "offline")
-        self.thread = threading.Thread(target=self._work, args=(project, run_dir, config, name), daemon=True)
+        run_id = self.run_id(Path(run_dir))
+        self.thread = threading.Thread(target=self._work, args=(project, run_dir, config, name, run_id), daemon=True)
         self.thread.start()
 
-    def _work(self, project, run_dir, config, name):
+    @staticmethod
+    def run_id(run_dir: Path) -> str:
+        """This run folder's W&B id: random, made once and kept in ``<run>/wandb_id`` so that a resume continues
+        the same W&B run and two folders never share one (an id from the path did, for ``out=runs/a`` launched
+        from two working directories)."""
+        path = Path(run_dir) / "wandb_id"
+        try:
+            rid = path.read_text().strip()
+            if rid:
+                return rid
+        except OSError:
+            pass
+        import uuid
+
+        rid = uuid.uuid4().hex[:16]
+        try:
+            path.write_text(rid + "\n")
+        except OSError:
+            pass
+        return rid
+
+    def _work(self, project, run_dir, config, name, run_id):
         try:
             import wandb
 
-            run = wandb.init(project=project, dir=str(run_dir), config=config, name=name, resume="allow",
-                             id=name.replace("/", "-")[-64:])
+            run = wandb.init(project=project, dir=str(run_dir), config=config, name=name, resume="allow", id=run_id)
             while True:
                 item = self.q.get()
                 if item is None:
@@ -145,7 +167,7 @@ class WandbSink:
         try:
             self.q.put_nowait((dict(metrics), step))
         except queue.Full:
-            pass
+            self.dropped += 1
 
     def close(self, timeout: float = 10.0) -> None:
         try:
@@ -153,6 +175,15 @@ class WandbSink:
         except queue.Full:
             pass
         self.thread.join(timeout)
+        if self.failed:
+            return
+        if self.thread.is_alive():
+            log.warning("Weights & Biases did not finish within %.0f s (hung in init, log or finish?): its run may "
+                        "miss data; the CSV files are complete%s", timeout,
+                        f" ({self.dropped} log calls dropped)" if self.dropped else "")
+        elif self.dropped:
+            log.warning("Weights & Biases fell behind: %d log calls were dropped; the CSV files are complete",
+                        self.dropped)
 
 
 class Sinks:
@@ -164,7 +195,8 @@ class Sinks:
             try:
                 self.sinks.append(TensorBoardSink(Path(run_dir) / "tb", purge_step))
             except Exception as e:
-                log.warning("TensorBoard disabled: %s", e)
+                log.warning("TensorBoard disabled: %s (pip install tensorboard); the run goes on with its CSV "
+                            "files", e)
         if cfg.wandb:
             self.sinks.append(WandbSink(cfg.wandb_project, Path(run_dir), config_dict, name=str(run_dir)))
 

@@ -379,6 +379,7 @@ class Trainer:
         ckpt.save_state(self._state(), self.ckpt_dir)
         self._last_ckpt = time.time()
         self._last_ckpt_step = self.counters.step
+        self._write_summary("running")  # progress for monitors: the step of the newest checkpoint
         log.info("checkpoint at step %d (%.1fs)", self.counters.step, time.time() - t)
 
     def _try_resume(self) -> bool:
