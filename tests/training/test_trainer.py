@@ -655,26 +655,37 @@ def test_out_with_a_tilde_is_the_home_folder(tmp_path, monkeypatch):
     assert not (tmp_path / "~").exists()
 
 
+def _wrap_after_build(trainer, update=None, step=None):
+    """Once ``trainer`` has built its agent and envs, route ``agent.update`` through ``update(real, batch)`` and
+    ``env.step`` through ``step(real, action)`` (to inject a NaN, an overflow or a signal at a chosen point)."""
+    build = trainer._build
+
+    def patched():
+        build()
+        if update is not None:
+            real_u = trainer.agent.update
+            trainer.agent.update = lambda batch: update(real_u, batch)
+        if step is not None:
+            real_s = trainer.env.step
+            trainer.env.step = lambda action: step(real_s, action)
+
+    trainer._build = patched
+    return trainer
+
+
 @pytest.mark.parametrize("checkpoint_minutes", [0, 1000])
 def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes):
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",
                                         f"out={tmp_path}", f"checkpoint_minutes={checkpoint_minutes}"]))
     trainer = Trainer(cfg)
-    build = trainer._build
 
-    def patched_build():
-        build()
-        update = trainer.agent.update
+    def bad_update(real, batch):
+        terms = real(batch)
+        if trainer.agent.grad_steps > 10:
+            terms["critic/loss"] = terms["critic/loss"] * float("nan")
+        return terms
 
-        def bad_update(batch):
-            terms = update(batch)
-            if trainer.agent.grad_steps > 10:
-                terms["critic/loss"] = terms["critic/loss"] * float("nan")
-            return terms
-
-        trainer.agent.update = bad_update
-
-    trainer._build = patched_build
+    _wrap_after_build(trainer, update=bad_update)
     if checkpoint_minutes:  # diverged before the first (time-based) checkpoint: the message must not claim one
         with pytest.raises(DivergenceError, match="non-finite.*diverged before its first checkpoint"):
             trainer.run()
@@ -693,22 +704,15 @@ def test_weights_that_overflow_under_a_finite_loss_are_never_checkpointed(tmp_pa
     the next episode boundary refuses them, and the checkpoint on disk stays the last finite one."""
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", f"out={tmp_path}"]))
     trainer = Trainer(cfg)
-    build = trainer._build
 
-    def patched_build():
-        build()
-        update = trainer.agent.update
+    def overflowing_update(real, batch):
+        terms = real(batch)
+        if trainer.agent.grad_steps == 12:   # the last update before the step-80 boundary (gs 8 at step 60)
+            with torch.no_grad():
+                trainer.agent.actor.mlp[0].weight[0, 0] = float("inf")
+        return terms
 
-        def overflowing_update(batch):
-            terms = update(batch)
-            if trainer.agent.grad_steps == 12:   # the last update before the step-80 boundary (gs 8 at step 60)
-                with torch.no_grad():
-                    trainer.agent.actor.mlp[0].weight[0, 0] = float("inf")
-            return terms
-
-        trainer.agent.update = overflowing_update
-
-    trainer._build = patched_build
+    _wrap_after_build(trainer, update=overflowing_update)
     with pytest.raises(DivergenceError, match=r"non-finite weights \['actor\.mlp\.0\.weight'\] at step 80 .*"
                                               r"last checkpoint .* is from before the divergence"):
         trainer.run()
@@ -779,28 +783,20 @@ def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when):
     ref_summary = json.loads((ref / "summary.json").read_text())
     out = tmp_path / "run"
     trainer = Trainer(build_config(parse_overrides([*args, f"out={out}"])))
-    build = trainer._build
 
-    def patched_build():
-        build()
-        update, step = trainer.agent.update, trainer.env.step
+    def update_then_signal(real, batch):   # the signal lands inside the burst, after its 5th update
+        terms = real(batch)
+        if when == "burst" and trainer.agent.grad_steps == 5:
+            trainer._on_signal(signal.SIGTERM, None)
+        return terms
 
-        def update_then_signal(batch):   # the signal lands inside the burst, after its 5th update
-            terms = update(batch)
-            if when == "burst" and trainer.agent.grad_steps == 5:
-                trainer._on_signal(signal.SIGTERM, None)
-            return terms
+    def step_then_signal(real, action):
+        out_ = real(action)
+        if trainer.counters.step + trainer.cfg.num_envs == {"last_episode": 186, "before_an_eval": 86}.get(when):
+            trainer._on_signal(signal.SIGTERM, None)
+        return out_
 
-        def step_then_signal(a):
-            out_ = step(a)
-            at = {"last_episode": 186, "before_an_eval": 86}.get(when)
-            if trainer.counters.step + trainer.cfg.num_envs == at:
-                trainer._on_signal(signal.SIGTERM, None)
-            return out_
-
-        trainer.agent.update, trainer.env.step = update_then_signal, step_then_signal
-
-    trainer._build = patched_build
+    _wrap_after_build(trainer, update=update_then_signal, step=step_then_signal)
     with pytest.raises(Preempted):
         trainer.run()
     stopped = json.loads((out / "summary.json").read_text())
