@@ -275,8 +275,8 @@ def test_auto_batch_size_caps_the_float_input_bytes():
 
 
 def test_id_df_on_a_fixed_image_background_is_exactly_one_for_any_encoder():
-    """decisions #12: the ID env shows the run's one image, so emit's positives equal their anchors (pos = 0) and
-    DF = 1 for an untrained agent; the OOD env (each env its own held-out image) does not give 1."""
+    """decisions #12: the ID env shows the run's one image, so emit's positives equal their anchors and DF = 1 (up
+    to float rounding) for an untrained agent; the OOD env (each env its own held-out image) does not give 1."""
     import warnings
 
     from metricrl.agents import make_agent
@@ -288,8 +288,12 @@ def test_id_df_on_a_fixed_image_background_is_exactly_one_for_any_encoder():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ei, eo = make_eval_envs(cfg, env_settings(cfg))
+    obs, info = ei.reset()
+    positives = ei.emit(info["clean_obs"], 3, np.random.default_rng(0))
+    assert all(np.array_equal(positives[:, k], obs) for k in range(3))    # byte for byte the anchors
     agent = make_agent(resolve_agent_spec(cfg), ei.obs_shape, ei.action_dim, 4)
     row = score_agent(agent, ei, eo, cfg, "cpu", step=0)
-    assert row["pos_id"] == 0.0 and row["df_id"] == 1.0 and row["neg_id"] > 0
-    assert row["pos_ood"] > 0 and row["df_ood"] < 1.0
+    # pos is 0 up to the encoder's float rounding (the same image in another batch position / batch size)
+    assert row["pos_id"] <= 1e-4 * row["neg_id"] and row["df_id"] == pytest.approx(1.0, abs=1e-4)
+    assert row["pos_ood"] > 0.01 * row["neg_ood"] and row["df_ood"] < 0.99
     ei.close(), eo.close()
