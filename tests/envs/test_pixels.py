@@ -191,3 +191,22 @@ def test_offline_video_bank_is_cycled_to_num_frames():
     ood = make("cartpole/balance", obs="pixels", distraction="video_gray", seed=0, split="eval")
     assert ood.unwrapped.background.bank.shape == (1000, 1, 84, 84)
     env.close(), ood.close()
+
+
+def test_a_dropped_standard_env_does_not_break_the_next_fast_one():
+    """The bench_envs sequence: a standard env garbage-collected, then a fast env. With dm_control's renderer
+    the fast frames then came out wrong (2 distinct frames in 60 steps, ~17 % background, ~5,000 'steps/s')."""
+    import gc
+
+    env = make("cheetah/run", obs="pixels", distraction="none", seed=0, render_quality="standard")
+    env.reset()
+    env.step(np.zeros(env.action_space.shape, np.float32))
+    env = make("cheetah/run", obs="pixels", distraction="none", seed=0, render_quality="fast")
+    gc.collect()
+    env.reset()
+    rng = np.random.default_rng(0)
+    frames = [env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))[4]["clean_obs"][-3:]
+              for _ in range(60)]
+    assert len({f.tobytes() for f in frames}) > 50
+    assert abs(100 * _mask(frames[0]).mean() - NOISE_RATIOS["cheetah/run"]) <= 1.5
+    env.close()
