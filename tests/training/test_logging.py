@@ -113,3 +113,33 @@ def test_tensorboard_sink_writes_events(tmp_path):
     sink.log({"eval/return_id": 12.5, "skip": float("nan")}, 100)
     sink.close()
     assert any(f.name.startswith("events.out.tfevents") for f in (tmp_path / "tb").iterdir())
+
+
+def test_a_full_queue_still_lets_wandb_finish(monkeypatch, tmp_path):
+    """W&B slower than the run fills the queue; at close the stop item waits for room (it was dropped, so
+    run.finish() never ran and the worker blocked for good)."""
+    finished, gate = threading.Event(), threading.Event()
+    fake = types.ModuleType("wandb")
+
+    class Run:
+        def log(self, *a, **k):
+            gate.wait(5)
+
+        def finish(self):
+            finished.set()
+
+    fake.init = lambda **kw: Run()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    sink = WandbSink("p", tmp_path, {}, name="run")
+    for i in range(1500):
+        sink.log({"x": float(i)}, i)
+    threading.Timer(0.3, gate.set).start()   # W&B catches up shortly after the run ends
+    sink.close(timeout=5)
+    assert finished.is_set() and not sink.thread.is_alive()
+
+
+def test_a_run_from_before_the_id_file_keeps_its_old_wandb_id(monkeypatch, tmp_path):
+    run = tmp_path / "runs" / "x"
+    (run / "checkpoint").mkdir(parents=True)
+    assert WandbSink.run_id(run) == str(run).replace("/", "-")[-64:]
+    assert (run / "wandb_id").read_text().strip() == str(run).replace("/", "-")[-64:]

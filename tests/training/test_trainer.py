@@ -770,29 +770,39 @@ def test_checkpoint_of_incompatible_networks_is_refused_clearly(tmp_path):
         _run(tmp_path, *args, "steps=120")
 
 
-@pytest.mark.parametrize("when", ["burst", "last_episode", "before_an_eval"])
-def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when):
-    """SIGTERM (as Slurm sends it) during the 20-update burst, in the run's last episode, or in the episode that
-    ends at an evaluation: the run stops at the episode's end without finishing the burst or evaluating, and
-    the resumed run does the owed updates before the evaluation, so it ends with the uninterrupted run's
-    gradient steps, eval rows and final train.csv row."""
+PREEMPT = [*TINY, "agent=sac", "task=cartpole/balance", "steps=100", "init_updates=20", "log_every=20",
+           "eval_every=40", "checkpoint_minutes=100"]
+
+
+@pytest.mark.parametrize("when, extra, sig_step, sig_gs, again", [
+    ("burst", [], None, 5, False),                       # inside the 20-update burst
+    ("last_episode", [], 82, None, False),               # the episode that ends the run (its row is at 100)
+    ("before_an_eval", [], 62, None, False),             # the episode that ends at the evaluation at 80
+    ("budget_mid_episode", ["steps=90"], 82, None, False),   # the budget ends inside the episode
+    ("again_during_the_resume_last", [], 82, None, True),    # a second signal while the resume pays the debt
+    ("again_during_the_resume_mid", [], 62, None, True),
+])
+def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when, extra, sig_step, sig_gs, again):
+    """SIGTERM (as Slurm sends it) anywhere: the run stops at the episode's end without finishing the burst or
+    evaluating; the resume does the owed updates, then the train.csv row they belong to, then the evaluation,
+    so the run ends with the uninterrupted run's gradient steps and (step, grad_steps) of every eval and train
+    row, also when the resume itself is pre-empted while it pays."""
     from metricrl.training.trainer import Preempted
 
-    args = [*RESUME, "steps=200", "checkpoint_minutes=100"]
+    args = [*PREEMPT, *extra]
     ref = train(build_config(parse_overrides([*args, f"out={tmp_path / 'ref'}"])))
-    ref_summary = json.loads((ref / "summary.json").read_text())
     out = tmp_path / "run"
     trainer = Trainer(build_config(parse_overrides([*args, f"out={out}"])))
 
-    def update_then_signal(real, batch):   # the signal lands inside the burst, after its 5th update
+    def update_then_signal(real, batch):
         terms = real(batch)
-        if when == "burst" and trainer.agent.grad_steps == 5:
+        if trainer.agent.grad_steps == sig_gs:
             trainer._on_signal(signal.SIGTERM, None)
         return terms
 
     def step_then_signal(real, action):
         out_ = real(action)
-        if trainer.counters.step + trainer.cfg.num_envs == {"last_episode": 186, "before_an_eval": 86}.get(when):
+        if trainer.counters.step + trainer.cfg.num_envs == sig_step:
             trainer._on_signal(signal.SIGTERM, None)
         return out_
 
@@ -800,14 +810,29 @@ def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when):
     with pytest.raises(Preempted):
         trainer.run()
     stopped = json.loads((out / "summary.json").read_text())
+    ref_summary = json.loads((ref / "summary.json").read_text())
     assert stopped["status"] == "preempted" and stopped["grad_steps"] < ref_summary["grad_steps"]
     if when == "burst":
         assert stopped["grad_steps"] == 5   # the burst stopped at the signal; its other 15 updates are owed
-    evals = [r["step"] for r in _rows(out / "eval.csv")] if (out / "eval.csv").exists() else []
-    assert evals == {"burst": [], "last_episode": ["100"], "before_an_eval": []}[when]  # no eval while stopping
+    if again:
+        second = Trainer(build_config(parse_overrides([*args, f"out={out}"])))
+
+        def signal_while_paying(real, batch):
+            terms = real(batch)
+            if second.agent.grad_steps == stopped["grad_steps"] + 2:
+                second._on_signal(signal.SIGTERM, None)
+            return terms
+
+        _wrap_after_build(second, update=signal_while_paying)
+        with pytest.raises(Preempted):
+            second.run()
+        assert json.loads((out / "summary.json").read_text())["grad_steps"] == stopped["grad_steps"] + 2
     train(build_config(parse_overrides([*args, f"out={out}"])))
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "finished" and s["grad_steps"] == ref_summary["grad_steps"]
-    assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200"]
-    assert [r["grad_steps"] for r in _rows(out / "eval.csv")] == [r["grad_steps"] for r in _rows(ref / "eval.csv")]
-    assert _rows(out / "train.csv")[-1]["step"] == _rows(ref / "train.csv")[-1]["step"] == "200"
+
+    def key(name, run):
+        return [(r["step"], r["grad_steps"]) for r in _rows(run / name)]
+
+    assert key("eval.csv", out) == key("eval.csv", ref)
+    assert key("train.csv", out) == key("train.csv", ref)

@@ -12,6 +12,7 @@ import math
 import os
 import queue
 import threading
+import time
 from pathlib import Path
 
 import torch
@@ -135,7 +136,9 @@ class WandbSink:
             pass
         import uuid
 
-        rid = uuid.uuid4().hex[:16]
+        # a run started by an older version (it has a checkpoint, no id file) keeps the id it was logged under
+        legacy = (Path(run_dir) / "checkpoint").is_dir()
+        rid = str(run_dir).replace("/", "-")[-64:] if legacy else uuid.uuid4().hex[:16]
         try:
             path.write_text(rid + "\n")
         except OSError:
@@ -170,11 +173,12 @@ class WandbSink:
             self.dropped += 1
 
     def close(self, timeout: float = 10.0) -> None:
-        try:
-            self.q.put_nowait(None)
+        deadline = time.monotonic() + timeout
+        try:  # wait for room: with put_nowait a full queue lost the stop item and finish() never ran
+            self.q.put(None, timeout=timeout)
         except queue.Full:
             pass
-        self.thread.join(timeout)
+        self.thread.join(max(0.0, deadline - time.monotonic()))
         if self.failed:
             return
         if self.thread.is_alive():

@@ -46,7 +46,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import uuid
 from pathlib import Path
 from typing import Any
@@ -106,20 +105,12 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_FILE_MODE = 0o666 & ~_umask()  # what open() would give: mkstemp's 0600 hid a lab's shared run folders
-
-
 def _atomic_write(path: Path, write) -> None:
     """Write via ``write(fileobj)`` to a temp file in the same folder, fsync, then os.replace."""
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    # not mkstemp: its files are 0600, which hid a lab's shared run folders; 0666 here minus the umask, as open()
+    tmp = str(path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

@@ -196,8 +196,9 @@ class Counters:
     wall_time: float = 0.0  # seconds of training wall time before this process
     eval_rows: int = 0
     train_rows: int = 0
-    deferred_updates: int = 0
+    deferred_updates: int = 0  # updates a pre-emption put off (paid first on resume)
     last_eval_step: int = -1
+    row_owed: bool = False     # a train.csv row put off with those updates (written after them on resume)
 
 
 class Trainer:
@@ -315,12 +316,16 @@ class Trainer:
         self.train_log = CsvLog(self.run_dir / "train.csv", extend=True)
         # config.yaml keeps what was asked (null = auto, so that a resume compares like with like); this is what
         # the nulls / auto values became for this task, obs type and machine
-        save_yaml({"action_repeat": int(self.action_repeat) if float(self.action_repeat).is_integer()
-                   else float(self.action_repeat), "episode_steps": self.episode_len,
-                   "eval_every": self.eval_every, "replay_capacity": int(capacity),
-                   "threads": torch.get_num_threads(), "device": str(self.device),
-                   "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
-                   "agent": self.agent.resolved()}, self.run_dir / "resolved.yaml")
+        resolved = {"action_repeat": int(self.action_repeat) if float(self.action_repeat).is_integer()
+                    else float(self.action_repeat), "episode_steps": self.episode_len,
+                    "eval_every": self.eval_every, "replay_capacity": int(capacity),
+                    "threads": torch.get_num_threads(), "device": str(self.device),
+                    "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
+                    "agent": self.agent.resolved()}
+        try:
+            save_yaml(resolved, self.run_dir / "resolved.yaml")
+        except OSError as e:  # informational: a full disk shows up (with its message) at the first checkpoint
+            log.warning("cannot write %s: %s", self.run_dir / "resolved.yaml", e)
 
     def _check_memory(self, capacity: int, need: int) -> None:
         """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""
@@ -511,19 +516,32 @@ class Trainer:
         return done
 
     def _settle_preemption(self) -> None:
-        """A pre-empted attempt stopped at an episode boundary owing that episode's updates (carried in the
-        accumulator) and maybe its evaluation: do them first, in the uninterrupted run's order (updates, then
-        the evaluation), so that a SIGTERM in the last episode does not end the run short of updates."""
+        """A pre-empted attempt stopped owing updates (``deferred_updates``), maybe the train.csv row they belong
+        to and the evaluation due where it stopped: do them first, in the uninterrupted run's order (updates, the
+        row, then the evaluation), so that a pre-empted run ends with the same updates, rows and eval steps. A
+        signal during this stops again at once (``_preempt``), owing the rest."""
         c = self.counters
-        owed = int(c.update_acc)
-        if owed:
-            c.update_acc -= owed
-            done = self._updates(owed)
-            c.update_acc += owed - done
-        if c.step > 0 and c.next_eval <= c.step and c.last_eval_step != c.step and self._signal is None:
+        if c.update_acc >= 1:  # a checkpoint of an older version folded the owed updates into the accumulator
+            c.deferred_updates += int(c.update_acc)
+            c.update_acc -= int(c.update_acc)
+        owed, t = c.deferred_updates, time.time()
+        c.deferred_updates = owed - self._updates(owed)
+        if self._signal is not None:
+            self._preempt()
+        if c.row_owed:
+            self._log_train(time.time() - t, 0)
+            c.row_owed = False
+        if c.step > 0 and c.next_eval <= c.step and c.last_eval_step != c.step:
             self.evaluate()
             while c.next_eval <= c.step:
                 c.next_eval += self.eval_every
+
+    def _preempt(self) -> None:
+        """Checkpoint (owing ``deferred_updates``), ``status: preempted``, and stop with :class:`Preempted`."""
+        self.save_checkpoint()
+        self._write_summary("preempted")
+        raise Preempted(f"stopped by signal {self._signal} at step {self.counters.step}; rerun the same command "
+                        "to resume")
 
     def _raise_if_diverged(self) -> None:
         w = self.window
@@ -652,7 +670,10 @@ class Trainer:
                     self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
                     ep_return[:] = 0
                 if c.step >= next_log:
-                    self._log_train(time.time() - t_window, steps_window)
+                    if self._signal is not None and c.deferred_updates:
+                        c.row_owed = True  # its updates are owed: the resume writes the row after them
+                    else:
+                        self._log_train(time.time() - t_window, steps_window)
                     t_window, steps_window = time.time(), 0
                     next_log += cfg.log_every
                 if not ended:
@@ -668,18 +689,19 @@ class Trainer:
                     bar.set_postfix(ret_id=f"{row.get('return_id', float('nan')):.0f}",
                                     df_id=f"{row.get('df_id') if row.get('df_id') is not None else float('nan'):.3g}")
                 if self._signal is not None:
-                    c.update_acc += c.deferred_updates
-                    c.deferred_updates = 0
-                    self.save_checkpoint()
-                    self._write_summary("preempted")
-                    raise Preempted(f"stopped by signal {self._signal} at step {c.step}; rerun the same command "
-                                    "to resume")
+                    self._preempt()
                 if c.step >= cfg.steps:
                     break
                 if time.time() - self._last_ckpt >= cfg.checkpoint_minutes * 60:
                     self.save_checkpoint()
                 obs, info = self.env.reset()
                 first = True
+            if self._signal is not None:  # the budget ended mid-episode with a signal pending: owe, as above
+                if c.deferred_updates:
+                    c.row_owed = True
+                elif self.window.groups:
+                    self._log_train(time.time() - t_window, steps_window)
+                self._preempt()
             if self.window.groups:
                 self._log_train(time.time() - t_window, steps_window)
             if c.last_eval_step != c.step:  # the budget ended mid-episode
