@@ -546,3 +546,18 @@ def test_id_df_on_a_fixed_image_is_flagged_as_trivial():
     assert "by construction" not in pt.loc[("pixels/video", "df_id"), "flags"]
     agg = rp.aggregate_table(recs, ["df_id"], reps=0).set_index("setting")
     assert "by construction" in agg.loc["pixels/images", "flags"] and "by construction" not in agg.loc["pixels/video", "flags"]
+
+
+def test_probability_of_improvement_uses_each_groups_own_baseline():
+    """The 7 methods against sac; the -ln variants against sac-ln; the isolated phi~ objectives against the
+    acting agent's own encoder (sac-ln, "phi~ by the Q loss"); the DBC-normed variants against dbc-normed-ln."""
+    vals = {"sac": 1.0, "simsr": 3.0, "sac-ln": 2.0, "dbc-ln": 0.0, "isolated-dbc": 5.0, "dbc-normed-ln": 2.5,
+            "dbc-normed-huber-ln": 1.5}
+    recs = [_rec(t, m, sd, v + 0.01 * sd) for m, v in vals.items() for t in ("a", "b") for sd in (1, 2, 3)]
+    poi = rp.poi_table(recs, ["return_id"], reps=0)
+    got = {(g, m): (b, p) for g, m, b, p in zip(poi.group, poi.method, poi.baseline, poi.poi)}
+    assert got[("", "simsr")] == ("sac", 1.0)
+    assert got[("ln", "dbc-ln")] == ("sac-ln", 0.0)
+    assert got[("isolated", "isolated-dbc")] == ("sac-ln", 1.0)
+    assert got[("dbc-normed-variants", "dbc-normed-huber-ln")] == ("dbc-normed-ln", 0.0)
+    assert ("isolated", "sac-ln") not in got and ("", "isolated-dbc") not in got

@@ -474,42 +474,55 @@ def pick_baseline(methods: Iterable[str], baseline: str = "sac") -> str | None:
     return baseline if baseline in ms else (ms[0] if ms else None)
 
 
+def group_baseline(group: str, members: Sequence[str], baseline: str = "sac") -> str | None:
+    """The comparison point of a figure group: ``baseline`` for the 7 methods, its -ln for the -ln group, the
+    method the variants vary (DBC-normed with LN, SimSR), the acting agent's own encoder for the isolated rows
+    (sac-ln, or sac for -nobaseln); the first method in the paper's order when that one did not run."""
+    want = {"": baseline, "ln": baseline + "-ln", "dbc-normed-variants": "dbc-normed-ln",
+            "simsr-variants": "simsr"}.get(group)
+    if group.startswith("isolated"):
+        want = "sac" if group.endswith("-nobaseln") else "sac-ln"
+    return pick_baseline(members, want or baseline)
+
+
 def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = "sac", reps: int = 2000,
               progress: bool = False) -> pd.DataFrame:
-    """Per setting x metric: rliable's probability of improvement P(method > baseline) over the tasks both
-    have, with a 95% stratified bootstrap CI. The baseline is ``baseline`` where it ran, else the first
-    method in the paper's order."""
+    """Per method group (:func:`figure_groups`) x setting x metric: rliable's probability of improvement
+    P(method > the group's baseline) over the tasks both have, with a 95% stratified bootstrap CI. Baselines:
+    :func:`group_baseline` (``baseline`` for the paper's 7 methods)."""
     rows = []
     scores_by_metric = {m: _task_seed_scores(records, m) for m in metrics}
-    n = sum(max(0, len([k for k in sc if k[0] == st]) - 1) for sc in scores_by_metric.values()
-            for st in {k[0] for k in sc})
-    bar = _bar(n, f"probability of improvement ({reps} resamples)", progress)
+    groups = figure_groups(r.method for r in records)
+    jobs = []
     for m in metrics:
         scores = scores_by_metric[m]
         for setting in sorted({k[0] for k in scores}):
-            methods = [k[1] for k in scores if k[0] == setting]
-            base = pick_baseline(methods, baseline)
-            for meth in _order_methods(methods):
-                if meth == base:
-                    continue
-                bar.update(1)
-                x, y = scores[(setting, meth)], scores[(setting, base)]
-                tasks = sorted(set(x) & set(y))
-                if not tasks:
-                    continue
-                mx, _, dx = score_matrix({t: x[t] for t in tasks})
-                my, _, dy = score_matrix({t: y[t] for t in tasks})
-                p, lo, hi = rliable_poi(mx, my, reps=reps)
-                flags = []
-                if set(x) != set(y):
-                    flags.append(f"tasks in common only ({len(tasks)})")
-                if dx or dy:
-                    flags.append(f"unequal seeds across tasks: {dx + dy} run(s) left out")
-                rows.append(dict(setting=setting, metric=m, method=meth, baseline=base, n_tasks=len(tasks),
-                                 n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
-                                 flags="; ".join(flags)))
+            present = {k[1] for k in scores if k[0] == setting}
+            for group, members in groups.items():
+                ms = [x for x in members if x in present]
+                base = group_baseline(group, ms, baseline)
+                jobs += [(m, setting, group, meth, base) for meth in _order_methods(ms) if meth != base]
+    bar = _bar(len(jobs), f"probability of improvement ({reps} resamples)", progress)
+    for m, setting, group, meth, base in jobs:
+        bar.update(1)
+        scores = scores_by_metric[m]
+        x, y = scores[(setting, meth)], scores[(setting, base)]
+        tasks = sorted(set(x) & set(y))
+        if not tasks:
+            continue
+        mx, _, dx = score_matrix({t: x[t] for t in tasks})
+        my, _, dy = score_matrix({t: y[t] for t in tasks})
+        p, lo, hi = rliable_poi(mx, my, reps=reps)
+        flags = []
+        if set(x) != set(y):
+            flags.append(f"tasks in common only ({len(tasks)})")
+        if dx or dy:
+            flags.append(f"unequal seeds across tasks: {dx + dy} run(s) left out")
+        rows.append(dict(setting=setting, metric=m, group=group, method=meth, baseline=base, n_tasks=len(tasks),
+                         n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
+                         flags="; ".join(flags)))
     bar.close()
-    return pd.DataFrame(rows, columns=["setting", "metric", "method", "baseline", "n_tasks", "n_runs",
+    return pd.DataFrame(rows, columns=["setting", "metric", "group", "method", "baseline", "n_tasks", "n_runs",
                                        "n_runs_baseline", "poi", "poi_lo", "poi_hi", "flags"])
 
 
@@ -1243,7 +1256,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
     for group, members in groups.items():
         tag = f"_{group}" if group else ""     # the main group keeps the plain file names
         g_agg = agg[agg.method.isin(members)]
-        g_poi = poi[poi.method.isin(members)] if poi is not None and not poi.empty else None
+        g_poi = poi[poi.group == group] if poi is not None and not poi.empty else None
         for fam, settings in fams.items():
             settings = [s for s in settings if (g_agg.setting == s).any()]
             if not settings:
@@ -1431,15 +1444,21 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append("P(method > baseline) averaged over the tasks both ran (0.5 = no difference), 95% stratified "
                   "bootstrap CI. `poi.csv`.\n")
         for m in dict.fromkeys(poi.metric):
-            d = poi[poi.metric == m]
-            table = d.assign(cell=[f"{p:.2f} [{a:.2f}, {b:.2f}]" if np.isfinite(a) else f"{p:.2f}"
-                                   for p, a, b in zip(d.poi, d.poi_lo, d.poi_hi)]).pivot(
-                index="setting", columns="method", values="cell").reindex(
-                columns=_order_methods(d.method.unique())).fillna("").reset_index()
-            table.insert(1, "baseline", [", ".join(sorted(set(d[d.setting == s].baseline))) for s in table.setting])
             md.append(f"### {m}\n")
-            md.append(markdown_table(table))
-            md.append("\n")
+            for group in dict.fromkeys(poi.group):
+                d = poi[(poi.metric == m) & (poi.group == group)]
+                if d.empty:
+                    continue
+                table = d.assign(cell=[f"{p:.2f} [{a:.2f}, {b:.2f}]" if np.isfinite(a) else f"{p:.2f}"
+                                       for p, a, b in zip(d.poi, d.poi_lo, d.poi_hi)]).pivot(
+                    index="setting", columns="method", values="cell").reindex(
+                    columns=_order_methods(d.method.unique())).fillna("").reset_index()
+                table.insert(1, "baseline", [", ".join(sorted(set(d[d.setting == s].baseline)))
+                                             for s in table.setting])
+                if group:
+                    md.append(f"Group `{group}`:\n")
+                md.append(markdown_table(table))
+                md.append("\n")
             figlinks("poi_", m)
     if agg_gap is not None and not agg_gap.empty:
         md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
@@ -1562,6 +1581,6 @@ if __name__ == "__main__":  # pragma: no cover
 
 __all__ = [
     "build_report", "main_report", "load_run", "find_run_dirs", "score_run", "window_for", "t_interval",
-    "rliable_aggregate", "rliable_poi", "score_matrix", "poi_table", "seed_t_aggregate", "per_task_table", "aggregate_table", "ln_table",
+    "rliable_aggregate", "rliable_poi", "score_matrix", "poi_table", "figure_groups", "group_baseline", "seed_t_aggregate", "per_task_table", "aggregate_table", "ln_table",
     "task_levels_table", "update_time_table", "RunRecord", "Report", "METRICS",
 ]
