@@ -232,13 +232,17 @@ def test_the_disk_warning_counts_only_the_replay_generation_in_use(tmp_path, mon
                                                "steps=120", f"out={run}"])))
     tr._build()
     need = tr.buffer.nbytes
+    # the state files: the next checkpoint writes a temporary copy of state.pt's size while both exist
+    ck = run / "checkpoint"
+    state = (ck / "state.pt").stat().st_size
+    more = max(0, 3 * state - state - ((ck / "state.prev.pt").stat().st_size if (ck / "state.prev.pt").exists() else 0))
     usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use - 1))
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use + more - 1))
     with caplog.at_level("WARNING", logger="metricrl"):
         tr._check_disk()
-    assert "checkpoints will write the replay buffer" in caplog.text  # 1 byte short of what is still to write
+    assert "checkpoints will write the replay buffer and the trainer state" in caplog.text  # 1 byte short
     caplog.clear()
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use))
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, need - in_use + more))
     with caplog.at_level("WARNING", logger="metricrl"):
         tr._check_disk()
     assert "checkpoints will write" not in caplog.text

@@ -350,10 +350,17 @@ class Trainer:
             return
         need = self.buffer.nbytes
         written = self.buffer.checkpoint_bytes(self.ckpt_dir / "replay")  # what a resumed run already has
-        if need - written > free:
-            log.warning("checkpoints will write the replay buffer to %s (up to %s more) and %s is free there: a "
-                        "checkpoint will fail once the disk is full; free space or pass another out=",
-                        self.run_dir, _gb(need - written), _gb(free))
+        # state.pt, state.prev.pt and one temporary copy while writing: ~3x the trainer state (its size where a
+        # checkpoint exists, else weights + Adam moments), less the two a resumed run already has
+        files = [self.ckpt_dir / n for n in (ckpt.STATE, ckpt.PREVIOUS)]
+        have = [f.stat().st_size for f in files if f.is_file()]
+        one = have[0] if have else 3 * sum(p.numel() * p.element_size() for p in self.agent.nets.parameters())
+        state_more = max(0, 3 * one - sum(have))
+        if need - written + state_more > free:
+            log.warning("checkpoints will write the replay buffer and the trainer state to %s (up to %s more: %s "
+                        "of replay, %s of state.pt / state.prev.pt / a temporary copy) and %s is free there: a "
+                        "checkpoint will fail once the disk is full; free space or pass another out=", self.run_dir,
+                        _gb(need - written + state_more), _gb(need - written), _gb(state_more), _gb(free))
 
     # ------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
