@@ -227,10 +227,10 @@ class Agent:
     # ------------------------------------------------------------------------------------------------
     def resolved(self) -> dict[str, Any]:
         """The values this agent resolved from the spec's ``None`` (auto) fields, the obs type and the action
-        repeat (written to a run's resolved.yaml)."""
+        repeat (written to a run's resolved.yaml, which holds the action repeat itself)."""
         s = self.spec
-        out: dict[str, Any] = {"hidden_dim": self.hidden_dim, "action_repeat": self.action_repeat,
-                               "precision": self.precision, "encoder_post": s.resolved_post(self.pixel)}
+        out: dict[str, Any] = {"hidden_dim": self.hidden_dim, "precision": self.precision,
+                               "encoder_post": s.resolved_post(self.pixel)}
         if s.isolated:
             out["iso_encoder_post"] = s.resolved_post(self.pixel, isolated_encoder=True)
         if s.max_norm or s.iso_max_norm:

@@ -765,20 +765,23 @@ def figure_groups(methods: Iterable[str]) -> dict[str, list[str]]:
     return {g: _order_methods(ms) for g, ms in sorted(groups.items(), key=lambda kv: (order.get(kv[0], 2), kv[0]))}
 
 
+def _param_sweeps(settings: list[str], params: dict[str, dict], param: str) -> dict[tuple, list[str]]:
+    """The settings that vary ``param`` (sigma or m) with everything else fixed: fixed (the other noise
+    parameters) -> those settings sorted by ``param``, only where it takes at least two values."""
+    groups: dict[tuple, list[str]] = {}
+    for s in settings:
+        if param in params[s]:
+            fixed = tuple(sorted((k, v) for k, v in params[s].items() if k not in (param, "obs", "distraction")))
+            groups.setdefault(fixed, []).append(s)
+    return {f: sorted(ss, key=lambda s: params[s][param]) for f, ss in groups.items()
+            if len({params[s][param] for s in ss}) > 1}
+
+
 def _setting_rows(settings: list[str], params: dict[str, dict]) -> list[list[str]]:
     """Fig. 5.1's rows: the settings that vary sigma at a fixed m (sorted by sigma), those that vary m at a fixed
     sigma, and one last row of the rest; a setting can sit in two rows (sigma = 1, m = 32 is in both sweeps)."""
-    rows, placed = [], set()
-    for param in ("noise_std", "noise_dim"):
-        groups: dict[tuple, list[str]] = {}
-        for s in settings:
-            if param in params[s]:
-                fixed = tuple(sorted((k, v) for k, v in params[s].items() if k != param))
-                groups.setdefault(fixed, []).append(s)
-        for ss in groups.values():
-            if len({params[s][param] for s in ss}) > 1:
-                rows.append(sorted(ss, key=lambda s: params[s][param]))
-                placed.update(ss)
+    rows = [ss for param in ("noise_std", "noise_dim") for ss in _param_sweeps(settings, params, param).values()]
+    placed = {s for ss in rows for s in ss}
     rest = [s for s in settings if s not in placed]
     return rows + [rest] if rest else rows or [settings]
 
@@ -1279,16 +1282,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
                     figs.append(p)
             # sensitivity to sigma / m with the other parameter fixed
             for param in ("noise_std", "noise_dim"):
-                by_fixed: dict[tuple, list[str]] = {}
-                for s in settings:
-                    if param not in params[s]:
-                        continue
-                    fixed = tuple(sorted((k, v) for k, v in params[s].items()
-                                         if k not in (param, "obs", "distraction")))
-                    by_fixed.setdefault(fixed, []).append(s)
-                for fixed, ss in by_fixed.items():
-                    if len({params[s][param] for s in ss}) < 2:
-                        continue
+                for fixed, ss in _param_sweeps(settings, params, param).items():
                     for m in metrics:
                         if not (g_agg.setting.isin(ss) & (g_agg.metric == m)).any():
                             continue

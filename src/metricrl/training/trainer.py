@@ -563,6 +563,14 @@ class Trainer:
             f"{what} at step {self.counters.step} (grad step {self.agent.grad_steps}); "
             f"{where}. Lower the learning rates or check the inputs, then rerun with a new out=")
 
+    def _log_or_owe_row(self, t_window: float, steps_window: int) -> None:
+        """The train.csv row now, or, when a pre-emption put off some of its updates, owed: the resume writes it
+        after them (``_settle_preemption``)."""
+        if self._signal is not None and self.counters.deferred_updates:
+            self.counters.row_owed = True
+        else:
+            self._log_train(t_window, steps_window)
+
     def _log_train(self, t_window: float, steps_window: int):
         self._raise_if_diverged()
         row = {"step": self.counters.step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
@@ -666,10 +674,8 @@ class Trainer:
                 steps_window += cfg.num_envs
                 bar.update(cfg.num_envs)
                 n = self._updates_due()
-                if self._signal is not None:  # pre-empted: finish the episode fast, owe the updates
-                    c.deferred_updates += n
-                    n = 0
-                c.deferred_updates += n - self._updates(n)  # a signal during a burst: the rest is owed
+                # pre-empted (a signal now or during a burst): finish the episode fast, owe the updates not done
+                c.deferred_updates += n - self._updates(n)
                 obs = next_obs
                 ended = bool(np.any(truncated) or np.any(terminated))
                 if ended:  # before the log row, so that a row at an episode's last step has its return
@@ -677,10 +683,7 @@ class Trainer:
                     self.recent_returns = (self.recent_returns + ep_return.tolist())[-100:]
                     ep_return[:] = 0
                 if c.step >= next_log:
-                    if self._signal is not None and c.deferred_updates:
-                        c.row_owed = True  # its updates are owed: the resume writes the row after them
-                    else:
-                        self._log_train(time.time() - t_window, steps_window)
+                    self._log_or_owe_row(time.time() - t_window, steps_window)
                     t_window, steps_window = time.time(), 0
                     next_log += cfg.log_every
                 if not ended:
@@ -703,14 +706,10 @@ class Trainer:
                     self.save_checkpoint()
                 obs, info = self.env.reset()
                 first = True
-            if self._signal is not None:  # the budget ended mid-episode with a signal pending: owe, as above
-                if c.deferred_updates:
-                    c.row_owed = True
-                elif self.window.groups:
-                    self._log_train(time.time() - t_window, steps_window)
+            if self.window.groups or c.deferred_updates:
+                self._log_or_owe_row(time.time() - t_window, steps_window)
+            if self._signal is not None:  # the budget ended mid-episode with a signal pending
                 self._preempt()
-            if self.window.groups:
-                self._log_train(time.time() - t_window, steps_window)
             if c.last_eval_step != c.step:  # the budget ended mid-episode
                 self.evaluate()
             self.save_checkpoint()
