@@ -210,3 +210,35 @@ def test_gym_id_rejects_combinations_that_are_not_registered():
         gym_id("point_mass/easy", "state", "none")
     with pytest.raises(ValueError, match="Unknown pixels distraction 'gaussian'"):
         gym_id("cheetah/run", "pixels", "gaussian")
+
+
+def test_nan_action_is_an_error_not_a_silently_ended_episode():
+    # np.clip keeps NaN; MuJoCo then rejects the control and the episode ended with only a warning
+    env = make("cheetah/run", obs="state", time_limit=40)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="contain.*NaN"):
+        env.step(np.array([0, 0, np.nan, 0, 0, 0]))
+    t = env._t
+    _, _, _, truncated, _ = env.step(np.full(6, np.inf))     # inf is clipped to the bound: a valid action
+    assert env._t == t + 1 and not truncated
+
+    venv = make_vector("cheetah/run", obs="state", num_envs=2, time_limit=40)
+    venv.reset(seed=0)
+    before = [e._physics.data.qpos.copy() for e in venv.envs]
+    with pytest.raises(ValueError, match=r"envs \[1\] contain NaN"):
+        venv.step(np.array([[0.5] * 6, [0, np.nan, 0, 0, 0, 0]]))
+    # no env stepped (env 0 would otherwise be one step ahead of env 1)
+    assert all(np.array_equal(b, e._physics.data.qpos) for b, e in zip(before, venv.envs))
+    assert [e._t for e in venv.envs] == [0, 0]
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_a_closed_pixel_env_says_so(vector):
+    env = make_vector("cartpole/balance", obs="pixels", num_envs=2) if vector else make("cartpole/balance", obs="pixels")
+    env.reset()
+    env.close()
+    with pytest.raises(RuntimeError, match="env was closed"):
+        env.reset()
+    if vector:   # an env sharing the closed first env's GL context does not draw with a freed renderer
+        with pytest.raises(RuntimeError, match="env was closed"):
+            env.envs[1].reset()

@@ -147,10 +147,11 @@ class _Renderer:
 
         self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
         self._owner = share is None or share._r is None or share.quality != quality
+        self._src = self if self._owner else share   # the renderer that owns the GL context
         if not self._owner:
             # Same task and quality => identical models: one GL context / mujoco.Renderer serves every env of a
             # vector env (the scene is rebuilt from each env's own MjData), which avoids GL context switches.
-            self._r, self._opt, self._buf, self._flags = share._r, share._opt, share._buf, share._flags
+            self._opt, self._buf, self._flags = share._opt, share._buf, share._flags
             return
         if quality == "fast":
             vis = physics.model.vis
@@ -160,26 +161,35 @@ class _Renderer:
             self._flags = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
         else:
             self._flags = ()
-        self._r = mujoco.Renderer(physics.model.ptr, size, size)
+        self._own_r = mujoco.Renderer(physics.model.ptr, size, size)
         _report_gl_once(_gl_renderer_string())
         self._opt = mujoco.MjvOption()
         self._buf = np.empty((size, size, 3), np.uint8)
 
+    @property
+    def _r(self):
+        return self._src._own_r if self._src is not None else None
+
     def render(self) -> np.ndarray:
-        self._r.update_scene(self.physics.data.ptr, camera=self.camera_id, scene_option=self._opt)
-        flags = self._r.scene.flags
+        r = self._r
+        if r is None:   # this env, or the vector env's first env whose GL context it shares, was closed
+            raise RuntimeError("The env was closed (close() frees its renderer); build a new env with make() / "
+                               "make_vector().")
+        r.update_scene(self.physics.data.ptr, camera=self.camera_id, scene_option=self._opt)
+        flags = r.scene.flags
         for f in self._flags:
             flags[f] = 0
-        img = self._r.render(out=self._buf)
+        img = r.render(out=self._buf)
         return np.ascontiguousarray(img.transpose(2, 0, 1))
 
     def close(self):
-        if self._r is not None and self._owner:
+        if self._owner and self._own_r is not None:
             try:
-                self._r.close()
+                self._own_r.close()
             except Exception:
                 pass
-            self._r = None
+            self._own_r = None
+        self._src = None
 
 
 def _rngs(seed: int):
@@ -326,6 +336,10 @@ class DistractingDMCEnv(gym.Env):
         if a.size != self.action_dim:
             raise ValueError(f"action must have {self.action_dim} elements for {self.spec_task.name} "
                              f"(shape ({self.action_dim},), values in [-1, 1]), got shape {a.shape}")
+        if np.isnan(a).any():
+            # np.clip keeps NaN: MuJoCo would reject the control (mjWARN_BADCTRL) and the episode would just end
+            raise ValueError(f"action contains NaN ({a.reshape(-1).tolist()}) for {self.spec_task.name}: the policy's "
+                             "output is not a number (diverged weights?); pass finite values in [-1, 1]")
         a = np.clip(a.reshape(self.action_dim), -1.0, 1.0)
         a = self._a_low + (a + 1.0) * self._a_scale
         reward, error = 0.0, None

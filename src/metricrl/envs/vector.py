@@ -87,6 +87,10 @@ class DistractingVectorEnv:
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs, self.action_dim):
             raise ValueError(f"actions must have shape {(self.num_envs, self.action_dim)}, got {actions.shape}")
+        bad = np.isnan(np.asarray(actions, np.float64)).any(axis=1)
+        if bad.any():   # checked for all envs first: no env steps when one would fail
+            raise ValueError(f"actions of envs {np.flatnonzero(bad).tolist()} contain NaN: the policy's output is not a "
+                             "number (diverged weights?); pass finite values in [-1, 1]")
         if self.obs_type == "state":
             obs, clean, rew, trunc, infos = self._state_batch(False, actions)
             info = {"clean_obs": clean}
