@@ -242,3 +242,39 @@ def test_a_closed_pixel_env_says_so(vector):
     if vector:   # an env sharing the closed first env's GL context does not draw with a freed renderer
         with pytest.raises(RuntimeError, match="env was closed"):
             env.envs[1].reset()
+
+
+@pytest.mark.parametrize("layout", ["same", "eval_inside_train", "train_inside_eval", "symlinked_clip"])
+def test_train_and_held_out_media_must_not_overlap(tmp_path, layout):
+    root = tmp_path / "media"
+    (root / "eval").mkdir(parents=True)
+    write_clip(root / "a.mp4", n=4, size=16)
+    write_clip(root / "eval" / "b.mp4", n=4, size=16, seed=1)
+    train, held_out = {"same": (root, root), "eval_inside_train": (root, root / "eval"),
+                       "train_inside_eval": (root / "eval", root), "symlinked_clip": (tmp_path / "t", root / "eval")}[layout]
+    if layout == "symlinked_clip":   # a link to a held-out clip is the same file
+        train.mkdir()
+        (train / "link.mp4").symlink_to(root / "eval" / "b.mp4")
+        write_clip(train / "own.mp4", n=4, size=16, seed=2)
+    n, first = (2, "media/a.mp4") if layout == "same" else (1, "eval/b.mp4")   # common real paths, sorted
+    kw = dict(obs="pixels", media_dir=str(train), media_eval_dir=str(held_out), num_frames=4)
+    for split in ("train", "eval"):
+        for dist in ("video", "images_gray"):
+            with pytest.raises(ValueError, match=rf"share {n} media file\(s\) \(e\.g\. .*{first}'\).*separate folders"):
+                make("cartpole/balance", distraction=dist, split=split, **kw)
+    with pytest.raises(ValueError, match=f"share {n} media file"):
+        make_vector("cartpole/balance", distraction="video", num_envs=2, **kw)
+
+
+def test_separate_train_and_held_out_folders_are_accepted(tmp_path):
+    for sub, seed in (("train", 0), ("eval", 1)):
+        (tmp_path / sub).mkdir()
+        write_clip(tmp_path / sub / "a.mp4", n=4, size=16, seed=seed)   # same name, different files
+    kw = dict(obs="pixels", distraction="video", media_dir=str(tmp_path / "train"),
+              media_eval_dir=str(tmp_path / "eval"), num_frames=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # a 4-frame folder
+        banks = [make("cartpole/balance", split=s, **kw).background.bank for s in ("train", "eval")]
+    assert not np.array_equal(banks[0], banks[1])
+    # none / noise read no media: the folders are not checked
+    make("cartpole/balance", obs="pixels", distraction="noise", media_dir=str(tmp_path), media_eval_dir=str(tmp_path))

@@ -217,6 +217,7 @@ def make_background(distraction: str, split: str, rng: np.random.Generator, medi
         return NoBackground()
     if distraction == "noise":
         return NoiseBackground(pixel_noise_std, size)
+    media.check_disjoint(media_dir, media_eval_dir)   # train and OOD media must not overlap (before decoding)
     gray = distraction.endswith("_gray")
     if distraction.startswith("images"):
         return ImageBackground(media.choose_image(folder, split, gray, rng, size), distraction)

@@ -24,7 +24,8 @@ import numpy as np
 
 __all__ = [
     "VIDEO_EXTS", "IMAGE_EXTS", "OFFLINE_SPLIT", "MediaError", "list_clips", "list_images",
-    "decode_clip", "load_image", "build_frame_bank", "choose_image", "offline_clips", "offline_images",
+    "decode_clip", "load_image", "build_frame_bank", "choose_image", "check_disjoint", "offline_clips",
+    "offline_images",
 ]
 
 log = logging.getLogger(__name__)
@@ -152,6 +153,34 @@ def list_images(folder) -> tuple[Path, ...]:
     root = _check_dir(folder)
     return tuple(sorted(d / n for d, names in _walk(root) for n in names
                         if n.lower().endswith(IMAGE_EXTS)))
+
+
+def _media_files(root: Path) -> set[str]:
+    exts = VIDEO_EXTS + IMAGE_EXTS
+    return {os.path.realpath(d / n) for d, names in _walk(root) for n in names if n.lower().endswith(exts)}
+
+
+@functools.lru_cache(maxsize=32)
+def _check_disjoint_cached(train: str, held_out: str) -> None:
+    shared = sorted(_media_files(Path(train)) & _media_files(Path(held_out)))
+    if shared:
+        raise MediaError(
+            f"media_dir {train!r} and media_eval_dir {held_out!r} share {len(shared)} media file(s) (e.g. "
+            f"{shared[0]!r}), so the OOD evaluation would not use held-out media. Folders are searched recursively "
+            "(media_dir=media includes media/eval): put the training and the held-out media in separate folders, "
+            "e.g. media/train and media/eval.")
+
+
+def check_disjoint(media_dir, media_eval_dir) -> None:
+    """Raise :class:`MediaError` when the train and eval (OOD) folders hold a common file (same real path).
+
+    Only checked when both are existing folders; a missing one is reported by the split that reads it.
+    """
+    if media_dir is None or media_eval_dir is None:
+        return
+    a, b = (Path(os.fsdecode(f) if isinstance(f, bytes) else f).expanduser() for f in (media_dir, media_eval_dir))
+    if a.is_dir() and b.is_dir():
+        _check_disjoint_cached(os.path.realpath(a), os.path.realpath(b))
 
 
 def _to_gray(frames: np.ndarray) -> np.ndarray:
