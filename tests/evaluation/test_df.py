@@ -297,3 +297,21 @@ def test_id_df_on_a_fixed_image_background_is_exactly_one_for_any_encoder():
     assert row["pos_id"] <= 1e-4 * row["neg_id"] and row["df_id"] == pytest.approx(1.0, abs=1e-4)
     assert row["pos_ood"] > 0.01 * row["neg_ood"] and row["df_ood"] < 0.99
     ei.close(), eo.close()
+
+
+def test_nan_features_give_nan_df_not_zero():
+    # a diverged encoder used to score DF = 0.0 (den = NaN failed the "> 0" test): a plausible, wrong figure
+    a, p, n = _triplets(np.random.default_rng(0))
+    res = denoising_factor(lambda x: x * float("nan"), a, p, n)
+    assert math.isnan(res.df) and math.isnan(res.pos) and math.isnan(res.neg)
+    assert DFResult.from_scores(0.0, 0.0).df == 0.0  # the constant encoder's 0 stays
+
+
+def test_lists_are_accepted_and_bad_encoder_outputs_are_named():
+    a, p, n = _triplets(np.random.default_rng(0), b=3, k=2)
+    want = denoising_factor(oracle, a, p, n)
+    assert denoising_factor(oracle, a.tolist(), p.tolist(), n.tolist()) == want
+    with pytest.raises(ValueError, match="must return a torch tensor of features"):
+        denoising_factor(lambda x: x.numpy(), a, p, n)
+    with pytest.raises(ValueError, match=r"b = 3 observations"):
+        denoising_factor(lambda x: x[:1], a, p, n)

@@ -2,7 +2,8 @@
 
     Pos = E ||phi(x) - phi(x+)||_2 over (anchor, positive) pairs
     Neg = E ||phi(x) - phi(x-)||_2 over (anchor, negative) pairs
-    DF  = (Neg - Pos) / (Neg + Pos), and 0.0 when Neg + Pos == 0 (e.g. a constant encoder).
+    DF  = (Neg - Pos) / (Neg + Pos), and 0.0 when Neg + Pos == 0 (e.g. a constant encoder); NaN when the
+          features hold a NaN (never a plausible-looking 0.0).
 
 Everything is encoded in large batches under ``torch.no_grad`` with the encoder in eval mode (each
 submodule's training flag is restored afterwards); every distinct observation is encoded once.
@@ -32,6 +33,8 @@ class DFResult:
     def from_scores(cls, pos: float, neg: float) -> "DFResult":
         pos, neg = float(pos), float(neg)
         den = neg + pos
+        if den != den:  # NaN features (a diverged encoder): report it, do not turn it into DF = 0
+            return cls(df=float("nan"), pos=pos, neg=neg)
         return cls(df=(neg - pos) / den if den > 0 else 0.0, pos=pos, neg=neg)
 
 
@@ -135,6 +138,10 @@ def encode(
         if pin:
             xb = xb.pin_memory()
         f = encoder(xb.to(dev, non_blocking=pin))
+        if not isinstance(f, torch.Tensor) or f.dim() < 1 or f.shape[0] != xb.shape[0]:
+            got = tuple(f.shape) if hasattr(f, "shape") else type(f).__name__
+            raise ValueError(f"the encoder must return a torch tensor of features (b, d) for a batch of b = "
+                             f"{xb.shape[0]} observations {tuple(xb.shape)}, got {got}")
         out.append(f.reshape(f.shape[0], -1).float())
     if not out:
         raise ValueError("nothing to encode: got an empty batch")
@@ -159,6 +166,8 @@ def denoising_factor(
         batch_size: observations per encoder forward (results do not depend on it); None: auto_batch_size.
         device: where to encode; default: the encoder's parameter device (CPU if it has none).
     """
+    anchors, positives, negatives = (x if isinstance(x, torch.Tensor) else np.asarray(x)
+                                     for x in (anchors, positives, negatives))  # lists too
     a_shape = tuple(anchors.shape)
     for name, x in (("positives", positives), ("negatives", negatives)):
         if x.ndim != len(a_shape) + 1 or tuple(x.shape[:1]) + tuple(x.shape[2:]) != a_shape:
