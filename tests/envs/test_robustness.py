@@ -278,3 +278,24 @@ def test_separate_train_and_held_out_folders_are_accepted(tmp_path):
     assert not np.array_equal(banks[0], banks[1])
     # none / noise read no media: the folders are not checked
     make("cartpole/balance", obs="pixels", distraction="noise", media_dir=str(tmp_path), media_eval_dir=str(tmp_path))
+
+
+def test_an_unreadable_media_folder_is_reported_not_read_as_empty(tmp_path, monkeypatch):
+    root = tmp_path / "media"
+    (root / "locked").mkdir(parents=True)
+    write_clip(root / "a.mp4", n=4, size=16)
+    write_clip(root / "locked" / "b.mp4", n=4, size=16)
+    real_scandir, locked = os.scandir, set()
+
+    def scandir(path="."):   # chmod 000 does not stop root (CI), so deny the listing here
+        if os.path.realpath(path) in locked:
+            raise PermissionError(13, "Permission denied", os.fspath(path))
+        return real_scandir(path)
+
+    monkeypatch.setattr(os, "scandir", scandir)
+    locked.add(os.path.realpath(root / "locked"))
+    with pytest.warns(RuntimeWarning, match=r"Skipping sub-folder .*locked.*cannot be read \(Permission denied\)"):
+        assert media.list_clips(root) == (root / "a.mp4",)
+    locked.add(os.path.realpath(root))
+    with pytest.raises(ValueError, match=r"media.*cannot be read \(Permission denied\).*chmod u\+rx"):
+        make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(root))

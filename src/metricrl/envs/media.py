@@ -126,9 +126,11 @@ def _walk(root: Path):
     """(folder, sorted file names) for ``root`` and every folder below it, in a fixed order.
 
     Symlinked sub-folders are followed (each real folder once, so link cycles end); hidden entries are skipped.
+    A folder that cannot be listed (permissions): ``MediaError`` for ``root``, a warning for a sub-folder
+    (os.walk would skip both silently, and an unreadable root would read as an empty folder).
     """
-    seen = set()
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+    seen, errors = set(), []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True, onerror=errors.append):
         real = os.path.realpath(dirpath)
         if real in seen:
             dirnames[:] = []
@@ -136,6 +138,12 @@ def _walk(root: Path):
         seen.add(real)
         dirnames[:] = sorted(d for d in dirnames if not _hidden(d))
         yield Path(dirpath), sorted(n for n in filenames if not _hidden(n))
+    for e in errors:
+        if os.path.realpath(e.filename) == os.path.realpath(root):
+            raise MediaError(f"Background media folder {str(root)!r} cannot be read ({e.strerror}). Give this user "
+                             f"read and execute permission on it (chmod u+rx), or pass another folder.")
+        warnings.warn(f"Skipping sub-folder {e.filename!r} of background media folder {str(root)!r}: it cannot be "
+                      f"read ({e.strerror})", RuntimeWarning, stacklevel=3)
 
 
 def list_clips(folder) -> tuple[Path, ...]:
