@@ -145,6 +145,37 @@ def test_gallery(tmp_path):
     assert all(p.is_file() and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
 
 
+def test_gallery_routes_settings_by_obs_type_and_checks_out_dir_first(tmp_path, monkeypatch):
+    import metricrl.envs.demo as demo
+
+    calls = []
+
+    def fake_make(task, obs, **kw):   # records what each env gets; nothing renders
+        calls.append((obs, kw))
+        raise StopIteration
+
+    monkeypatch.setattr(demo, "make", fake_make)
+    (tmp_path / "f").write_text("")
+    for out, why in ((tmp_path / "f", "is a file"), (tmp_path / "f" / "sub", "cannot create")):
+        with pytest.raises(ValueError, match=why):
+            demo.write_gallery("cartpole/balance", out_dir=out)
+    assert calls == []
+    with pytest.raises(ValueError, match="Unknown env setting 'noise_dims'"):
+        demo.write_gallery("cartpole/balance", out_dir=tmp_path, noise_dims=3)
+    with pytest.raises(ValueError, match="num_frames"):
+        demo.write_gallery("cartpole/balance", out_dir=tmp_path, num_frames=0)
+    assert calls == []
+    kw = dict(noise_dim=3, num_frames=10, media_dir=str(tmp_path), time_limit=8)
+    for obs in ("pixels", "state"):   # the first env of each obs type
+        with pytest.raises(StopIteration):
+            demo.write_gallery("cartpole/balance" if obs == "pixels" else "reacher/hard", out_dir=tmp_path, **kw)
+    (pobs, pkw), (sobs, skw) = calls
+    assert (pobs, sobs) == ("pixels", "state")
+    assert {k: pkw[k] for k in ("num_frames", "media_dir", "time_limit")} == dict(
+        num_frames=10, media_dir=str(tmp_path), time_limit=8) and "noise_dim" not in pkw
+    assert skw["noise_dim"] == 3 and skw["time_limit"] == 8 and "num_frames" not in skw and "media_dir" not in skw
+
+
 def test_standard_quality_is_dm_control_render():
     """render_quality="standard" gives exactly dm_control's physics.render(84, 84, camera_id) frame."""
     env = make("walker/walk", obs="pixels", distraction="none", seed=3, render_quality="standard")

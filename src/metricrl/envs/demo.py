@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .distractions import PIXEL_DISTRACTIONS
-from .dmc import make
+from .dmc import COMMON_SETTINGS, PIXEL_SETTINGS, STATE_SETTINGS, make, resolve_settings
 from .tasks import get_task
 
 __all__ = ["write_gallery"]
@@ -55,16 +55,34 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
 
     Pixel tasks: none, images, images_gray, video, video_gray, noise, each for the train and the eval
     (held-out media) split. State tasks: none, gaussian, random_projection (clean vs observed vector).
+    ``settings`` (docs/envs.md) go to the envs of their obs type, e.g. ``media_dir=``, ``media_eval_dir=`` for
+    the pixel envs and ``noise_dim=`` for the state envs.
     """
     t = get_task(task)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    # each setting goes to the envs of its obs type (media_dir to pixel envs, noise_dim to state envs ...)
+    pix = {k: v for k, v in settings.items() if k in {**COMMON_SETTINGS, **PIXEL_SETTINGS}}
+    st = {k: v for k, v in settings.items() if k in {**COMMON_SETTINGS, **STATE_SETTINGS}}
+    unknown = sorted(set(settings) - set(pix) - set(st))
+    if unknown:
+        resolve_settings("pixels", "none", {k: settings[k] for k in unknown})   # raises, naming valid ones
+    if pix and t.pixels:   # check the values before anything renders
+        resolve_settings("pixels", "none", pix)
+    if st and t.state:
+        resolve_settings("state", "none", st)
+    out = Path(out_dir).expanduser()
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {str(out)!r} is a file, not a folder; pass a folder for the gallery PNGs")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:   # before the ~10 s of rendering: a read-only or impossible place
+        raise ValueError(f"cannot create the gallery folder {str(out)!r} ({e.strerror}); pass another "
+                         "out_dir") from None
     paths = []
     rng = np.random.default_rng(seed)
     if t.pixels:
         for dist in PIXEL_DISTRACTIONS:
             for split in ("train", "eval"):
-                env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **settings)
+                env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **pix)
                 obs, info = env.reset()
                 for _ in range(steps):
                     obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
@@ -74,7 +92,7 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
                 paths.append(p)
     if t.state:
         for dist in ("none", "gaussian", "random_projection"):
-            env = make(t, obs="state", distraction=dist, seed=seed)
+            env = make(t, obs="state", distraction=dist, seed=seed, **st)
             obs, info = env.reset()
             for _ in range(steps):
                 obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
