@@ -299,3 +299,18 @@ def test_an_unreadable_media_folder_is_reported_not_read_as_empty(tmp_path, monk
     locked.add(os.path.realpath(root))
     with pytest.raises(ValueError, match=r"media.*cannot be read \(Permission denied\).*chmod u\+rx"):
         make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(root))
+
+
+def test_emit_checks_k_and_takes_a_seed_for_rng():
+    env = make("cheetah/run", obs="state", distraction="gaussian", noise_dim=4)
+    venv = make_vector("cheetah/run", obs="state", distraction="gaussian", noise_dim=4, num_envs=2)
+    clean = np.zeros((3, 17))
+    for e in (env, venv):
+        for k in (-1, 2.0, "2", None):
+            with pytest.raises(ValueError, match=r"emit: k \(positives per observation\) must be an integer >= 0"):
+                e.emit(clean, k, np.random.default_rng(0))
+        with pytest.raises(TypeError, match="emit: rng must be a numpy Generator"):
+            e.emit(clean, 2, "seed")
+        # a seed is what default_rng(seed) gives
+        np.testing.assert_array_equal(e.emit(clean, 2, 7), e.emit(clean, 2, np.random.default_rng(7)))
+        assert e.emit(clean, np.int64(2), 0).shape == (3, 2, 21)

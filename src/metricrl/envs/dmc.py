@@ -378,6 +378,7 @@ class DistractingDMCEnv(gym.Env):
     # ------------------------------------------------------------------------------ extensions
     def emit(self, clean_obs: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
         """(B, *clean_shape) clean observations -> (B, k, *obs_shape): same task state, fresh distraction."""
+        k, rng = emit_args(k, rng)
         if self.obs_type == "state":
             return self.state_distraction.emit(clean_obs, k, rng)
         clean = np.asarray(clean_obs)
@@ -406,6 +407,19 @@ class DistractingDMCEnv(gym.Env):
         self._t = int(state["t"])
         if self.background is not None:
             self.background.set_state(state["background"])
+
+
+def emit_args(k, rng) -> tuple[int, np.random.Generator]:
+    """Checked ``k`` (an integer >= 0) and ``rng`` (a Generator, or a seed for ``np.random.default_rng``)."""
+    if not is_int(k, 0):
+        raise ValueError(f"emit: k (positives per observation) must be an integer >= 0, got {k!r}")
+    if not isinstance(rng, np.random.Generator):
+        try:
+            rng = np.random.default_rng(rng)
+        except (TypeError, ValueError):
+            raise TypeError(f"emit: rng must be a numpy Generator (np.random.default_rng(seed)) or a seed, got "
+                            f"{rng!r}") from None
+    return int(k), rng
 
 
 def emit_pixels(background: D.Background, clean_obs: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

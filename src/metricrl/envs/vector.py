@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dmc import IMAGE_SIZE, DistractingDMCEnv, emit_pixels, is_int, resolve_settings
+from .dmc import IMAGE_SIZE, DistractingDMCEnv, emit_args, emit_pixels, is_int, resolve_settings
 from . import distractions as D
 from .tasks import get_task
 
@@ -112,6 +112,7 @@ class DistractingVectorEnv:
     def emit(self, clean_obs: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
         """(B, *clean_shape) -> (B, k, *obs_shape). Pixel positives use env e's background, e ~ U{0..N-1}
         per positive when the envs have their own media (eval), else the shared bank / image."""
+        k, rng = emit_args(k, rng)
         if self.obs_type == "state" or self.shared_background:
             return self.envs[0].emit(clean_obs, k, rng)
         clean = np.asarray(clean_obs)
