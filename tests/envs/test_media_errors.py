@@ -95,3 +95,19 @@ def test_short_bank_warning_is_one_log_line_in_the_cli_and_silent_for_the_offlin
     assert "warnings.warn" not in err and "return VideoBackground" not in err  # no echoed source line
     err = train(f"out={tmp_path / 'b'}")  # the offline default: short by design
     assert "fewer than num_frames" not in err, err
+
+
+def test_audio_only_clip_says_it_has_no_video_stream(tmp_path):
+    import av
+
+    with av.open(str(tmp_path / "song.mp4"), "w") as c:   # an audio-only download with a video extension
+        s = c.add_stream("aac", rate=8000)
+        frame = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+        frame.sample_rate = 8000
+        for p in [*s.encode(frame), *s.encode()]:
+            c.mux(p)
+    with pytest.raises(media.MediaError, match="has no video stream"):
+        media.decode_clip(str(tmp_path / "song.mp4"))
+    with pytest.warns(RuntimeWarning, match=r"song\.mp4.*has no video stream \(streams: audio\)"):
+        with pytest.raises(ValueError, match="None of the 1 background clips could be decoded.*media_eval_dir"):
+            make("cartpole/balance", obs="pixels", distraction="video", split="eval", media_eval_dir=str(tmp_path))

@@ -261,6 +261,9 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
 
         out = []
         with av.open(str(path)) as container:
+            if not container.streams.video:   # e.g. an audio-only download (decode(video=0) says 'tuple index')
+                raise MediaError(f"{str(path)!r} has no video stream (streams: "
+                                 f"{', '.join(st.type for st in container.streams) or 'none'})")
             for frame in container.decode(video=0):
                 out.append(frame.reformat(width=size, height=size, format="rgb24",
                                           interpolation="BILINEAR").to_ndarray())
@@ -320,7 +323,8 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
         total += len(take)
     if total == 0:
         raise MediaError(f"None of the {len(paths)} background clips could be decoded "
-                         f"(e.g. {str(paths[0])!r}). Check the media folder, or leave media_dir unset (null) for the offline default.")
+                         f"(e.g. {str(paths[0])!r}; see the warnings). Replace them, or leave media_dir / media_eval_dir "
+                         "unset (null) for the offline default.")
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
     if total < num_frames:   # always N frames (the recorded num_frames holds); the offline default silently
         if warn_short:
@@ -379,4 +383,5 @@ def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size:
                           RuntimeWarning, stacklevel=2)
             continue
         return clip[int(rng.integers(len(clip)))]
-    raise MediaError(f"Nothing in background media folder {str(folder)!r} could be decoded.")
+    raise MediaError(f"Nothing in background media folder {str(folder)!r} could be decoded (see the warnings). "
+                     "Replace the files, or leave media_dir / media_eval_dir unset (null) for the offline default.")
