@@ -314,3 +314,16 @@ def test_emit_checks_k_and_takes_a_seed_for_rng():
         # a seed is what default_rng(seed) gives
         np.testing.assert_array_equal(e.emit(clean, 2, 7), e.emit(clean, 2, np.random.default_rng(7)))
         assert e.emit(clean, np.int64(2), 0).shape == (3, 2, 21)
+
+
+def test_large_images_are_shrunk_anti_aliased(tmp_path):
+    # a 1-pixel checkerboard averages to mid-gray (point sampling would give 0 / 255); 30x30 blocks of one
+    # colour give that colour at the output pixel in each block's centre (the kernel stays inside the block)
+    yy, xx = np.mgrid[:840, :840]
+    Image.fromarray(((yy + xx) % 2 * 255).astype(np.uint8)).save(tmp_path / "checker.png")
+    img = media.load_image(str(tmp_path / "checker.png"), 84, False)
+    assert img.shape == (3, 84, 84) and np.abs(img.astype(int) - 127.5).max() <= 2
+    blocks = np.random.default_rng(0).integers(0, 256, (28, 28, 3), dtype=np.uint8)
+    Image.fromarray(np.repeat(np.repeat(blocks, 30, 0), 30, 1)).save(tmp_path / "blocks.png")
+    out = media.load_image(str(tmp_path / "blocks.png"), 84, False)
+    assert np.abs(out[:, 1::3, 1::3].astype(int) - blocks.transpose(2, 0, 1)).max() <= 1

@@ -199,7 +199,7 @@ def _to_gray(frames: np.ndarray) -> np.ndarray:
 
 def _resize_rgb(img: np.ndarray, size: int) -> np.ndarray:
     """Any image array -> (3, size, size) uint8 (bilinear, aspect not kept, as the reference)."""
-    from skimage.transform import resize
+    from PIL import Image
 
     img = np.asarray(img)
     if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 2, 3, 4))):   # e.g. an animated image
@@ -221,8 +221,10 @@ def _resize_rgb(img: np.ndarray, size: int) -> np.ndarray:
         img = np.nan_to_num(img.astype(np.float64))
         img = np.clip(np.rint(img * 255.0 if img.max() <= 1.0 else img), 0, 255).astype(np.uint8)
     if img.shape[:2] != (size, size):
-        img = resize(img, (size, size), order=1, preserve_range=True, anti_aliasing=True)
-        img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        # Pillow's bilinear widens its kernel when shrinking (anti-aliased, like the clips' swscale bilinear):
+        # within 0.5 levels on average of skimage's anti-aliased resize, much faster (one 854x480 DAVIS
+        # frame decoded and resized: 66 -> 7 ms, minutes per DAVIS run)
+        img = np.asarray(Image.fromarray(np.ascontiguousarray(img)).resize((size, size), Image.BILINEAR))
     return np.ascontiguousarray(img.transpose(2, 0, 1))
 
 
