@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
+import logging
+import os
+import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch
 
 from metricrl.training import ConfigError, build_config, parse_overrides
-from metricrl.training.evaluate_run import evaluate_run, write_result
+from metricrl.training.evaluate_run import evaluate_run, load_agent, run_status, write_result
 from metricrl.training.trainer import train
 
 TINY = ["num_envs=2", "eval_episodes=2", "max_episode_steps=10", "batch_size=16", "init_steps=40",
@@ -75,6 +81,56 @@ def test_refused_settings(run_dir, ov, match):
         evaluate_run(run_dir, ov)
 
 
+@pytest.mark.parametrize("ov, match", [
+    ({"noise_sdt": 4}, r"unknown setting noise_sdt \(did you mean noise_std or pixel_noise_std\?\)"),
+    ({"eval_episode": 4}, r"unknown setting eval_episode \(did you mean eval_episodes"),
+    ({"num_envs": 4, "steps": 9}, "num_envs, steps: training settings that an evaluation does not use"),
+    ({"eval_seed": 1}, r"eval_seed is an argument of its own: evaluate_run\(run_dir, overrides, eval_seed=k\)"),
+])
+def test_typos_and_training_settings_are_told_apart_from_the_agents_identity(run_dir, ov, match):
+    # these used to read "... cannot change in an evaluation (they define what the agent was trained on)"
+    with pytest.raises(ConfigError, match=match) as e:
+        evaluate_run(run_dir, ov)
+    assert "define what the agent was trained on" not in str(e.value)
+
+
+def test_an_unfinished_run_is_evaluated_with_a_warning_and_its_status(run_dir, tmp_path, caplog):
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    assert run_status(copy) == "finished" and evaluate_run(copy)["run_status"] == "finished"
+    summary = json.loads((copy / "summary.json").read_text())
+    (copy / "summary.json").write_text(json.dumps({**summary, "status": "diverged"}))
+    with caplog.at_level(logging.WARNING, logger="metricrl"):
+        row = evaluate_run(copy, {"df": False})
+    assert row["run_status"] == "diverged" and "diverged; its last checkpoint is from before" in caplog.text
+    with open(copy / ".lock", "a+") as lock:  # what a trainer holds while it runs
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="metricrl"):
+            assert evaluate_run(copy, {"df": False})["run_status"] == "training"
+        assert "is still training: evaluating its latest checkpoint (step 80 of 80)" in caplog.text
+    assert run_status(copy) == "diverged"  # the lock is released with the process (here: the file)
+
+
+def test_load_agent_holds_the_checkpoints_weights_and_phi_tilde_for_isolated_agents(run_dir, tmp_path):
+    from metricrl.evaluation import denoising_factor
+
+    agent = load_agent(run_dir, device="cpu")
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)["agent"]
+    mine = agent.nets.state_dict()
+    assert set(mine) == set(state["nets"]) and all(torch.equal(v, mine[k]) for k, v in state["nets"].items())
+    assert agent.grad_steps == state["grad_steps"] and agent.spec.name == "sac" and agent.obs_shape == (49,)
+    obs = np.random.default_rng(0).standard_normal((5, 49)).astype(np.float32)
+    assert denoising_factor(agent.eval_encoder, obs, obs[:, None], obs[::-1, None]).pos == 0.0
+    # isolated: the evaluated encoder is phi_tilde, with the checkpoint's weights
+    iso = tmp_path / "iso"
+    train(build_config(parse_overrides([*TINY, "agent=isolated-dbc", f"out={iso}"])))
+    agent = load_agent(iso)
+    saved = torch.load(iso / "checkpoint" / "state.pt", weights_only=False)["agent"]["nets"]
+    assert agent.eval_encoder is agent.metric_encoder is not agent.encoder
+    assert torch.equal(agent.eval_encoder.trunk[0].weight, saved["metric_encoder.trunk.0.weight"])
+
+
 def test_missing_run_or_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match="no config.yaml"):
         evaluate_run(tmp_path)
@@ -97,15 +153,84 @@ def test_cli_prints_and_writes_json(run_dir, tmp_path):
     assert bad.returncode == 2 and "obs cannot change" in bad.stderr and "Traceback" not in bad.stderr
 
 
-def test_pixel_run_with_held_out_media_reproduces_id_and_ood_returns(tmp_path):
-    out = tmp_path / "pix"
+def _clips(folder, n, seed):
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    for c in range(n):
+        (folder / f"clip{c}").mkdir(parents=True)
+        for t in range(8):
+            Image.fromarray(rng.integers(0, 256, (42, 42, 3), dtype=np.uint8)).save(folder / f"clip{c}" / f"{t}.png")
+
+
+@pytest.fixture(scope="module")
+def pixel_run(tmp_path_factory):
+    # trained from `home` with media folders given as relative paths, the way one types them
+    home = tmp_path_factory.mktemp("pix")
+    _clips(home / "media" / "train", 2, 0)
+    _clips(home / "media" / "eval", 2, 1)
     args = [a for a in TINY if not a.startswith(("obs=", "distraction=", "task="))]
-    train(build_config(parse_overrides([*args, "agent=sac", "task=cartpole/balance", "obs=pixels",
-                                        "distraction=video_gray", "num_frames=50", f"out={out}"])))
-    last = list(csv.DictReader(open(out / "eval.csv")))[-1]
-    row = evaluate_run(out)
+    cwd = os.getcwd()
+    os.chdir(home)
+    try:
+        train(build_config(parse_overrides([*args, "agent=sac", "task=cartpole/balance", "obs=pixels",
+                                            "distraction=video_gray", "num_frames=16", "media_dir=media/train",
+                                            "media_eval_dir=media/eval", "out=run"])))
+    finally:
+        os.chdir(cwd)
+    return home
+
+
+def test_pixel_run_with_held_out_media_reproduces_id_and_ood_returns(pixel_run, monkeypatch):
+    monkeypatch.chdir(pixel_run)
+    last = list(csv.DictReader(open("run/eval.csv")))[-1]
+    row = evaluate_run("run")
+    assert row["changed"] == {}
     for key in ("return_id", "return_ood", "df_id", "df_ood", "pos_ood", "neg_ood"):
         assert row[key] == pytest.approx(float(last[key]), rel=1e-9), key
+
+
+def test_relative_media_folders_of_a_run_evaluated_from_elsewhere(pixel_run, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # media/train is not found from here: say why and how
+    with pytest.raises(ConfigError, match=r"relative path media_dir=media/train, media_eval_dir=media/eval, read "
+                                          r"from the current folder .*pass media_dir=<absolute path>"):
+        evaluate_run(pixel_run / "run")
+    # the absolute folders then stand in for the run's (they used to fail: the run's own settings were still
+    # validated from here)
+    last = list(csv.DictReader(open(pixel_run / "run" / "eval.csv")))[-1]
+    media = {"media_dir": str(pixel_run / "media" / "train"), "media_eval_dir": str(pixel_run / "media" / "eval")}
+    row = evaluate_run(pixel_run / "run", media)
+    assert row["changed"] == media  # the relative path resolves to another folder from here
+    for key in ("return_id", "return_ood", "df_id", "df_ood"):
+        assert row[key] == pytest.approx(float(last[key]), rel=1e-9), key
+    monkeypatch.chdir(pixel_run)  # from the run's own folder they name the same folders: no change
+    assert evaluate_run("run", media)["changed"] == {}
+
+
+def test_settings_of_the_other_observation_type_are_refused(run_dir, pixel_run):
+    # used to be accepted and recorded as a change (and a file name) although the env never reads them
+    with pytest.raises(ConfigError, match="media_dir does not apply to this state run"):
+        evaluate_run(run_dir, {"media_dir": str(pixel_run)})
+    with pytest.raises(ConfigError, match="noise_std does not apply to this pixels run"):
+        evaluate_run(pixel_run / "run", {"noise_std": 2.0})
+
+
+def test_bf16_is_recorded_as_a_change(pixel_run, monkeypatch):
+    monkeypatch.chdir(pixel_run)
+    assert evaluate_run("run", {"precision": "bf16", "eval_episodes": 1, "df": False})["changed"] == {
+        "precision": "bf16", "eval_episodes": 1, "df": False}
+
+
+def test_load_agent_from_a_copied_pixel_run_without_its_media(pixel_run, tmp_path):
+    copy = tmp_path / "elsewhere"
+    shutil.copytree(pixel_run / "run", copy)
+    agent = load_agent(copy, device="cpu")  # config.yaml's relative media folders do not exist from here
+    state = torch.load(copy / "checkpoint" / "state.pt", weights_only=False)["agent"]
+    assert agent.obs_shape == (9, 84, 84) and agent.grad_steps == state["grad_steps"] > 0
+    mine = agent.nets.state_dict()
+    assert all(torch.equal(v, mine[k]) for k, v in state["nets"].items())
+    obs = np.random.default_rng(0).integers(0, 256, (2, 9, 84, 84), dtype=np.uint8)
+    assert agent.act(obs, sample=False).shape == (2, 1)
 
 
 def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(run_dir, monkeypatch, capsys):
