@@ -1,6 +1,7 @@
 """Launchers on a tiny sweep (2 runs). The train command comes from conftest.TRAIN_CMD (a fake
 trainer); switching it to the real `python -m metricrl train` needs no other change."""
 
+import dataclasses
 import json
 import sys
 
@@ -188,9 +189,16 @@ def test_submitit_checkpoint_resubmits_same_command(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def ray_cluster():
+def ray_cluster(tmp_path_factory):
+    import os
+
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    here = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("raylet_cwd"))  # the workers' working directory, as `ray start` run elsewhere
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    finally:
+        os.chdir(here)
     yield ray
     ray.shutdown()
 
@@ -203,6 +211,17 @@ def test_ray_local_cluster(tiny, ray_cluster):
     assert (s["done"], s["failed"]) == (2, 0), s
     _check_finished(runs)
     assert ray_cluster.is_initialized()  # an existing cluster is not shut down by the launcher
+
+
+def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster, monkeypatch):
+    """A worker's working directory is its raylet's, not the driver's: root=runs must still mean ./runs here."""
+    sweep, root = tiny
+    monkeypatch.chdir(root.parent)
+    runs = sweep.runs("runs", TINY)
+    s = launch_sweep(runs, "tiny", "runs", "ray", train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                     options={"num_cpus_per_run": 1})
+    assert (s["done"], s["failed"]) == (2, 0), s
+    _check_finished([dataclasses.replace(r, run_dir=root.parent / r.run_dir) for r in runs])
 
 
 def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
@@ -255,3 +274,108 @@ def test_a_trainer_of_a_killed_launcher_gets_sigterm(tmp_path):
     while not marker.exists() and time.time() < deadline:
         time.sleep(0.1)
     assert marker.exists()
+
+
+def test_a_run_another_process_took_since_the_sweep_started_is_left_to_it(tiny):
+    """Two sweeps on one root: each looks at its runs when it starts, and the other may reach a run before this
+    one's turn comes. Then the run is counted busy (or skipped), not trained over nor counted as a failure."""
+    import fcntl
+    import threading
+    import time
+
+    f = tiny[0].path
+    f.write_text(TINY_SWEEP.replace("noise_std: 1}", "noise_std: 1, fake_sleep: 2}"))
+    root = tiny[1]
+    runs = load_sweep(str(f)).runs(root, TINY)
+    runs[1].run_dir.mkdir(parents=True)
+    held = open(runs[1].run_dir / ".lock", "a+")
+    stop = threading.Event()
+
+    def other_sweep():  # takes runs[1] while the sweep trains runs[0] (jobs=1: runs[1] waits its turn)
+        while not (runs[0].run_dir / "config.yaml").exists() and not stop.is_set():
+            time.sleep(0.02)
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+
+    t = threading.Thread(target=other_sweep)
+    t.start()
+    try:
+        s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
+    finally:
+        stop.set()
+        t.join()
+        held.close()
+    assert (s["launched"], s["done"], s["failed"], s["busy"]) == (2, 1, 0, 1), s
+    assert s["busy_runs"] == [str(runs[1].run_dir)]
+    assert not (runs[1].run_dir / "config.yaml").exists()  # not trained over the other trainer
+    assert run_state(runs[0].run_dir) == "finished"
+
+
+def test_a_trainer_refused_by_another_ones_lock_is_busy_not_failed(tmp_path, monkeypatch):
+    """Both sweeps saw the run free at the same instant: the second trainer's lock is refused (exit 2). While the
+    other trainer still holds the lock, that is the other sweep's run, not a failure of this one."""
+    import fcntl
+
+    from metricrl.experiments import launch as L
+
+    f = tmp_path / "one.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cheetah/run, agent: sac}\nseeds: [1, 2]\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs")
+    refuse = tmp_path / "refuse.py"  # exits as `metricrl train` does on a run folder whose lock is held
+    refuse.write_text("import sys\nprint('another process (pid 1) is training in', sys.argv[-1]); sys.exit(2)\n")
+    cmd = [sys.executable, str(refuse)]
+    o = L.launch_local(runs[:1], train_cmd=cmd, jobs=1, progress=False)[0]
+    assert (o.rc, o.taken) == (2, "")  # no one holds runs[0]: a plain failure
+    monkeypatch.setattr(L, "taken", lambda run_dir: "")  # the check before the start saw the run free ...
+    runs[1].run_dir.mkdir(parents=True)
+    with open(runs[1].run_dir / ".lock", "a+") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # ... and the other sweep's trainer locked it just after
+        o = L.launch_local(runs[1:], train_cmd=cmd, jobs=1, progress=False)[0]
+    assert (o.rc, o.taken, o.ok) == (2, "busy", False)
+
+
+def test_a_sigterm_stops_a_local_sweep_like_ctrl_c(tmp_path):
+    """`kill <sweep pid>` (or a batch system's stop) must not leave its trainers running as orphans."""
+    import shlex
+    import signal
+    import subprocess
+    import time
+
+    f = tmp_path / "slow.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, fake_sleep: 60}\n"
+                 "seeds: [1, 2, 3]\n")
+    root = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "jobs=2",
+                          "progress=false", f"train_cmd={shlex.join(TRAIN_CMD)}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    runs = load_sweep(str(f)).runs(root)
+    deadline = time.time() + 60
+    while sum((r.run_dir / "config.yaml").exists() for r in runs) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(30) == 130
+    out = p.stdout.read().decode()
+    assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
+    assert sum(r.run_dir.exists() for r in runs) == 2  # the third was never started
+    assert subprocess.run(["pgrep", "-f", str(f.parent)], capture_output=True).returncode == 1  # none left
+
+
+def test_slurm_debug_cluster_runs_the_jobs_even_with_wait_false(tiny, capsys):
+    pytest.importorskip("submitit")
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, progress=False,
+                     options={"cluster": "debug", "wait": False})
+    assert (s["done"], s["submitted"], s["failed"]) == (2, 0, 0), s
+    _check_finished(runs)
+    assert "ignoring slurm.wait=false" in capsys.readouterr().err
+
+
+def test_only_a_directly_executed_trainer_is_told_to_die_with_its_launcher():
+    from metricrl.experiments.launch import DEFAULT_TRAIN_CMD, execs_trainer
+
+    assert execs_trainer(DEFAULT_TRAIN_CMD) and execs_trainer(["/opt/venv/bin/python3.11", "-m", "metricrl", "train"])
+    assert execs_trainer(["/opt/venv/bin/metricrl", "train"])
+    # forking wrappers: the trainer's parent would be the wrapper, not the launcher
+    assert not execs_trainer(["timeout", "3600", *DEFAULT_TRAIN_CMD])
+    assert not execs_trainer(["uv", "run", "metricrl", "train"])
+    assert not execs_trainer(TRAIN_CMD)

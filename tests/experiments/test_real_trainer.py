@@ -71,3 +71,51 @@ def test_ctrl_c_on_a_ray_sweep_checkpoints_its_trainers(tmp_path):
         assert s["status"] == "preempted", s  # SIGTERM'd and checkpointed, not killed
         assert (r.run_dir / "checkpoint" / "state.pt").is_file()
     assert subprocess.run(["pgrep", "-f", str(root)], capture_output=True).returncode == 1  # none left
+
+
+LONG = ("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, steps: 200000,\n"
+        "       num_envs: 2, eval_episodes: 2, max_episode_steps: 20, init_steps: 40, init_updates: 4,\n"
+        "       batch_size: 16, quiet: true}\nseeds: [1]\n")
+
+
+def test_a_trainer_outlives_no_local_sweep_killed_outright(tmp_path):
+    """SIGKILL (or the OOM killer) on `metricrl sweep`: no handler runs, and its trainers (their own sessions)
+    used to train on as orphans holding their runs' locks. The kernel now SIGTERMs them: they checkpoint."""
+    import json
+    import signal
+    import subprocess
+    import time
+
+    f = tmp_path / "long.yaml"
+    f.write_text(LONG)
+    root = tmp_path / "runs"
+    (run,) = load_sweep(str(f)).runs(root)
+    p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "jobs=1",
+                          "progress=false"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (run.run_dir / "train.csv").exists():
+        assert time.time() < deadline and p.poll() is None, "the trainer did not start"
+        time.sleep(0.2)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    deadline = time.time() + 60
+    while subprocess.run(["pgrep", "-f", str(root)], capture_output=True).returncode == 0:
+        assert time.time() < deadline, "the trainer trains on without its launcher"
+        time.sleep(0.2)
+    s = json.loads((run.run_dir / "summary.json").read_text())
+    assert s["status"] == "preempted", s
+    assert (run.run_dir / "checkpoint" / "state.pt").is_file()
+
+
+def test_a_trainer_under_a_forking_wrapper_is_not_mistaken_for_an_orphan(tmp_path):
+    """train_cmd="timeout 3600 python -m metricrl train": the trainer's parent is `timeout`, not the launcher,
+    and a trainer told to die with its launcher stopped itself at once (exit 143) on every run."""
+    from metricrl.experiments.launch import DEFAULT_TRAIN_CMD, execute
+
+    out = tmp_path / "run"
+    cmd = ["timeout", "600", *DEFAULT_TRAIN_CMD, "obs=state", "task=cartpole/balance", "steps=100", "num_envs=2",
+           "eval_every=100", "eval_episodes=1", "max_episode_steps=20", "init_steps=40", "init_updates=2",
+           "batch_size=16", "quiet=true", f"out={out}"]
+    rc = execute(cmd, out, die_with_parent=True)
+    assert rc == 0, (out / "run.log").read_text()[-2000:]
+    assert run_state(out) == "finished"

@@ -9,6 +9,7 @@ resumes from its checkpoint in the same directory).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -111,6 +112,16 @@ def build_command(run: Run, train_cmd: Sequence[str] | None = None, threads: int
     return [*cmd, *run.args(), f"threads={threads}", f"out={run.run_dir}"]
 
 
+def execs_trainer(cmd: Sequence[str]) -> bool:
+    """``cmd`` runs ``metricrl train`` itself (``python -m metricrl train``, ``metricrl train``), so the trainer's
+    parent is the launcher. Under a wrapper that forks (``timeout``, ``srun``, ``uv run``) its parent is the
+    wrapper, and a trainer told to die with the launcher would take the wrapper for a dead launcher and stop."""
+    cmd = [str(c) for c in cmd]
+    if len(cmd) >= 4 and Path(cmd[0]).name.startswith("python") and cmd[1:4] == ["-m", "metricrl", "train"]:
+        return True
+    return len(cmd) >= 2 and Path(cmd[0]).name == "metricrl" and cmd[1] == "train"
+
+
 def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
     env = dict(os.environ)
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -130,7 +141,7 @@ def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: 
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} $ {shlex.join(map(str, cmd))}\n".encode())
         log.flush()
         proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
-                                env=_env(threads, die_with_parent),
+                                env=_env(threads, die_with_parent and execs_trainer(cmd)),
                                 start_new_session=True)
         if on_start is not None:
             on_start(proc)
@@ -170,14 +181,29 @@ class Outcome:
     rc: int | None
     status: str          # run_state after the attempt
     resumed: bool
+    taken: str = ""      # not trained by this sweep after all: "skipped" (finished meanwhile) or "busy"
 
     @property
     def ok(self) -> bool:
-        return self.status == "finished"
+        return self.status == "finished" and not self.taken
 
 
-def _outcome(run: Run, rc: int | None, resumed: bool) -> Outcome:
-    return Outcome(str(run.run_dir), rc, run_state(run.run_dir), resumed)
+def taken(run_dir: str | Path) -> str:
+    """Checked again just before a run starts (the sweep's first look may be hours old, and another sweep, a
+    manual train or a second submission of the same Slurm array may have got to it since): ``"skipped"`` if it
+    has finished, ``"busy"`` if a trainer holds its lock, else ``""``."""
+    if is_finished(run_dir):
+        return "skipped"
+    return "busy" if is_busy(run_dir) else ""
+
+
+def _outcome(run: Run, rc: int | str | None, resumed: bool) -> Outcome:
+    if isinstance(rc, str):  # taken() before the start
+        return Outcome(str(run.run_dir), None, run_state(run.run_dir), resumed, rc)
+    state = run_state(run.run_dir)
+    # our trainer has exited: a lock still held is another's, whose lock refused ours (both looked at once)
+    busy = rc is not None and state != "finished" and is_busy(run.run_dir)
+    return Outcome(str(run.run_dir), rc, state, resumed, "busy" if busy else "")
 
 
 # ----------------------------------------------------------------------------- local
@@ -200,11 +226,14 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
         if stopping.is_set():  # started in the instant of a Ctrl-C
             proc.send_signal(signal.SIGTERM)
 
-    def one(r: Run) -> int | None:
+    def one(r: Run) -> int | str | None:
         if stopping.is_set():
             return None
-        try:
-            return execute(build_command(r, train_cmd, threads), r.run_dir, threads, timeout, on_start=started)
+        if why := taken(r.run_dir):
+            return why
+        try:  # die_with_parent: a launcher killed outright (SIGKILL, OOM) leaves no orphan trainer behind
+            return execute(build_command(r, train_cmd, threads), r.run_dir, threads, timeout, on_start=started,
+                           die_with_parent=True)
         finally:
             running.difference_update([p for p in list(running) if p.poll() is not None])
 
@@ -227,11 +256,14 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
         for f in futs:
             f.cancel()
         live = [p for p in list(running) if p.poll() is None]
-        bar.close()
-        print(f"\nCtrl-C: stopping {len(live)} running run(s) at the end of their episode with a checkpoint "
-              "(Ctrl-C again to kill them); rerun the same sweep command to resume", file=sys.stderr)
-        for p in live:
+        for p in live:  # first: after a SIGHUP (terminal gone) the messages below may fail
             p.send_signal(signal.SIGTERM)
+        try:
+            bar.close()
+            print(f"\nCtrl-C: stopping {len(live)} running run(s) at the end of their episode with a checkpoint "
+                  "(Ctrl-C again to kill them); rerun the same sweep command to resume", file=sys.stderr)
+        except OSError:
+            pass
         try:
             for p in live:
                 p.wait()
@@ -256,9 +288,11 @@ class TrainJob(_Checkpointable):
         self.cmd, self.run_dir, self.threads, self.timeout = list(cmd), str(run_dir), threads, timeout
         self._proc: subprocess.Popen | None = None
 
-    def __call__(self) -> int:
+    def __call__(self) -> int | str:
         def keep(proc):
             self._proc = proc
+        if why := taken(self.run_dir):  # a job may start hours after its submission
+            return why
         return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep)
 
     def checkpoint(self, *args: Any, **kwargs: Any):
@@ -309,6 +343,11 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
                           "from a Slurm login node, pass slurm.cluster=local to run the jobs through submitit "
                           "here, or use launcher=local")
     wait = str(opts.pop("wait", True)).lower() not in {"false", "0", "no"}
+    if cluster == "debug" and not wait:
+        # submitit's debug executor runs a job in this process when its result is asked for: not waiting = never
+        print("launcher=slurm: slurm.cluster=debug runs the jobs in this process, one after the other; ignoring "
+              "slurm.wait=false", file=sys.stderr)
+        wait = True
     max_timeout = int(opts.pop("max_num_timeout", 10))
     ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=max_timeout)
     params: dict[str, Any] = {
@@ -383,6 +422,8 @@ def _wait_submitit(runs, left: dict, resumed: dict, out: list, bar, deadline) ->
 def _ray_execute(cmd, run_dir, threads, timeout):
     # a Ray worker can be killed outright (Ctrl-C's shutdown, a cancel, a lost node) without running any Python
     # handler: the trainer (its own session) would train on as an orphan holding the run's lock
+    if why := taken(run_dir):
+        return why
     return execute(cmd, run_dir, threads, timeout, die_with_parent=True)
 
 
@@ -398,6 +439,7 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
     started = False
     if not ray.is_initialized():
         address = opts.get("address")
+        on_term = signal.getsignal(signal.SIGTERM)
         try:
             if address:
                 ray.init(address=str(address), log_to_driver=False)
@@ -411,13 +453,19 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
                               "(`ray start --head`), pass its address, or leave ray.address unset for a local "
                               "one") from e
         started = True
+        if callable(on_term) and threading.current_thread() is threading.main_thread():
+            # ray.init replaced it with a sys.exit; `metricrl sweep`'s SIGTERM = Ctrl-C (checkpoint the trainers)
+            signal.signal(signal.SIGTERM, on_term)
     try:
         task = ray.remote(_ray_execute).options(
             num_cpus=float(opts.get("num_cpus_per_run", threads)),
             num_gpus=float(opts.get("num_gpus_per_run", 0)), max_retries=0)
         resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
-        refs = {task.remote(build_command(r, train_cmd, threads), str(r.run_dir), threads, timeout): r
-                for r in runs}
+        # absolute paths: a worker's working directory is its raylet's (where `ray start` ran), not this one's,
+        # so a relative root=runs would train into another folder (another node's disk) than the one checked here
+        there = [dataclasses.replace(r, run_dir=Path(r.run_dir).absolute()) for r in runs]
+        refs = {task.remote(build_command(a, train_cmd, threads), str(a.run_dir), threads, timeout): r
+                for r, a in zip(runs, there)}
         out: list[Outcome] = []
         bar = _bar(len(runs), progress, "runs")
         left = list(refs)
@@ -492,8 +540,8 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     t0 = time.time()
     status = run_status(runs)
     todo = pending_runs(runs, max_runs, status)
-    skipped = [r for r, state, _ in status if state == "finished"]
-    busy = [r for r, _, b in status if b]
+    skipped = [r.run_dir for r, state, _ in status if state == "finished"]
+    busy = [r.run_dir for r, _, b in status if b]
     held = len(runs) - len(skipped) - len(busy) - len(todo)
     kw: dict[str, Any] = dict(train_cmd=train_cmd, threads=threads, jobs=jobs, timeout=timeout,
                               progress=progress, options=options)
@@ -502,12 +550,15 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     outcomes = launch(todo, launcher, **kw) if todo else []
     done = [o for o in outcomes if o.ok]
     submitted = [o for o in outcomes if o.status == "submitted"]
-    failed = [o for o in outcomes if not o.ok and o.status != "submitted"]
+    failed = [o for o in outcomes if not o.ok and o.status != "submitted" and not o.taken]
+    # runs another process finished or held by the time their turn came: not this sweep's failures
+    skipped += [Path(o.run_dir) for o in outcomes if o.taken == "skipped"]
+    busy += [Path(o.run_dir) for o in outcomes if o.taken == "busy"]
     summary = {
         "sweep": sweep, "launcher": launcher, "root": str(root), "total": len(runs),
         "launched": len(todo), "done": len(done), "failed": len(failed),
-        "resumed": sum(o.resumed for o in outcomes), "skipped": len(skipped), "busy": len(busy),
-        "busy_runs": [str(r.run_dir) for r in busy], "not_launched": held,
+        "resumed": sum(o.resumed and not o.taken for o in outcomes), "skipped": len(skipped), "busy": len(busy),
+        "busy_runs": [str(d) for d in busy], "not_launched": held,
         "submitted": len(submitted), "wall_time_s": round(time.time() - t0, 2),
         "failed_runs": [{"run_dir": o.run_dir, "rc": o.rc, "status": o.status,
                          "log": str(Path(o.run_dir) / "run.log")} for o in failed],
@@ -515,7 +566,9 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     }
     path = root / sweep / "sweep_summary.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(summary, indent=2))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")  # two sweeps on one root: never a half-written file
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, path)
     print(f"sweep {sweep!r} [{launcher}]: {summary['total']} runs: {summary['done']} done, "
           f"{summary['failed']} failed, {summary['resumed']} resumed, {summary['skipped']} skipped "
           f"(already finished)" + (f", {held} not launched (max_runs)" if held else "")

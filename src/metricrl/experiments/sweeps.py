@@ -23,6 +23,7 @@ skips finished runs and resumes unfinished ones.
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import functools
 import hashlib
@@ -30,7 +31,9 @@ import itertools
 import json
 import re
 import shlex
+import signal
 import sys
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -542,6 +545,29 @@ def resolve_runs(argv: list[str], root: str | Path = "runs") -> tuple[Sweep, lis
     return sweep, runs, settings
 
 
+@contextlib.contextmanager
+def _signals_as_ctrl_c():
+    """SIGTERM (``kill``, a batch system's stop) and SIGHUP (the terminal closed) stop a sweep as Ctrl-C does,
+    so that its trainers (in their own sessions, out of the terminal's reach) checkpoint and exit instead of
+    training on as orphans. A SIGHUP that is ignored (``nohup``) stays ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    old = {}
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) != signal.SIG_IGN:
+            old[sig] = signal.signal(sig, stop)
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def main_sweep(argv: list[str]) -> int:
     """``metricrl sweep ...``; returns the exit status (1 when a run failed)."""
     argv = list(argv)
@@ -594,15 +620,17 @@ def main_sweep(argv: list[str]) -> int:
               f"would launch {len(pending)} with launcher={launcher}")
         return 0
     try:
-        summary = launch_mod.launch_sweep(
-            runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
-            jobs=jobs, timeout=timeout, max_runs=max_runs, progress=progress, options=sub)
+        with _signals_as_ctrl_c():
+            summary = launch_mod.launch_sweep(
+                runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
+                jobs=jobs, timeout=timeout, max_runs=max_runs, progress=progress, options=sub)
     except launch_mod.LaunchError as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("metricrl sweep: interrupted; rerun the same command to resume (finished runs are skipped, "
-              "stopped ones resume from their checkpoints)", file=sys.stderr)
+        with contextlib.suppress(OSError):  # a SIGHUP: no terminal to write to
+            print("metricrl sweep: interrupted; rerun the same command to resume (finished runs are skipped, "
+                  "stopped ones resume from their checkpoints)", file=sys.stderr)
         return 130
     return 1 if summary["failed"] else 0
 
