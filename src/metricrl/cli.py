@@ -205,10 +205,13 @@ each, 20,000 transitions, then `metricrl report` into <out>/report (learning cur
 table). Rerun to resume. Keys: task, steps, seeds (1,2,3), agents (sac,simsr), out (demo_out); any other
 key=value goes to every run (see `metricrl train --help`)."""
 
-ENVDEMO_USAGE = """usage: metricrl envdemo [out_dir] [task=<domain/task>] [seed=<n>]
+ENVDEMO_USAGE = """usage: metricrl envdemo [out_dir] [task=<domain/task>] [seed=<n>] [<env setting>=<value> ...]
 
 Writes one PNG per distraction setting of the task (pixels: none, images, video, gray, noise, train and held-out
-split; state: clean vs observed vector) into out_dir (default demo_out/gallery) and prints the paths."""
+split; state: clean vs observed vector) into out_dir (default demo_out/gallery) and prints the paths.
+Env settings (docs/envs.md) go to the envs of their obs type, e.g. to preview your own media:
+    metricrl envdemo gallery task=walker/walk media_dir=~/kinetics/train media_eval_dir=~/kinetics/eval
+or noise_dim=128 noise_std=4 for the state panels."""
 
 
 def cmd_demo(args: list[str]) -> int:
@@ -235,16 +238,22 @@ def cmd_envdemo(args: list[str]) -> int:
             out = a
         elif key == "task":
             kw["task"] = value
-        elif key == "seed" and value.isdigit():
+        elif key == "seed":
+            if not value.isdigit():
+                print(f"metricrl envdemo: {a!r}: seed must be an integer >= 0", file=sys.stderr)
+                return 2
             kw["seed"] = int(value)
-        else:
-            print(f"metricrl envdemo: {a!r}: expected out_dir, task=<domain/task> or seed=<n >= 0>", file=sys.stderr)
-            return 2
+        elif key == "out_dir":
+            out = value
+        else:   # an env setting: write_gallery routes it by obs type and names the valid ones if unknown
+            from metricrl.training.config import _parse_value
+
+            kw[key] = _parse_value(value)
     from metricrl.envs.demo import write_gallery
 
     try:
         paths = write_gallery(out_dir=out, **kw)
-    except ValueError as e:  # an unknown task: the env's message names the valid ones
+    except ValueError as e:  # an unknown task or setting: the env's message names the valid ones
         print(f"metricrl envdemo: {e}", file=sys.stderr)
         return 2
     for p in paths:

@@ -41,3 +41,20 @@ def test_output_into_a_closed_pipe_is_not_a_traceback():
     p = subprocess.run(f"{sys.executable} -m metricrl sweep state_noise_std dry_run=true | head -1",
                        shell=True, capture_output=True, text=True, timeout=120)
     assert p.stdout.startswith("[new") and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr
+
+
+def test_envdemo_passes_env_settings_to_the_envs(tmp_path, capsys, monkeypatch):
+    # a researcher previews their own settings / media: the settings reach the envs of their obs type
+    import metricrl.envs.demo as demo
+
+    made = []
+    real_make = demo.make
+    monkeypatch.setattr(demo, "make", lambda *a, **kw: made.append(kw) or real_make(*a, **kw))
+    assert main(["envdemo", f"out_dir={tmp_path / 'g'}", "task=acrobot/swingup", "noise_dim=3", "noise_std=4"]) == 0
+    state_envs = [kw for kw in made if kw.get("obs") == "state" and kw.get("distraction") != "none"]
+    assert state_envs and all(kw["noise_dim"] == 3 and kw["noise_std"] == 4 for kw in state_envs)
+    assert len(list((tmp_path / "g").iterdir())) == 3
+    assert main(["envdemo", str(tmp_path / "h"), "task=acrobot/swingup", "noise_dim=abc"]) == 2
+    assert "noise_dim" in capsys.readouterr().err
+    assert main(["envdemo", str(tmp_path / "h"), "task=acrobot/swingup", "nosie_dim=3"]) == 2
+    assert "nosie_dim" in capsys.readouterr().err and not (tmp_path / "h").exists()
