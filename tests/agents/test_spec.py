@@ -103,3 +103,35 @@ def test_wrong_observation_shapes_fail_naming_the_agents_obs_shape():
     with pytest.raises(ValueError, match=r"update: batch obs \(4, 6\).*obs_shape \(7,\)"):
         a.update(Batch(np.zeros((4, 6), np.float32), np.zeros((4, 2), np.float32), np.zeros(4, np.float32),
                        np.zeros((4, 6), np.float32)))
+
+
+def test_preset_typos_are_answered_and_register_preset_wants_a_spec():
+    from metricrl.agents import register_preset
+
+    with pytest.raises(ValueError, match=r"unknown preset 'dbc_normed' \(did you mean dbc-normed"):
+        get_preset("dbc_normed")
+    with pytest.raises(TypeError, match="register_preset needs a MethodSpec"):  # was AttributeError: .name
+        register_preset("sac")
+
+
+def test_update_names_a_batch_that_does_not_fit_the_agent():
+    import numpy as np
+
+    from metricrl.agents import Batch
+
+    agent = make_agent("dbc", obs_shape=(5,), action_dim=2, action_repeat=2)
+    rng = np.random.default_rng(0)
+    o = rng.standard_normal((8, 5)).astype(np.float32)
+    a, r = rng.uniform(-1, 1, (8, 2)).astype(np.float32), rng.random((8, 1)).astype(np.float32)
+    # these reached torch ("Expected size for first two dimensions of batch2 tensor ..."); a (B, 2) reward was
+    # flattened to 2B values
+    for bad in (Batch(o, a[:, :1], r, o), Batch(o, a[:4], r, o), Batch(o, a, np.repeat(r, 2, 1), o)):
+        with pytest.raises(ValueError, match=r"update: batch action .* action must be \(B, 2\), reward \(B,\)"):
+            agent.update(bad)
+    assert agent.grad_steps == 0
+    agent.update(Batch(o, a, r[:, 0], o))  # (B,) rewards are fine
+    assert agent.grad_steps == 1
+    with pytest.raises(ValueError, match="action_dim must be an integer >= 1, got 0"):
+        make_agent("sac", obs_shape=(5,), action_dim=0, action_repeat=2)
+    with pytest.raises(ValueError, match="action_repeat must be > 0"):
+        make_agent("sac", obs_shape=(5,), action_dim=1, action_repeat=0)

@@ -120,6 +120,10 @@ class Agent:
                              "fp32 (their 256-wide matmuls gain nothing from bf16 on CPU)")
         self.precision = precision
         self.action_dim = int(action_dim)
+        if self.action_dim < 1 or self.action_dim != action_dim:
+            raise ValueError(f"action_dim must be an integer >= 1, got {action_dim!r}")
+        if not float(action_repeat) > 0:  # rewards lie in [0, action_repeat]: the metric bound C depends on it
+            raise ValueError(f"action_repeat must be > 0, got {action_repeat!r}")
         self.action_repeat = float(action_repeat)
         self.device = torch.device(device)
         self.grad_steps = 0
@@ -437,7 +441,13 @@ class Agent:
             raise ValueError(f"update: batch obs {tuple(obs.shape)} / next_obs {tuple(next_obs.shape)} do not fit "
                              f"this agent's obs_shape {self.obs_shape}: both must be (B, *obs_shape)")
         action = self._tensor(batch.action)
-        reward = self._tensor(batch.reward).reshape(-1)
+        reward = self._tensor(batch.reward)
+        b = obs.shape[0]
+        if tuple(action.shape) != (b, self.action_dim) or tuple(reward.shape) not in ((b,), (b, 1)):
+            raise ValueError(f"update: batch action {tuple(action.shape)} / reward {tuple(reward.shape)} do not fit "
+                             f"{b} observations and this agent's action_dim {self.action_dim}: action must be "
+                             f"(B, {self.action_dim}), reward (B,) or (B, 1)")
+        reward = reward.reshape(-1)
         step = self.grad_steps
         terms: dict[str, torch.Tensor] = {}
         ordinary_latent = s.has_latent_losses and not s.isolated

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import importlib.util
 import os
@@ -59,6 +60,9 @@ def load_plugins() -> list[str]:
 
 def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
     """Add a preset under ``spec.name`` (its ``description`` is what ``list_presets`` shows)."""
+    if not isinstance(spec, MethodSpec):
+        raise TypeError(f"register_preset needs a MethodSpec (e.g. get_preset('dbc').replace(name='my-dbc', ...)), "
+                        f"got {type(spec).__name__}")
     if spec.name in _PRESETS and not overwrite:
         raise ValueError(f"preset {spec.name!r} already exists (pass overwrite=True to replace it)")
     spec.validate()
@@ -69,7 +73,9 @@ def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
 def get_preset(name: str) -> MethodSpec:
     load_plugins()
     if name not in _PRESETS:
-        raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(_PRESETS)} (a method of your own: "
+        close = difflib.get_close_matches(str(name), list(_PRESETS), n=3)
+        hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        raise ValueError(f"unknown preset {name!r}{hint}; valid presets: {sorted(_PRESETS)} (a method of your own: "
                          f"register it in a module and list that in {PLUGIN_ENV}=, see docs/agents.md)")
     return _PRESETS[name]
 
