@@ -432,6 +432,31 @@ def test_report_sweep_takes_the_overrides_the_sweep_was_launched_with(tmp_path, 
     assert "no run has the key 'tsak'" in capsys.readouterr().err
 
 
+def test_a_missing_sweep_run_says_what_its_folder_has_instead(tmp_path):
+    """A run whose trainer never started (a bad train_cmd) has a run dir with only run.log: 'no run dir' was
+    false. A run dir outside the folders given is not absent either."""
+    from metricrl.experiments.sweeps import resolve_runs
+
+    root = tmp_path / "runs"
+    args = ["ablation_dbc_normed", "steps=1000", "filter=task=walker/run", "seeds=1"]
+    runs = resolve_runs(args, root)[1]
+    never, elsewhere, done = runs[0].run_dir, runs[1].run_dir, runs[2].run_dir
+    never.mkdir(parents=True)
+    (never / "run.log").write_text("=== $ python -m metricrl trian\nmetricrl: unknown command 'trian'\n")
+    for r in runs[1:3]:
+        make_run(Path(r.run_dir), task="walker/run", agent=r.overrides["agent"], seed=1, steps=1000,
+                 evals=[(1000, 10.0, 0.5)])
+    out = tmp_path / "rep"
+    assert rp.main_report([str(done), "--out", str(out), "--no-figures", "--quiet", "--root", str(root),
+                           "--sweep", *args]) == 0
+    df = pd.read_csv(out / "runs.csv").set_index("path")
+    assert df.loc[str(never), "status"] == "missing"
+    assert "trainer never started" in df.loc[str(never), "flags"] and "run.log" in df.loc[str(never), "flags"]
+    assert "outside the folders read" in df.loc[str(elsewhere), "flags"]
+    assert df.loc[str(runs[3].run_dir), "flags"] == "expected by the sweep, no run dir"
+    assert df.loc[str(done), "status"] == "finished"
+
+
 def _rec(task, method, seed, value, setting="s", window=(0, 1), obs="state", **scores):
     return rp.RunRecord("p", task, obs, "gaussian", setting, {"obs": obs, "distraction": "gaussian"}, method, {},
                         seed, "finished", 1, 1, window, "", 1, False, {"return_id": value, **scores}, method=method)

@@ -1115,6 +1115,17 @@ class Report:
     unreadable: list[tuple[str, str]] = field(default_factory=list)  # (run dir, why)
 
 
+def _why_missing(path: str | Path) -> str:
+    """What a sweep run without a readable run folder has instead: nothing, the run.log of a trainer that never
+    started (a bad train_cmd, a crash at start-up), or a run folder outside the ones read."""
+    d = Path(path)
+    if (d / "config.yaml").exists():
+        return "expected by the sweep; its run dir is outside the folders read"
+    if (d / "run.log").exists():
+        return "expected by the sweep; the trainer never started (no config.yaml): see its run.log"
+    return "expected by the sweep, no run dir"
+
+
 def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
@@ -1187,8 +1198,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                                  **{m: r.scores.get(m, math.nan) for m in metrics}, flags="; ".join(r.flags))
                             for r in records]
                            + [dict(path=p, status="unreadable", flags=why, used=False) for p, why in bad]
-                           + [dict(path=p, status="missing", flags="expected by the sweep, no run dir", used=False)
-                              for p in missing])
+                           + [dict(path=p, status="missing", flags=_why_missing(p), used=False) for p in missing])
     runs_df.to_csv(out / "runs.csv", index=False)
     files.append(out / "runs.csv")
     per_task.to_csv(out / "per_task.csv", index=False)
