@@ -315,3 +315,16 @@ def test_lists_are_accepted_and_bad_encoder_outputs_are_named():
         denoising_factor(lambda x: x.numpy(), a, p, n)
     with pytest.raises(ValueError, match=r"b = 3 observations"):
         denoising_factor(lambda x: x[:1], a, p, n)
+
+
+def test_float_pixels_in_0_255_are_refused_by_the_pixel_encoder():
+    from metricrl.nets.encoders import make_encoder
+
+    enc = make_encoder((9, 24, 24), 8, "layer_norm")
+    x = np.random.default_rng(0).integers(0, 256, (2, 3, 9, 24, 24), dtype=np.uint8)
+    a, p = x[:, 0], x[:, 1:]
+    want = denoising_factor(enc, a, p, p[::-1])
+    scaled = denoising_factor(enc, a / 255.0, p / 255.0, p[::-1] / 255.0)  # floats in [0, 1]: the same encoding
+    assert scaled.df == pytest.approx(want.df, abs=1e-6) and scaled.pos == pytest.approx(want.pos, rel=1e-5)
+    with pytest.raises(ValueError, match="float pixels above 1"):  # were encoded 255x too bright, silently
+        denoising_factor(enc, a.astype(np.float32), p.astype(np.float32), p[::-1].astype(np.float32))

@@ -148,6 +148,20 @@ def encode(
     return torch.cat(out, 0)
 
 
+def _check_pixel_scale(encoder: Any, xs) -> None:
+    """metricrl's pixel encoder divides uint8 by 255 and takes floats as already scaled: float pixels in 0..255
+    would be encoded 255x too bright, silently."""
+    from metricrl.nets.encoders import PixelEncoder
+
+    if not isinstance(encoder, PixelEncoder):
+        return
+    for x in xs:
+        t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
+        if t.is_floating_point() and t.numel() and float(t.detach().abs().max()) > 1.0:
+            raise ValueError("float pixels above 1 given to a metricrl pixel encoder, which reads floats as already "
+                             "scaled to [0, 1]: pass the uint8 observations (it divides by 255 itself) or x / 255")
+
+
 def denoising_factor(
     encoder: Callable[[torch.Tensor], torch.Tensor],
     anchors: Any,
@@ -179,6 +193,7 @@ def denoising_factor(
             raise ValueError(f"{name} needs K >= 1 examples per anchor")
     if a_shape[0] < 1:
         raise ValueError("denoising_factor needs at least one anchor")
+    _check_pixel_scale(encoder, (anchors, positives, negatives))
     acc = DFAccumulator()
     with eval_mode(encoder), torch.no_grad():
         fa = encode(encoder, anchors, batch_size, device)
