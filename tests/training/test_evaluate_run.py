@@ -246,3 +246,12 @@ def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(run_dir, monkeypatc
     assert "interrupted; nothing was written" in capsys.readouterr().err
     after = sorted((run_dir / "evaluations").glob("*")) if (run_dir / "evaluations").exists() else []
     assert after == before
+
+
+def test_json_into_an_existing_folder_gets_the_default_name(run_dir, tmp_path):
+    row = {"step": 80, "changed": {"noise_std": 2.0}, "eval_seed": 3, "return_id": 1.5}
+    # json=<folder> used to end in IsADirectoryError after the whole evaluation, leaving <folder>.tmp behind
+    out = write_result(run_dir, row, tmp_path)
+    assert out == tmp_path / "step80-noise_std=2.0-seed3.json" and json.loads(out.read_text()) == row
+    assert not (tmp_path.parent / f"{tmp_path.name}.tmp").exists() and [p.name for p in tmp_path.iterdir()] == [out.name]
+    assert write_result(run_dir, row, tmp_path / "new" / "x.json") == tmp_path / "new" / "x.json"
