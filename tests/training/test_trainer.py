@@ -703,9 +703,11 @@ def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoi
     assert all(np.isfinite(float(v)) for r in _rows(tmp_path / "train.csv") for k, v in r.items() if v)
 
 
-def test_weights_that_overflow_under_a_finite_loss_are_never_checkpointed(tmp_path):
+@pytest.mark.parametrize("net", ["critic", "actor"])
+def test_weights_that_overflow_under_a_finite_loss_are_never_checkpointed(tmp_path, net):
     """A step can overflow the weights while every logged loss is still finite (a huge lr): the checkpoint at
-    the next episode boundary refuses them, and the checkpoint on disk stays the last finite one."""
+    the next episode boundary stops the run before its evaluation (the actor's NaN actions: the env refuses them)
+    and its checkpoint; the checkpoint on disk stays the last finite one."""
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", f"out={tmp_path}"]))
     trainer = Trainer(cfg)
 
@@ -713,17 +715,37 @@ def test_weights_that_overflow_under_a_finite_loss_are_never_checkpointed(tmp_pa
         terms = real(batch)
         if trainer.agent.grad_steps == 12:   # the last update before the step-80 boundary (gs 8 at step 60)
             with torch.no_grad():
-                trainer.agent.actor.mlp[0].weight[0, 0] = float("inf")
+                next(getattr(trainer.agent, net).parameters()).view(-1)[0] = float("inf")
         return terms
 
     _wrap_after_build(trainer, update=overflowing_update)
-    with pytest.raises(DivergenceError, match=r"non-finite weights \['actor\.mlp\.0\.weight'\] at step 80 .*"
+    with pytest.raises(DivergenceError, match=rf"non-finite weights \['{net}\.[\w.]+'\] at step 80 .*"
                                               r"last checkpoint .* is from before the divergence"):
         trainer.run()
     assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
     state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
     assert state["counters"]["step"] == 60
     assert all(torch.isfinite(v).all() for v in state["agent"]["nets"].values())
+
+
+def test_nan_weights_mid_episode_stop_as_a_divergence_not_an_env_error(tmp_path):
+    """Weights that overflow mid-episode make the policy's actions NaN, which the env refuses (ValueError): the
+    run must stop as diverged, naming the weights, with the last checkpoint kept, not fail with the env's error."""
+    cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", f"out={tmp_path}"]))
+    trainer = Trainer(cfg)
+
+    def overflowing_update(real, batch):
+        terms = real(batch)
+        if trainer.agent.grad_steps == 10:   # mid-episode (episodes end at steps 20, 40, 60, 80, ...)
+            with torch.no_grad():
+                trainer.agent.actor.mlp[0].weight.fill_(float("nan"))
+        return terms
+
+    _wrap_after_build(trainer, update=overflowing_update)
+    with pytest.raises(DivergenceError, match=r"non-finite weights \['actor\.mlp\.0\.weight'\] at step 7\d "):
+        trainer.run()
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
+    assert torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)["counters"]["step"] == 60
 
 
 def test_rerun_with_other_config_in_same_dir_is_refused(tmp_path):

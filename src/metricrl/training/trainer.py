@@ -554,6 +554,9 @@ class Trainer:
         w = self.window
         if w.groups and not w.finite():
             self._raise_diverged(f"non-finite loss terms {w.nonfinite_terms()}")
+        bad = self.agent.nonfinite_parameters()  # one sync per episode / log row; the env refuses NaN actions
+        if bad:
+            self._raise_diverged(f"non-finite weights {bad[:6]}{' ...' if len(bad) > 6 else ''}")
 
     def _raise_diverged(self, what: str) -> None:
         where = (f"the last checkpoint in {self.ckpt_dir} is from before the divergence"
@@ -666,6 +669,9 @@ class Trainer:
                     action = self.rng.uniform(-1.0, 1.0, size=(cfg.num_envs, self.env.action_dim)).astype(np.float32)
                 else:
                     action = self.agent.act(obs, sample=True)
+                    if not np.isfinite(action).all():  # weights overflowed under a finite loss: the env refuses NaN
+                        self._raise_if_diverged()  # names the weights
+                        self._raise_diverged("non-finite actions from the policy")
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
                 self.buffer.add(obs, action, reward, next_obs, first=first)
                 first = False
