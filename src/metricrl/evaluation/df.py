@@ -155,9 +155,10 @@ def _check_pixel_scale(encoder: Any, xs) -> None:
 
     if not isinstance(encoder, PixelEncoder):
         return
-    for x in xs:
-        t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
-        if t.is_floating_point() and t.numel() and float(t.detach().abs().max()) > 1.0:
+    for x in xs:  # the dtype first: uint8 observations (the usual case) are never copied or scanned
+        t = isinstance(x, torch.Tensor)
+        floating = x.is_floating_point() if t else np.issubdtype(x.dtype, np.floating)
+        if floating and (x.numel() if t else x.size) and float(abs(x).max()) > 1.0:
             raise ValueError("float pixels above 1 given to a metricrl pixel encoder, which reads floats as already "
                              "scaled to [0, 1]: pass the uint8 observations (it divides by 255 itself) or x / 255")
 
