@@ -119,3 +119,38 @@ def test_a_trainer_under_a_forking_wrapper_is_not_mistaken_for_an_orphan(tmp_pat
     rc = execute(cmd, out, die_with_parent=True)
     assert rc == 0, (out / "run.log").read_text()[-2000:]
     assert run_state(out) == "finished"
+
+
+def test_a_slurm_time_out_signal_reaches_the_trainer_and_it_still_checkpoints(tmp_path):
+    """At a time-out Slurm sends submitit's SIGUSR2 to every process of the job step, the trainer included. It
+    killed the trainer on the spot (its default action), before TrainJob.checkpoint() could SIGTERM it: the work
+    since its last checkpoint was lost and the requeued job resumed from there."""
+    pytest.importorskip("submitit")
+    import json
+    import os
+    import signal
+    import threading
+    import time
+
+    from metricrl.experiments.launch import TrainJob, build_command
+
+    f = tmp_path / "long.yaml"
+    f.write_text(LONG)
+    (run,) = load_sweep(str(f)).runs(tmp_path / "runs")
+    job = TrainJob(build_command(run), str(run.run_dir))
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("rc", job()))
+    t.start()
+    deadline = time.time() + 120
+    while not (run.run_dir / "train.csv").exists():
+        assert time.time() < deadline and t.is_alive(), "the trainer did not start"
+        time.sleep(0.2)
+    os.kill(job._proc.pid, signal.SIGUSR2)  # Slurm's step signal; submitit's handler then calls checkpoint()
+    time.sleep(1.0)
+    assert job._proc.poll() is None, f"the time-out signal killed the trainer (rc {job._proc.poll()})"
+    delayed = job.checkpoint()
+    t.join(60)
+    assert result["rc"] == 143 and delayed.function.cmd == job.cmd
+    s = json.loads((run.run_dir / "summary.json").read_text())
+    assert s["status"] == "preempted" and s["step"] > 0, s
+    assert (run.run_dir / "checkpoint" / "state.pt").is_file()

@@ -133,16 +133,22 @@ def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
 
 
 def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: float | None = None,
-            on_start=None, die_with_parent: bool = False) -> int:
-    """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out)."""
+            on_start=None, die_with_parent: bool = False, blocked: Sequence[int] = ()) -> int:
+    """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out).
+    ``blocked``: signals the trainer never receives (a blocked mask survives fork and exec)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "run.log", "ab") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} $ {shlex.join(map(str, cmd))}\n".encode())
         log.flush()
-        proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
-                                env=_env(threads, die_with_parent and execs_trainer(cmd)),
-                                start_new_session=True)
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if blocked else None
+        try:  # blocked here for the instant of the fork only: one arriving meanwhile is delivered just after
+            proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
+                                    env=_env(threads, die_with_parent and execs_trainer(cmd)),
+                                    start_new_session=True)
+        finally:
+            if mask is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         if on_start is not None:
             on_start(proc)
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -293,7 +299,12 @@ class TrainJob(_Checkpointable):
             self._proc = proc
         if why := taken(self.run_dir):  # a job may start hours after its submission
             return why
-        return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep)
+        # Slurm signals every process of the job step (cgroup) with submitit's time-out signal, the trainer too,
+        # which that signal (SIGUSR2) would kill before checkpoint() could SIGTERM it: the trainer blocks it.
+        # die_with_parent: a job process killed outright (submitit local's cancel) stops its trainer too.
+        usr = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), signal.SIGUSR2)
+        return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep, die_with_parent=True,
+                       blocked=(usr,))
 
     def checkpoint(self, *args: Any, **kwargs: Any):
         import submitit
