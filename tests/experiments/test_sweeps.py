@@ -155,6 +155,25 @@ def test_invalid_run_configs_fail_before_anything_is_launched(tmp_path, capsys):
     assert not (tmp_path / "runs").exists()
 
 
+def test_device_cuda_from_a_login_node_without_a_gpu_is_checked_where_the_runs_train(tmp_path, capsys, monkeypatch):
+    """`metricrl sweep ... launcher=slurm device=cuda slurm.gpus=1` is typed on a login node without a GPU: the
+    check for a CUDA device belongs to the GPU nodes. Launched here (local), it is this machine's check."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    f = tmp_path / "g.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac}\nseeds: [1]\n")
+    args = [str(f), f"root={tmp_path / 'runs'}", "dry_run=true", "device=cuda"]
+    for where in (["launcher=slurm"], ["launcher=ray", "ray.address=auto"]):
+        assert main_sweep([*args, *where]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    for here in ([], ["launcher=slurm", "slurm.cluster=local"], ["launcher=ray"]):
+        assert main_sweep([*args, *here]) == 2
+        assert "no CUDA device is available" in capsys.readouterr().err
+    assert main_sweep([*args[:-1], "device=cdua", "launcher=slurm"]) == 2  # a typo is still a typo
+    assert "device='cdua' is not valid" in capsys.readouterr().err
+
+
 def test_filter_matching_nothing_is_an_error(capsys):
     assert main_sweep(["ablation_ln", "dry_run=true", "filter=task=walker/rn"]) == 2
     err = capsys.readouterr().err

@@ -388,15 +388,18 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
 
 
 # ----------------------------------------------------------------------------- validation
-def validate_runs(runs: list[Run]) -> None:
+def validate_runs(runs: list[Run], here: bool = True) -> None:
     """Check every run's config as `metricrl train` would, before anything is launched: one check per distinct
-    configuration (seeds share one). Raises SweepError naming the failing runs and the problem."""
+    configuration (seeds share one). Raises SweepError naming the failing runs and the problem. ``here=False``:
+    the runs train on other machines (Slurm, a Ray cluster), so this one's lack of a GPU says nothing."""
     from metricrl.training import ConfigError, build_config, parse_overrides
 
     seen: dict[tuple, str | None] = {}
     bad: list[tuple[Run, str]] = []
     for r in runs:
         k = tuple(a for a in r.args() if not a.startswith("seed="))
+        if not here:
+            k = tuple("device=cpu" if a.startswith("device=cuda") else a for a in k)
         if k not in seen:
             try:
                 build_config(parse_overrides(list(k)))
@@ -593,12 +596,15 @@ def main_sweep(argv: list[str]) -> int:
             raise SweepError(f"timeout={settings['timeout']!r}: expected a number of seconds > 0")
         root = Path(settings.get("root", "runs")).expanduser()
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
-        if train_cmd is None:  # the default `metricrl train`: its config rules are known here
-            validate_runs(runs)
         launcher = settings.get("launcher", "local")
         if launcher not in launch_mod.LAUNCHERS:
             raise SweepError(f"launcher={launcher!r}; choose one of {', '.join(launch_mod.LAUNCHERS)}")
         sub = {k.split(".", 1)[1]: canon(v) for k, v in settings.items() if k.startswith(launcher + ".")}
+        if train_cmd is None:  # the default `metricrl train`: its config rules are known here
+            # device=cuda from a login node without a GPU is fine when the runs train on the cluster's nodes
+            here = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
+                    or (launcher == "slurm" and sub.get("cluster") in ("local", "debug")))
+            validate_runs(runs, here=here)
     except (SweepError, ValueError) as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
