@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import sys
@@ -156,21 +155,16 @@ Runs (or resumes, when out= already holds a checkpoint of the same config) one e
   agent=<preset>            method preset, see `metricrl presets`; agent.<field>=<v> overrides a field
   task=<domain/task>        see `metricrl tasks`
   obs=state|pixels   distraction=<setting>   seed=<n>   steps=<transitions>   out=<dir>
-Keys (default):"""
+Values are YAML scalars (8, 0.2, 1e-4, true, null, [1, 2]). Keys, defaults and meanings:"""
 
 
 def _config_table() -> str:
-    from metricrl.training.config import TrainConfig
+    """Every key, its default as typed on the command line (null, true, ...: pasteable) and what it means."""
+    from metricrl.training.config import describe_keys
 
-    lines = []
-    for f in dataclasses.fields(TrainConfig):
-        default = getattr(TrainConfig(), f.name)
-        if f.name == "distraction":
-            default = "gaussian with obs=state, video with obs=pixels"
-        else:
-            default = repr(default)
-        lines.append(f"  {f.name:<20} {default}")
-    return "\n".join(lines)
+    rows = describe_keys()
+    kw, vw = (max(len(r[i]) for r in rows) for i in (0, 1))
+    return "\n".join(f"  {k:<{kw}}  {v:<{vw}}  {m}".rstrip() for k, v, m in rows)
 
 
 def cmd_presets(args: list[str]) -> int:

@@ -47,6 +47,19 @@ def test_overrides_are_typed_and_win_over_presets():
     (["noise_std=-1"], "noise_std must be a finite number >= 0, got -1.0"),  # a sweep validates here only
     (["distraction=random_projection", "proj_std=0"], "proj_std must be a finite number > 0"),
     (["obs=pixels", "distraction=noise", "pixel_noise_std=-0.5"], "pixel_noise_std must be a finite number >= 0"),
+    # accepted once, then a traceback mid-run (the first evaluation / update / summary) or silently never true
+    (["df_max_anchors=0"], "df_max_anchors must be >= 1 or null"),
+    (["window=[1,b]"], r"window must be \[lo, hi\], two numbers"),
+    (["window=[a,b]"], r"window must be \[lo, hi\], two numbers"),
+    (["replay_ratio=.inf"], "replay_ratio must be a finite number"),
+    (["replay_ratio=.nan"], "replay_ratio must be a finite number"),
+    (["checkpoint_minutes=.nan"], "checkpoint_minutes must be >= 0"),
+    (["seed=-1"], "^seed must be >= 0, got -1"),  # was about projection_seed, a key nobody typed
+    (["eval_every=abc"], "eval_every must be an integer or null"),
+    # a close match regardless of case, and for agent.* fields too
+    (["obs=State"], "Did you mean state"),
+    (["agent=SAC"], "Did you mean sac"),
+    (["agent=dbc", "agent.lamda_M=1"], "agent.lamda_M: Did you mean lambda_M"),
 ])
 def test_bad_input_fails_with_a_message_naming_the_key(args, match):
     import torch
@@ -113,3 +126,27 @@ def test_cli_version():
 
     p = subprocess.run([sys.executable, "-m", "metricrl", "--version"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and p.stdout.startswith(f"metricrl {__version__} (torch ")
+
+
+def test_every_default_that_metricrl_config_prints_can_be_typed_back(capsys):
+    # the table printed Python reprs: `None` (eval_every=None failed: 'must be an integer'), `{'name': 'sac'}`
+    from metricrl.cli import main
+
+    assert main(["config"]) == 0
+    lines = [line.split() for line in capsys.readouterr().out.splitlines() if line.strip()]
+    from dataclasses import fields
+
+    from metricrl.training.config import TrainConfig
+
+    assert [w[0] for w in lines] == [f.name for f in fields(TrainConfig)]
+    default = cfg()
+    for key, value, *meaning in lines:
+        assert meaning, f"{key}: no meaning shown"
+        assert cfg(f"{key}={value}") == default, (key, value)
+
+
+def test_python_none_is_null_for_nullable_keys():
+    assert cfg("eval_every=None").eval_every is None and cfg("window=None").window is None
+    assert cfg("obs=pixels", "distraction=None").distraction == "video"
+    with pytest.raises(ConfigError, match="steps must be an integer, got 'None'"):
+        cfg("steps=None")

@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -89,8 +90,72 @@ class TrainConfig:
     wandb_project: str = "metricrl"
 
 
+#: one line per key for `metricrl config` / `metricrl train --help` (docs/training.md has the details)
+KEY_HELP = {
+    "agent": "method preset (`metricrl presets`); agent.<field>=<value> overrides one MethodSpec field",
+    "task": "domain/task (`metricrl tasks`)",
+    "obs": "state | pixels",
+    "distraction": "null: gaussian with obs=state, video with obs=pixels (docs/envs.md lists all)",
+    "noise_dim": "state: distracting noise dimensions m",
+    "noise_std": "state: std sigma of the noise dimensions",
+    "noise_mean": "state: mean mu of the noise dimensions",
+    "proj_std": "state: std of the random projection's entries (random_projection)",
+    "media_dir": "pixels: training clips / images; null: the offline default",
+    "media_eval_dir": "pixels: held-out clips / images of the OOD eval env; null: the offline default",
+    "num_frames": "pixels: frames per video bank",
+    "pixel_noise_std": "pixels: std of the per-pixel Gaussian noise (distraction=noise)",
+    "action_repeat": "null: the paper's per-task value (`metricrl tasks`)",
+    "render_quality": "pixels: fast (no MSAA / shadows / reflections) | standard (dm_control's render)",
+    "max_episode_steps": "agent steps per episode; null: 1000 control steps (for tests and demos)",
+    "seed": "run seed: training env i uses seed + i; eval envs, projection and media derive from it",
+    "steps": "budget: transitions summed over the parallel envs (frames = steps x action repeat)",
+    "num_envs": "parallel training envs",
+    "replay_capacity": "transitions kept (capped at steps)",
+    "batch_size": "transitions per gradient update",
+    "init_steps": "uniform random warm-up transitions",
+    "init_updates": "burst of gradient updates right after the warm-up",
+    "replay_ratio": "gradient updates per transition after the burst",
+    "eval_every": "transitions between evaluations; null: every 50 training episodes",
+    "eval_episodes": "deterministic eval episodes, one per parallel eval env",
+    "eval_at_start": "also evaluate the untrained agent at step 0",
+    "df": "compute the denoising factor at each evaluation",
+    "df_k": "positives and negatives per anchor of the DF",
+    "df_max_anchors": "DF on a random subset of this many anchors; null: every eval observation (the paper)",
+    "window": "[lo, hi] transitions averaged in summary.json; null: [1.95M, 2.05M], or the last 5 % of a shorter run",
+    "out": "run folder; null: runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash>",
+    "device": "auto | cpu | cuda | cuda:<i> (auto: CUDA when present)",
+    "threads": "torch threads; 0: at most 2",
+    "flush_denormal": "flush float32 denormals to zero (else CPU Adam slows ~8x after ~800 updates)",
+    "precision": "pixels: fp32 | bf16 (experimental bfloat16 pixel encoder)",
+    "checkpoint_minutes": "wall-clock minutes between checkpoints (0: every episode boundary), plus one at the end",
+    "log_every": "transitions between train.csv rows",
+    "quiet": "no progress bar, warnings only",
+    "progress": "show the progress bar (quiet=true hides it too)",
+    "tensorboard": "also write TensorBoard events to <out>/tb",
+    "wandb": "also log to Weights & Biases (offline unless WANDB_MODE says otherwise)",
+    "wandb_project": "the W&B project",
+}
+
+
+def cli_text(value: Any) -> str:
+    """A value as it is typed on the command line (`null`, `true`, `[1, 2]`), so a shown default can be pasted."""
+    if isinstance(value, dict) and "name" in value:  # the agent: its preset
+        return str(value["name"])
+    return yaml.safe_dump(value, default_flow_style=True, width=1 << 16).strip().removesuffix("...").strip()
+
+
+def describe_keys() -> list[tuple[str, str, str]]:
+    """(key, default as typed on the command line, meaning) of every TrainConfig key, in schema order."""
+    defaults = TrainConfig()
+    return [(f.name, cli_text(getattr(defaults, f.name)), KEY_HELP.get(f.name, "")) for f in fields(TrainConfig)]
+
+
 class ConfigError(ValueError):
     """A bad key or value in the run configuration."""
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def _field_names() -> list[str]:
@@ -98,8 +163,9 @@ def _field_names() -> list[str]:
 
 
 def _suggest(name: str, choices) -> str:
-    close = difflib.get_close_matches(name, list(choices), n=3)
-    return f" Did you mean {', '.join(close)}?" if close else ""
+    by_lower = {str(c).lower(): str(c) for c in choices}  # agent=SAC, obs=Pixels: a matter of case
+    close = difflib.get_close_matches(str(name).lower(), list(by_lower), n=3)
+    return f" Did you mean {', '.join(by_lower[c] for c in close)}?" if close else ""
 
 
 def _parse_value(text: str) -> Any:
@@ -131,10 +197,14 @@ def parse_overrides(args: list[str]) -> dict[str, Any]:
 def _coerce(name: str, value: Any) -> Any:
     default = getattr(TrainConfig(), name)
     ftype = {f.name: f.type for f in fields(TrainConfig)}[name]
+    nullable = "None" in str(ftype)
+    if value == "None" and nullable:  # Python's spelling of null, as a researcher types it
+        value = None
     if value is None:
-        if "None" in str(ftype):
+        if nullable:
             return None
         raise ConfigError(f"{name} may not be null (default {default!r})")
+    or_null = " or null" if nullable else ""
     if isinstance(default, bool) or ftype == "bool":
         if isinstance(value, bool):
             return value
@@ -143,15 +213,15 @@ def _coerce(name: str, value: Any) -> Any:
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
+            raise ConfigError(f"{name} must be an integer{or_null}, got {value!r}")
         return value
     if ftype.startswith("float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name} must be a number, got {value!r}")
+            raise ConfigError(f"{name} must be a number{or_null}, got {value!r}")
         return float(value)
     if ftype.startswith("list"):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name} must be a list like [lo,hi], got {value!r}")
+            raise ConfigError(f"{name} must be a list like [lo,hi]{or_null}, got {value!r}")
         return list(value)
     if ftype.startswith("str"):
         return str(value)
@@ -194,12 +264,15 @@ def resolve_agent_spec(cfg: TrainConfig):
     except (KeyError, ValueError) as e:
         from metricrl.agents import list_presets
 
-        raise ConfigError(f"agent={name!r}:{_suggest(name, list_presets())} {e}") from None
+        hint = "" if "did you mean" in str(e).lower() else _suggest(name, list_presets())  # say it once
+        raise ConfigError(f"agent={name!r}:{hint} {e}") from None
     if agent:
+        known = [f.name for f in fields(spec)]
+        hint = "".join(_suggest(k, known) for k in agent if k not in known)  # agent.lamda_M: did you mean ...
         try:
             spec = spec.replace(**agent)
         except (TypeError, ValueError) as e:
-            raise ConfigError(f"agent.{', agent.'.join(agent)}: {e}") from None
+            raise ConfigError(f"agent.{', agent.'.join(agent)}:{hint} {e}") from None
     return spec
 
 
@@ -208,7 +281,8 @@ def validate(cfg: TrainConfig) -> None:
     from metricrl.envs import get_task
 
     if cfg.obs not in OBS_TYPES:
-        raise ConfigError(f"obs={cfg.obs!r} is not valid; choose one of {', '.join(OBS_TYPES)}")
+        raise ConfigError(f"obs={cfg.obs!r} is not valid; choose one of {', '.join(OBS_TYPES)}."
+                          f"{_suggest(cfg.obs, OBS_TYPES)}")
     if cfg.device not in DEVICES and not cfg.device.startswith("cuda:"):
         raise ConfigError(f"device={cfg.device!r} is not valid; choose one of {', '.join(DEVICES)}")
     if cfg.precision not in PRECISIONS:
@@ -231,13 +305,15 @@ def validate(cfg: TrainConfig) -> None:
     for key in positive:
         if getattr(cfg, key) <= 0:
             raise ConfigError(f"{key} must be positive, got {getattr(cfg, key)}")
-    for key in ("init_steps", "init_updates", "threads", "noise_dim"):
+    for key in ("init_steps", "init_updates", "threads", "noise_dim", "seed"):
         if getattr(cfg, key) < 0:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
-    if cfg.replay_ratio < 0:
-        raise ConfigError(f"replay_ratio must be >= 0, got {cfg.replay_ratio}")
-    if cfg.checkpoint_minutes < 0:
+    if not (math.isfinite(cfg.replay_ratio) and cfg.replay_ratio >= 0):  # inf / nan failed at the first update
+        raise ConfigError(f"replay_ratio must be a finite number >= 0, got {cfg.replay_ratio}")
+    if not cfg.checkpoint_minutes >= 0:  # nan (never a checkpoint) too; inf: only the final one
         raise ConfigError(f"checkpoint_minutes must be >= 0 (0: at every episode boundary), got {cfg.checkpoint_minutes}")
+    if cfg.df_max_anchors is not None and cfg.df_max_anchors < 1:  # else the first evaluation fails, mid-run
+        raise ConfigError(f"df_max_anchors must be >= 1 or null (null: every eval observation), got {cfg.df_max_anchors}")
     if cfg.max_episode_steps is not None and cfg.max_episode_steps <= 0:
         raise ConfigError(f"max_episode_steps must be positive or null, got {cfg.max_episode_steps}")
     if cfg.out is not None and Path(str(cfg.out)).expanduser().is_file():
@@ -250,8 +326,9 @@ def validate(cfg: TrainConfig) -> None:
                           "so that the first update has a full batch")
     if cfg.eval_every is not None and cfg.eval_every <= 0:
         raise ConfigError(f"eval_every must be positive or null, got {cfg.eval_every}")
-    if cfg.window is not None and (len(cfg.window) != 2 or cfg.window[0] > cfg.window[1]):
-        raise ConfigError(f"window must be [lo, hi] with lo <= hi, got {cfg.window}")
+    if cfg.window is not None and (len(cfg.window) != 2 or not all(_is_number(x) for x in cfg.window)
+                                   or cfg.window[0] > cfg.window[1]):
+        raise ConfigError(f"window must be [lo, hi], two numbers (transitions) with lo <= hi, got {cfg.window}")
     if cfg.action_repeat is not None and cfg.action_repeat <= 0:
         raise ConfigError(f"action_repeat must be positive, got {cfg.action_repeat}")
     from metricrl.envs.dmc import resolve_settings
