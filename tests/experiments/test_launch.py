@@ -379,3 +379,24 @@ def test_only_a_directly_executed_trainer_is_told_to_die_with_its_launcher():
     assert not execs_trainer(["timeout", "3600", *DEFAULT_TRAIN_CMD])
     assert not execs_trainer(["uv", "run", "metricrl", "train"])
     assert not execs_trainer(TRAIN_CMD)
+
+
+def test_a_diverged_run_is_not_relaunched_unless_asked(tiny, capsys):
+    # resumed from its last checkpoint with the same seed and config, a diverged run diverges again: a rerun of
+    # the sweep must not spend a run's compute on it each time, but say so (and retry_diverged=true retries)
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    path = runs[0].run_dir / "summary.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "status": "diverged"}))
+    assert pending_runs(runs) == [] and [r.run_dir for r in pending_runs(runs, retry_diverged=True)] == [
+        runs[0].run_dir]
+    capsys.readouterr()
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False)
+    assert (s["launched"], s["skipped"], s["diverged"], s["not_launched"]) == (0, 1, 1, 0)
+    assert s["diverged_runs"] == [str(runs[0].run_dir)]
+    assert "1 diverged before and not launched again" in capsys.readouterr().out
+    s = launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=2, timeout=60, progress=False,
+                     retry_diverged=True)
+    assert (s["launched"], s["done"], s["diverged"]) == (1, 1, 0)
+    assert json.loads(path.read_text())["status"] == "finished"

@@ -99,11 +99,13 @@ def run_status(runs: Sequence[Run]) -> list[tuple[Run, str, bool]]:
 
 
 def pending_runs(runs: Sequence[Run], max_runs: int | None = None,
-                 status: list[tuple[Run, str, bool]] | None = None) -> list[Run]:
+                 status: list[tuple[Run, str, bool]] | None = None, retry_diverged: bool = False) -> list[Run]:
     """Runs that still need work and are not busy in another process, in sweep order, at most ``max_runs``
-    (``status``: a :func:`run_status` of ``runs`` already taken)."""
+    (``status``: a :func:`run_status` of ``runs`` already taken). Diverged runs only with ``retry_diverged``:
+    resumed from their last checkpoint with the same seed and config they would diverge again."""
+    done = {"finished"} if retry_diverged else {"finished", "diverged"}
     todo = [r for r, state, busy in (status if status is not None else run_status(runs))
-            if state != "finished" and not busy]
+            if state not in done and not busy]
     return todo[:max_runs] if max_runs is not None else todo
 
 
@@ -544,16 +546,18 @@ def launch(runs: Sequence[Run], launcher: str = "local", **kw: Any) -> list[Outc
 def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", launcher: str = "local",
                  train_cmd: Sequence[str] | None = None, threads: int = 1, jobs: int | str = "auto",
                  timeout: float | None = None, max_runs: int | None = None, progress: bool = True,
-                 options: dict | None = None, out=None) -> dict:
-    """Skip finished runs, launch the rest, print and write ``<root>/<sweep>/sweep_summary.json``."""
+                 options: dict | None = None, out=None, retry_diverged: bool = False) -> dict:
+    """Skip finished (and, unless ``retry_diverged``, diverged) runs, launch the rest, print and write
+    ``<root>/<sweep>/sweep_summary.json``."""
     out = out or sys.stdout
     root = Path(root)
     t0 = time.time()
     status = run_status(runs)
-    todo = pending_runs(runs, max_runs, status)
+    todo = pending_runs(runs, max_runs, status, retry_diverged)
     skipped = [r.run_dir for r, state, _ in status if state == "finished"]
+    diverged = [] if retry_diverged else [r.run_dir for r, state, b in status if state == "diverged" and not b]
     busy = [r.run_dir for r, _, b in status if b]
-    held = len(runs) - len(skipped) - len(busy) - len(todo)
+    held = len(runs) - len(skipped) - len(diverged) - len(busy) - len(todo)
     kw: dict[str, Any] = dict(train_cmd=train_cmd, threads=threads, jobs=jobs, timeout=timeout,
                               progress=progress, options=options)
     if launcher == "slurm":
@@ -570,6 +574,7 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
         "launched": len(todo), "done": len(done), "failed": len(failed),
         "resumed": sum(o.resumed and not o.taken for o in outcomes), "skipped": len(skipped), "busy": len(busy),
         "busy_runs": [str(d) for d in busy], "not_launched": held,
+        "diverged": len(diverged), "diverged_runs": [str(d) for d in diverged],
         "submitted": len(submitted), "wall_time_s": round(time.time() - t0, 2),
         "failed_runs": [{"run_dir": o.run_dir, "rc": o.rc, "status": o.status,
                          "log": str(Path(o.run_dir) / "run.log")} for o in failed],
@@ -587,6 +592,14 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
           + (f", {len(busy)} busy (a trainer is running in them; not launched again)" if busy else ""), file=out)
     for f in summary["failed_runs"]:
         print(f"  FAILED rc={f['rc']} status={f['status']}: {f['log']}", file=out)
+    if diverged:
+        print(f"  {len(diverged)} diverged before and not launched again (resumed from its last checkpoint with the "
+              "same seed and config it would diverge again; change the config, e.g. a learning rate, or pass "
+              "retry_diverged=true):", file=out)
+        for d in diverged[:10]:
+            print(f"    {d}/run.log", file=out)
+        if len(diverged) > 10:
+            print(f"    ... ({len(diverged) - 10} more in {path})", file=out)
     print(f"  logs: <run_dir>/run.log; summary: {path}", file=out)
     return summary
 

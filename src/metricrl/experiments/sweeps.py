@@ -86,7 +86,7 @@ _UNLABELLED = frozenset({"media_dir", "media_eval_dir"})
 #: keys of ``metricrl sweep`` itself; everything else on its command line is a run override.
 SWEEP_SETTINGS = frozenset({
     "launcher", "root", "dry_run", "filter", "max_runs", "jobs", "threads", "train_cmd", "seeds",
-    "timeout", "progress",
+    "timeout", "progress", "retry_diverged",
 })
 
 
@@ -511,7 +511,8 @@ def list_sweeps(out=None) -> None:
 
 USAGE = """usage: metricrl sweep <name|file.yaml> [key=value ...] [launcher=local|slurm|ray] [root=DIR]
                       [dry_run=true] [filter=EXPR] [max_runs=N] [seeds=1-12] [jobs=auto|N]
-                      [threads=N] [timeout=SECONDS] [train_cmd="..."] [slurm.*=...] [ray.*=...]
+                      [threads=N] [timeout=SECONDS] [train_cmd="..."] [retry_diverged=false]
+                      [slurm.*=...] [ray.*=...]
        metricrl sweep --list
 Any key=value that is not a sweep setting is applied to every run (e.g. steps=500000 device=cuda).
 filter: comma-separated key=glob terms (all must hold), '|' for alternatives, != to exclude,
@@ -587,6 +588,7 @@ def main_sweep(argv: list[str]) -> int:
         dry_run = _bool_setting(settings, "dry_run", False)
         progress = _bool_setting(settings, "progress", True)
         max_runs = _int_setting(settings, "max_runs", 0)
+        retry_diverged = _bool_setting(settings, "retry_diverged", False)
         threads = _int_setting(settings, "threads", 1) or 1
         jobs = settings.get("jobs", "auto")
         if str(jobs) != "auto":
@@ -613,11 +615,11 @@ def main_sweep(argv: list[str]) -> int:
         from collections import Counter
 
         status = launch_mod.run_status(runs)
-        pending = launch_mod.pending_runs(runs, max_runs, status)
+        pending = launch_mod.pending_runs(runs, max_runs, status, retry_diverged)
         pend = {r.run_dir for r in pending}
         for r, state, busy in status:
-            mark = "launch" if r.run_dir in pend else ("skip" if state == "finished" else
-                                                       "busy" if busy else "hold")
+            mark = "launch" if r.run_dir in pend else ("skip" if state in ("finished", "diverged") and not busy
+                                                       else "busy" if busy else "hold")
             print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
         states = Counter(state for _, state, _ in status)
         n_fin = states.get("finished", 0)
@@ -629,7 +631,8 @@ def main_sweep(argv: list[str]) -> int:
         with _signals_as_ctrl_c():
             summary = launch_mod.launch_sweep(
                 runs, sweep=sweep.name, root=root, launcher=launcher, train_cmd=train_cmd, threads=threads,
-                jobs=jobs, timeout=timeout, max_runs=max_runs, progress=progress, options=sub)
+                jobs=jobs, timeout=timeout, max_runs=max_runs, progress=progress, options=sub,
+                retry_diverged=retry_diverged)
     except launch_mod.LaunchError as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
