@@ -862,3 +862,30 @@ def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when, extra, sig_s
 
     assert key("eval.csv", out) == key("eval.csv", ref)
     assert key("train.csv", out) == key("train.csv", ref)
+
+
+def test_log_lines_during_the_progress_bar_start_their_own_line(tmp_path, capsys):
+    # they were written at the cursor, glued to the bar: "...| 40/80 [00:01, ...][12:51:45 INFO] checkpoint at ..."
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)  # what the command line sets up (logging.basicConfig)
+    handler.setFormatter(logging.Formatter("[%(levelname)s] %(message)s"))
+    root, mlog = logging.getLogger(), logging.getLogger("metricrl")
+    old_level = mlog.level
+    root.addHandler(handler)
+    mlog.setLevel(logging.INFO)
+    try:
+        _run(tmp_path, "agent=sac", "task=cartpole/balance", "quiet=false", "progress=true")
+    finally:
+        root.removeHandler(handler)
+        mlog.setLevel(old_level)
+    err = capsys.readouterr().err
+    pieces = [p for line in err.split("\n") for p in line.split("\r")]
+    logged = [p for p in pieces if "[INFO]" in p]
+    assert any("checkpoint at step 40" in p for p in logged)  # checkpoint_minutes=0: one at each boundary
+    assert any(p.startswith("sac cartpole/balance:") for p in pieces)  # the bar was drawn
+    assert all(p.startswith("[INFO]") for p in logged), [p for p in logged if not p.startswith("[INFO]")]
+    # and the stopped run names its signal: "stopped by signal 2" meant nothing to a user
+    from metricrl.training.trainer import _signal_name
+
+    assert _signal_name(signal.SIGINT) == "SIGINT (Ctrl-C)" and _signal_name(signal.SIGTERM) == "SIGTERM"

@@ -8,6 +8,7 @@ episode boundaries, where every parallel env truncates together.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import logging
@@ -457,7 +458,7 @@ class Trainer:
             log.warning("SIGHUP (terminal closed): checkpointing at the end of this episode; rerun the same "
                         "command to resume (run under nohup, tmux or screen to keep training instead)")
         else:
-            log.warning("signal %d: checkpointing at the end of this episode", signum)
+            log.warning("%s: checkpointing at the end of this episode", _signal_name(signum))
         self._signal = signum
 
     def _install_signals(self):
@@ -547,8 +548,8 @@ class Trainer:
         """Checkpoint (owing ``deferred_updates``), ``status: preempted``, and stop with :class:`Preempted`."""
         self.save_checkpoint()
         self._write_summary("preempted")
-        raise Preempted(f"stopped by signal {self._signal} at step {self.counters.step}; rerun the same command "
-                        "to resume")
+        raise Preempted(f"stopped by {_signal_name(self._signal)} at step {self.counters.step}; rerun the same "
+                        "command to resume")
 
     def _raise_if_diverged(self) -> None:
         w = self.window
@@ -652,6 +653,11 @@ class Trainer:
         bar = self._bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step",
                                dynamic_ncols=True, disable=cfg.quiet or not cfg.progress,
                                desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
+        redirect = contextlib.ExitStack()
+        if not bar.disable:  # log lines (checkpoints, Ctrl-C, warnings) above the bar, not glued to its line
+            from tqdm.contrib.logging import logging_redirect_tqdm
+
+            redirect.enter_context(logging_redirect_tqdm())
         c = self.counters
         try:
             if c.step == 0 and cfg.eval_at_start and c.eval_rows == 0:
@@ -748,6 +754,7 @@ class Trainer:
             raise
         finally:
             bar.close()
+            redirect.close()
             self._restore_signals()
             self.sinks.close()
             for env in (self.env, self.eval_id, self.eval_ood):
@@ -783,6 +790,15 @@ class Trainer:
         tmp = self.run_dir / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2))
         os.replace(tmp, self.run_dir / "summary.json")
+
+
+def _signal_name(signum: int) -> str:
+    """'SIGINT (Ctrl-C)', 'SIGTERM', ...: what a user recognises, rather than 'signal 2'."""
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+    return {"SIGINT": "SIGINT (Ctrl-C)", "SIGHUP": "SIGHUP (terminal closed)"}.get(name, name)
 
 
 def train(cfg: TrainConfig) -> Path:
