@@ -197,7 +197,7 @@ DEMO_USAGE = """usage: metricrl demo [key=value ...]
 The README's main job: SAC and SimSR on cartpole/balance (state, 32 Gaussian noise dims, sigma 1), three seeds
 each, 20,000 transitions, then `metricrl report` into <out>/report (learning curves of return and DF, a markdown
 table). Rerun to resume. Keys: task, steps, seeds (1,2,3), agents (sac,simsr), out (demo_out); any other
-key=value goes to every run (see `metricrl train --help`)."""
+key=value goes to every run (see `metricrl train --help`), except agent= and seed= (use agents= / seeds=)."""
 
 ENVDEMO_USAGE = """usage: metricrl envdemo [out_dir] [task=<domain/task>] [seed=<n>] [<env setting>=<value> ...]
 

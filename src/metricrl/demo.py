@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 DEFAULTS = dict(task="cartpole/balance", steps=20_000, seeds="1,2,3", agents="sac,simsr", out="demo_out")
+PER_RUN = {"agent": "agents", "seed": "seeds"}  # train keys the demo sets for each run from its own lists
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
         key, _, value = arg.partition("=")
         if key in opts:
             opts[key] = value
+        elif key in PER_RUN:  # it would override every run's own: runs/sac/seed_1 training dbc, or seed 1 thrice
+            print(f"metricrl demo: {key}= is set per run by the demo; pass {PER_RUN[key]}= (a comma-separated "
+                  "list) instead", file=sys.stderr)
+            return 2
         else:
             extra.append(arg)
     out = Path(opts["out"])
@@ -40,8 +45,10 @@ def main(argv: list[str] | None = None) -> int:
             except ConfigError as e:
                 print(f"metricrl demo: {e}", file=sys.stderr)
                 return 2
-            print(f"[demo] training {agent} seed {seed} on {opts['task']} (gaussian m=32, sigma=1), "
-                  f"{opts['steps']} transitions -> {run_dir}", flush=True)
+            setting = (f"gaussian m={cfg.noise_dim}, sigma={cfg.noise_std:g}" if cfg.distraction == "gaussian"
+                       else cfg.distraction)  # what the runs get, overrides included
+            print(f"[demo] training {agent} seed {seed} on {cfg.task} ({cfg.obs}, {setting}), "
+                  f"{cfg.steps} transitions -> {run_dir}", flush=True)
             t = time.time()
             try:
                 train(cfg)

@@ -26,3 +26,23 @@ def test_demo_ctrl_c_stops_with_a_checkpoint_and_a_rerun_finishes(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
     assert (out / "report" / "report.md").is_file()
+
+
+def test_demo_says_what_it_trains_and_refuses_keys_it_sets_per_run(tmp_path, monkeypatch, capsys):
+    # the line said "gaussian m=32, sigma=1" whatever was passed; agent=dbc made every run (runs/sac/... too)
+    # a DBC run, seed=5 made seed_1..3 one run three times
+    import metricrl.experiments.report as report
+    import metricrl.training.trainer as trainer
+    from metricrl.demo import main
+
+    trained = []
+    monkeypatch.setattr(trainer, "train", lambda cfg: trained.append(cfg) or cfg.out)
+    monkeypatch.setattr(report, "main_report", lambda args: 0)
+    assert main([f"out={tmp_path}", "agents=sac", "seeds=4", "steps=1000", "noise_std=8", "noise_dim=2"]) == 0
+    out = capsys.readouterr().out
+    assert [(c.agent["name"], c.seed, c.noise_std, c.noise_dim) for c in trained] == [("sac", 4, 8.0, 2)]
+    assert "(state, gaussian m=2, sigma=8), 1000 transitions" in out
+    for key, instead in (("agent=dbc", "agents="), ("seed=5", "seeds=")):
+        assert main([f"out={tmp_path}", key]) == 2
+        assert f"pass {instead}" in capsys.readouterr().err
+    assert len(trained) == 1
