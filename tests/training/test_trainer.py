@@ -889,3 +889,14 @@ def test_log_lines_during_the_progress_bar_start_their_own_line(tmp_path, capsys
     from metricrl.training.trainer import _signal_name
 
     assert _signal_name(signal.SIGINT) == "SIGINT (Ctrl-C)" and _signal_name(signal.SIGTERM) == "SIGTERM"
+
+
+def test_eval_every_off_the_episode_grid_says_how_evaluations_fall(tmp_path, caplog):
+    # 2 envs x 10 steps = 20 transitions per episode; eval_every=30: the first boundary at or after 30, 60, ...
+    # (the warning said "rounded up", which read as one evaluation every 40)
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="metricrl"):
+        run = _run(tmp_path, "agent=sac", "task=cartpole/balance", "steps=120", "eval_every=30")
+    assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [40, 60, 100, 120]
+    assert "the gaps between them vary; pass a multiple of 20" in caplog.text

@@ -273,9 +273,10 @@ class Trainer:
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
         per_episode = cfg.num_envs * self.episode_len
         if self.eval_every % per_episode:
-            log.warning("evaluations happen at episode boundaries (every %d transitions with %d envs); "
-                        "eval_every=%d is rounded up to the next boundary", per_episode, cfg.num_envs,
-                        self.eval_every)
+            log.warning("evaluations happen at episode boundaries (every %d transitions with %d envs): each one at "
+                        "the first boundary at or after a multiple of eval_every=%d, so the gaps between them vary; "
+                        "pass a multiple of %d for evenly spaced evaluations", per_episode, cfg.num_envs,
+                        self.eval_every, per_episode)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                 action_repeat=self.action_repeat, device=str(self.device), precision=cfg.precision)
         if cfg.precision == "bf16":
