@@ -900,3 +900,21 @@ def test_eval_every_off_the_episode_grid_says_how_evaluations_fall(tmp_path, cap
         run = _run(tmp_path, "agent=sac", "task=cartpole/balance", "steps=120", "eval_every=30")
     assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [40, 60, 100, 120]
     assert "the gaps between them vary; pass a multiple of 20" in caplog.text
+
+
+def test_rerun_compares_behaviour_not_preset_prose_and_names_another_preset_once(tmp_path):
+    from metricrl.training import ConfigError
+
+    def trainer(*args):
+        return Trainer(build_config(parse_overrides([*TINY, "task=cartpole/balance", f"out={tmp_path}", *args])))
+
+    trainer("agent=sac")  # writes config.yaml
+    path = tmp_path / "config.yaml"
+    d = yaml.safe_load(path.read_text())
+    d["agent"]["description"] = "SAC, as an older metricrl described it"  # a newer version reworded the preset
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    trainer("agent=sac")  # was refused: "a different configuration (agent.description: ...)"
+    with pytest.raises(ConfigError) as e:
+        trainer("agent=dbc", "seed=2")
+    msg = str(e.value)
+    assert "(agent: 'sac' -> 'dbc'; seed: 1 -> 2)" in msg  # not a dozen agent.<field> lines before the seed

@@ -439,6 +439,8 @@ def config_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
     for key in sorted(set(old) | set(new), key=lambda k: (k != "name", k)):  # the preset's name first
         if not prefix and key in RUNTIME_KEYS:
             continue
+        if prefix == "agent." and key == "description":  # prose, not behaviour: an edited one must not block a resume
+            continue
         a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             diffs += config_differences(a, b, f"{prefix}{key}.")

@@ -221,6 +221,9 @@ class Trainer:
         self._new_config = not cfg_path.exists()  # removed again if the start-up fails (see _run)
         if cfg_path.exists():
             diffs = config_differences(load_run_config(cfg_path), self.config_dict)
+            if any(d.startswith("agent.name:") for d in diffs):  # another preset: its name, not its ten fields
+                diffs = [d.replace("agent.name:", "agent:", 1) for d in diffs
+                         if d.startswith("agent.name:") or not d.startswith("agent.")]
             if diffs:
                 raise ConfigError(
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
