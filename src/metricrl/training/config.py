@@ -121,7 +121,7 @@ KEY_HELP = {
     "df": "compute the denoising factor at each evaluation",
     "df_k": "positives and negatives per anchor of the DF",
     "df_max_anchors": "DF on a random subset of this many anchors; null: every eval observation",
-    "window": "[lo, hi] steps averaged in summary.json; null: [1.95M, 2.05M] or a short run's last 5 %",
+    "window": "summary.json averages the evals in [lo, hi]; null: [1.95M, 2.05M], a short run's last 5 %",
     "out": "run folder; null: runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash>",
     "device": "auto | cpu | cuda | cuda:<i> (auto: CUDA when present)",
     "threads": "torch threads; 0: at most 2",
