@@ -127,7 +127,15 @@ def cmd_evaluate(args: list[str]) -> int:
         if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
             raise ConfigError(f"eval_seed must be a non-negative integer, got {eval_seed!r}")
         out = ov.pop("json", None)
-        out = None if out is None else Path(str(out)).expanduser()
+        out = None if out is None else os.path.expanduser(str(out))  # a str: a trailing / means a folder
+        if out is not None:  # before the (minutes of) evaluation: a destination that cannot be written
+            where = Path(out) if out.endswith(("/", os.sep)) or Path(out).is_dir() else Path(out).parent
+            try:
+                where.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise ConfigError(f"json={out}: cannot create the folder {where} ({e.strerror})") from None
+            if not os.access(where, os.W_OK):
+                raise ConfigError(f"json={out}: the folder {where} is not writable; pass another json= path")
         _setup_logging(bool(ov.get("quiet", True)))
         ov.pop("quiet", None)
         row = evaluate_run(run_dir, ov, eval_seed)
@@ -137,7 +145,14 @@ def cmd_evaluate(args: list[str]) -> int:
     except KeyboardInterrupt:
         print("metricrl evaluate: interrupted; nothing was written", file=sys.stderr)
         return 130
-    path = write_result(run_dir, row, out)
+    try:
+        path = write_result(run_dir, row, out)
+    except OSError as e:  # the figures are not lost: printed as JSON instead
+        import json
+
+        print(f"metricrl evaluate: could not write the result ({e}); here it is:", file=sys.stderr)
+        print(json.dumps(row, indent=2))
+        return 1
     changed = ", ".join(f"{k}={v}" for k, v in row["changed"].items()) or "the run's own settings"
     print(f"{run_dir} at step {row['step']} ({changed}; eval_seed={row['eval_seed']}, {row['eval_seconds']:.1f} s)")
     for tag in ("id", "ood"):

@@ -255,3 +255,24 @@ def test_json_into_an_existing_folder_gets_the_default_name(run_dir, tmp_path):
     assert out == tmp_path / "step80-noise_std=2.0-seed3.json" and json.loads(out.read_text()) == row
     assert not (tmp_path.parent / f"{tmp_path.name}.tmp").exists() and [p.name for p in tmp_path.iterdir()] == [out.name]
     assert write_result(run_dir, row, tmp_path / "new" / "x.json") == tmp_path / "new" / "x.json"
+
+
+def test_cli_json_destinations(run_dir, tmp_path, monkeypatch, capsys):
+    from metricrl import cli
+    from metricrl.training import evaluate_run as E
+
+    calls = []
+    row = {"step": 80, "changed": {}, "eval_seed": 0, "return_id": 1.5, "eval_seconds": 0.1}
+    monkeypatch.setattr(E, "evaluate_run", lambda *a, **k: calls.append(a) or dict(row))
+    # json=newdir/ (trailing slash): a folder holding the default name, not a file called newdir
+    assert cli.main(["evaluate", str(run_dir), f"json={tmp_path / 'newdir'}/"]) == 0
+    assert json.loads((tmp_path / "newdir" / "step80.json").read_text()) == row
+    # a destination that cannot be written is refused before the evaluation runs
+    (tmp_path / "afile").write_text("x")
+    assert cli.main(["evaluate", str(run_dir), f"json={tmp_path / 'afile' / 'r.json'}"]) == 2
+    assert "cannot create the folder" in capsys.readouterr().err and len(calls) == 1
+    # a write that fails after the evaluation prints the figures instead of losing them in a traceback
+    monkeypatch.setattr(E, "write_result", lambda *a, **k: (_ for _ in ()).throw(OSError(28, "No space left")))
+    assert cli.main(["evaluate", str(run_dir), f"json={tmp_path / 'r.json'}"]) == 1
+    cap = capsys.readouterr()
+    assert "could not write the result" in cap.err and json.loads(cap.out) == row
