@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from metricrl.training import ConfigError, build_config, parse_overrides
 from metricrl.training.evaluate_run import evaluate_run, load_agent, run_status, write_result
@@ -191,20 +192,44 @@ def test_pixel_run_with_held_out_media_reproduces_id_and_ood_returns(pixel_run, 
 
 
 def test_relative_media_folders_of_a_run_evaluated_from_elsewhere(pixel_run, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # media/train is not found from here: say why and how
-    with pytest.raises(ConfigError, match=r"relative path media_dir=media/train, media_eval_dir=media/eval, read "
-                                          r"from the current folder .*pass media_dir=<absolute path>"):
-        evaluate_run(pixel_run / "run")
-    # the absolute folders then stand in for the run's (they used to fail: the run's own settings were still
-    # validated from here)
+    # config.yaml keeps media/train as typed; resolved.yaml records the folders the run trained on, so an
+    # evaluation from any working folder reads those (it failed: media/train is not found from here)
+    monkeypatch.chdir(tmp_path)
     last = list(csv.DictReader(open(pixel_run / "run" / "eval.csv")))[-1]
-    media = {"media_dir": str(pixel_run / "media" / "train"), "media_eval_dir": str(pixel_run / "media" / "eval")}
-    row = evaluate_run(pixel_run / "run", media)
-    assert row["changed"] == media  # the relative path resolves to another folder from here
+    row = evaluate_run(pixel_run / "run")
+    assert row["changed"] == {}
     for key in ("return_id", "return_ood", "df_id", "df_ood"):
         assert row[key] == pytest.approx(float(last[key]), rel=1e-9), key
-    monkeypatch.chdir(pixel_run)  # from the run's own folder they name the same folders: no change
-    assert evaluate_run("run", media)["changed"] == {}
+    media = {"media_dir": str(pixel_run / "media" / "train"), "media_eval_dir": str(pixel_run / "media" / "eval")}
+    assert evaluate_run(pixel_run / "run", media)["changed"] == {}  # the same folders, spelled absolutely
+    # a run from before resolved.yaml recorded them: the error says why and how
+    old = tmp_path / "old"
+    shutil.copytree(pixel_run / "run", old)
+    resolved = yaml.safe_load((old / "resolved.yaml").read_text())
+    (old / "resolved.yaml").write_text(yaml.safe_dump({k: v for k, v in resolved.items() if "media" not in k}))
+    with pytest.raises(ConfigError, match=r"relative path media_dir=media/train, media_eval_dir=media/eval, read "
+                                          r"from the current folder .*pass media_dir=<absolute path>"):
+        evaluate_run(old)
+    row = evaluate_run(old, media)  # the absolute folders stand in for the run's relative ones
+    assert row["changed"] == media  # (from here the relative path names another folder)
+    assert row["return_ood"] == pytest.approx(float(last["return_ood"]), rel=1e-9)
+
+
+def test_a_resume_from_another_folder_does_not_train_on_other_clips(pixel_run, tmp_path, monkeypatch):
+    # the same command (relative media folders) from another working folder that has its own media/train:
+    # refused before anything is built, instead of resuming on other clips
+    run = tmp_path / "run"
+    shutil.copytree(pixel_run / "run", run)
+    _clips(tmp_path / "media" / "train", 2, 5)
+    _clips(tmp_path / "media" / "eval", 2, 6)
+    monkeypatch.chdir(tmp_path)
+    args = [a for a in TINY if not a.startswith(("obs=", "distraction=", "task="))]
+    cfg = build_config(parse_overrides([*args, "agent=sac", "task=cartpole/balance", "obs=pixels",
+                                        "distraction=video_gray", "num_frames=16", "media_dir=media/train",
+                                        "media_eval_dir=media/eval", f"out={run}"]))
+    with pytest.raises(ConfigError, match=rf"media_dir=media/train is {tmp_path}/media/train from this folder .* "
+                                          rf"trained on {pixel_run}/media/train; rerun the command from the folder"):
+        train(cfg)
 
 
 def test_settings_of_the_other_observation_type_are_refused(run_dir, pixel_run):

@@ -422,6 +422,15 @@ def load_run_config(path: Path) -> dict:
     return d
 
 
+MEDIA_KEYS = ("media_dir", "media_eval_dir")
+
+
+def media_abspaths(cfg: TrainConfig) -> dict[str, str]:
+    """The media folders as absolute paths (recorded in resolved.yaml: config.yaml keeps them as typed, and a
+    relative one names another folder when a resume or an evaluation runs from elsewhere)."""
+    return {k: os.path.abspath(os.path.expanduser(str(getattr(cfg, k)))) for k in MEDIA_KEYS if getattr(cfg, k)}
+
+
 def default_out(cfg: TrainConfig) -> str:
     """runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash of the other settings>."""
     d = dataclasses.asdict(cfg)

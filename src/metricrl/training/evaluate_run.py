@@ -12,6 +12,7 @@ import dataclasses
 import difflib
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +110,21 @@ def _warn_unfinished(run_dir: Path, status: str | None, step: int, budget: int) 
         log.warning("%s %s: evaluating the checkpoint at step %d of %d", run_dir, what, step, budget)
 
 
+def _saved_config(run_dir: Path) -> dict:
+    """config.yaml less ``out``, its relative media folders replaced by the absolute ones the trainer recorded in
+    resolved.yaml (so that an evaluation from any working folder reads the clips the run trained on)."""
+    saved = load_run_config(run_dir / "config.yaml")
+    saved.pop("out", None)
+    try:
+        trained = load_run_config(run_dir / "resolved.yaml")
+    except ConfigError:
+        return saved
+    for k in ("media_dir", "media_eval_dir"):
+        if saved.get(k) and not os.path.isabs(os.path.expanduser(str(saved[k]))) and trained.get(k):
+            saved[k] = trained[k]
+    return saved
+
+
 def run_config(run_dir: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """The validated TrainConfig of a run folder (its config.yaml; ``out`` = ``run_dir``, where it lies now),
     with evaluation ``overrides`` applied (the keys of :data:`EVAL_KEYS` only)."""
@@ -117,8 +133,7 @@ def run_config(run_dir: str | Path, overrides: dict[str, Any] | None = None) -> 
         raise ConfigError(f"{run_dir} holds no config.yaml: pass the out= folder of a metricrl train run")
     overrides = dict(overrides or {})
     _check_overrides(overrides)
-    saved = load_run_config(run_dir / "config.yaml")
-    saved.pop("out", None)
+    saved = _saved_config(run_dir)
     obs = saved.get("obs", TrainConfig.obs)
     idle = sorted(k for k in overrides if k in EVAL_KEYS and any(k in keys for o, keys in OBS_KEYS.items() if o != obs))
     if idle:  # would be recorded as a change that changed nothing
@@ -194,8 +209,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     if not ckpt.has_state(run_dir / "checkpoint"):
         raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint/state.pt): runs checkpoint every "
                           "checkpoint_minutes and at the end; evaluate after one was written")
-    saved = load_run_config(run_dir / "config.yaml")
-    saved.pop("out", None)
+    saved = _saved_config(run_dir)
     spec = resolve_agent_spec(cfg)
     # media folders given anew stand in for the run's in `base` too: a relative path in config.yaml may not resolve
     # from here; they count as changed unless they name the same folder

@@ -26,6 +26,7 @@ from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
+    media_abspaths,
     resolve_agent_spec, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
@@ -228,9 +229,28 @@ class Trainer:
                 raise ConfigError(
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
                     "pass a new out=<dir> or delete that folder")
+            self._check_media_folders()
         save_yaml(self.config_dict, cfg_path)
         self.ckpt_dir = self.run_dir / "checkpoint"
         self._signal = None
+
+    def _check_media_folders(self) -> None:
+        """A relative media_dir resumed from another working folder names other clips: refused, not trained on."""
+        try:
+            trained = load_run_config(self.run_dir / "resolved.yaml")
+        except ConfigError:
+            return  # not started yet (or unreadable: rewritten at the start-up)
+        for key, here in media_abspaths(self.cfg).items():
+            was = trained.get(key)  # absent in runs from before resolved.yaml recorded the folders
+            if not was or was == here:
+                continue
+            if not os.path.isdir(was):  # another machine / mount: cannot tell, the folder given now is used
+                log.warning("%s=%s is %s here; the run trained on %s, which this machine does not have",
+                            key, getattr(self.cfg, key), here, was)
+            elif not (os.path.isdir(here) and os.path.samefile(was, here)):  # two names of one folder are fine
+                raise ConfigError(
+                    f"{key}={getattr(self.cfg, key)} is {here} from this folder ({Path.cwd()}), but the run in "
+                    f"{self.run_dir} trained on {was}; rerun the command from the folder it was started in")
 
     # ------------------------------------------------------------------ set-up
     def _build(self) -> None:
@@ -326,7 +346,7 @@ class Trainer:
                     "eval_every": self.eval_every, "replay_capacity": int(capacity),
                     "threads": torch.get_num_threads(), "device": str(self.device),
                     "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
-                    "agent": self.agent.resolved()}
+                    "agent": self.agent.resolved(), **media_abspaths(cfg)}
         try:
             save_yaml(resolved, self.run_dir / "resolved.yaml")
         except OSError as e:  # informational: a full disk shows up (with its message) at the first checkpoint
