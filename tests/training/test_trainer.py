@@ -568,7 +568,8 @@ def _assert_same_tensors(a, b):
         assert a == b
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])  # Slurm; Ctrl-C; ssh dropped
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR2])  # Slurm; Ctrl-C;
+# ssh dropped; sbatch --signal=USR2@90 (what submitit asks for) when a train command is not started by our TrainJob
 def test_sigterm_checkpoints_and_resumes(tmp_path, sig):
     out = tmp_path / "run"
     args = [*RESUME, "checkpoint_minutes=100", f"out={out}"]

@@ -47,7 +47,7 @@ class DiskFullError(RuntimeError):
 
 
 class Preempted(RuntimeError):
-    """SIGTERM/SIGUSR1 received; a checkpoint was written and the run can be resumed."""
+    """SIGTERM/SIGUSR1/SIGUSR2 received; a checkpoint was written and the run can be resumed."""
 
 
 def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
@@ -487,7 +487,8 @@ class Trainer:
 
     def _install_signals(self):
         self._old_handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT, signal.SIGHUP):
+        # SIGUSR1/SIGUSR2: what sbatch --signal sends before a time limit (submitit: USR2 to every process of the job)
+        for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2, signal.SIGINT, signal.SIGHUP):
             # SIGHUP: the terminal (an ssh session) went away. Under nohup it is ignored: keep it so.
             if sig == signal.SIGHUP and signal.getsignal(sig) == signal.SIG_IGN:
                 continue
