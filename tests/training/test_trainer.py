@@ -63,7 +63,7 @@ def test_state_run_writes_documented_files(tmp_path, agent):
     resolved = yaml.safe_load((run / "resolved.yaml").read_text())
     assert resolved["action_repeat"] == 4 and resolved["eval_every"] == 40 and resolved["episode_steps"] == 10
     assert resolved["agent"]["hidden_dim"] == 256 and resolved["obs_shape"] == [17 + 32]
-    assert resolved["agent"].get("max_norm_radius") == (pytest.approx(50 * 4) if agent == "dbc-normed" else None)
+    assert resolved["agent"].get("max_norm_radius") == (200.0 if agent == "dbc-normed" else None)  # not 199.99999999999983
     assert resolved["agent"]["encoder_post"] == {"simsr": "l2_norm", "dbc-normed": "max_norm"}.get(agent, "none")
 
 

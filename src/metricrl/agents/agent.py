@@ -237,10 +237,11 @@ class Agent:
                                "encoder_post": s.resolved_post(self.pixel)}
         if s.isolated:
             out["iso_encoder_post"] = s.resolved_post(self.pixel, isolated_encoder=True)
+        # 10 significant digits: R/(1 - 0.99) is 199.99999999999983 in floats; the file reads 200.0
         if s.max_norm or s.iso_max_norm:
-            out["max_norm_radius"] = float(self.max_norm_radius)
+            out["max_norm_radius"] = float(f"{self.max_norm_radius:.10g}")
         if math.isfinite(self.metric_bound):
-            out["metric_bound"] = float(self.metric_bound)
+            out["metric_bound"] = float(f"{self.metric_bound:.10g}")
         return out
 
     @property
