@@ -328,3 +328,15 @@ def test_float_pixels_in_0_255_are_refused_by_the_pixel_encoder():
     assert scaled.df == pytest.approx(want.df, abs=1e-6) and scaled.pos == pytest.approx(want.pos, rel=1e-5)
     with pytest.raises(ValueError, match="float pixels above 1"):  # were encoded 255x too bright, silently
         denoising_factor(enc, a.astype(np.float32), p.astype(np.float32), p[::-1].astype(np.float32))
+
+
+def test_a_float_module_on_uint8_pixels_gets_a_hint():
+    # a researcher's own nn.Module (float weights) is handed the raw uint8 observations: torch's "mat1 and mat2
+    # must have the same dtype" does not say why; the error must say what the encoder is given and the fix
+    net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(3 * 4 * 4, 2))
+    a = np.zeros((2, 3, 4, 4), np.uint8)
+    k = np.ones((2, 3, 3, 4, 4), np.uint8)
+    with pytest.raises(ValueError, match=r"raw torch.uint8 observations .* x.float\(\) / 255"):
+        denoising_factor(net, a, k, k)
+    ok = denoising_factor(lambda x: net(x.float() / 255), a, k, k)  # the fix the message gives works
+    assert np.isfinite(ok.df)

@@ -137,7 +137,14 @@ def encode(
         xb = t[i : i + batch_size]
         if pin:
             xb = xb.pin_memory()
-        f = encoder(xb.to(dev, non_blocking=pin))
+        try:
+            f = encoder(xb.to(dev, non_blocking=pin))
+        except RuntimeError as e:  # e.g. "mat1 and mat2 must have the same dtype" from a float nn.Module on uint8
+            if xb.is_floating_point() or "dtype" not in str(e).lower() and "Byte" not in str(e):
+                raise
+            raise ValueError(f"the encoder failed on the raw {xb.dtype} observations it is given ({str(e).splitlines()[0]}); "
+                             "it gets them as the envs return them (uint8 pixels in 0..255): convert inside it, "
+                             "e.g. x.float() / 255") from e
         if not isinstance(f, torch.Tensor) or f.dim() < 1 or f.shape[0] != xb.shape[0]:
             got = tuple(f.shape) if hasattr(f, "shape") else type(f).__name__
             raise ValueError(f"the encoder must return a torch tensor of features (b, d) for a batch of b = "
