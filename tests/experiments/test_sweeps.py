@@ -172,6 +172,10 @@ def test_device_cuda_from_a_login_node_without_a_gpu_is_checked_where_the_runs_t
         assert "no CUDA device is available" in capsys.readouterr().err
     assert main_sweep([*args[:-1], "device=cdua", "launcher=slurm"]) == 2  # a typo is still a typo
     assert "device='cdua' is not valid" in capsys.readouterr().err
+    for typo in ("cudaa", "cuda0", "cuda:x"):  # typos that begin with cuda are typos too, not the nodes' business
+        assert main_sweep([*args[:-1], f"device={typo}", "launcher=slurm"]) == 2
+        assert f"device={typo!r} is not valid" in capsys.readouterr().err
+    assert main_sweep([*args[:-1], "device=cuda:1", "launcher=slurm"]) == 0  # a GPU index is the nodes' business
 
 
 def test_filter_matching_nothing_is_an_error(capsys):

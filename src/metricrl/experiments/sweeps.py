@@ -399,7 +399,8 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
     for r in runs:
         k = tuple(a for a in r.args() if not a.startswith("seed="))
         if not here:
-            k = tuple("device=cpu" if a.startswith("device=cuda") else a for a in k)
+            # only a well-formed CUDA device: device=cudaa or cuda0 stay typos to refuse here
+            k = tuple("device=cpu" if re.fullmatch(r"device=cuda(:\d+)?", a) else a for a in k)
         if k not in seen:
             try:
                 build_config(parse_overrides(list(k)))

@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -283,8 +284,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.obs not in OBS_TYPES:
         raise ConfigError(f"obs={cfg.obs!r} is not valid; choose one of {', '.join(OBS_TYPES)}."
                           f"{_suggest(cfg.obs, OBS_TYPES)}")
-    if cfg.device not in DEVICES and not cfg.device.startswith("cuda:"):
-        raise ConfigError(f"device={cfg.device!r} is not valid; choose one of {', '.join(DEVICES)}")
+    if cfg.device not in DEVICES and not re.fullmatch(r"cuda:\d+", cfg.device):  # cuda: / cuda:x: torch fails later
+        raise ConfigError(f"device={cfg.device!r} is not valid; choose one of {', '.join(DEVICES)}, cuda:<i>")
     if cfg.precision not in PRECISIONS:
         raise ConfigError(f"precision={cfg.precision!r} is not valid; choose one of {', '.join(PRECISIONS)}")
     if cfg.precision != "fp32" and cfg.obs != "pixels":
