@@ -244,6 +244,23 @@ def test_a_closed_pixel_env_says_so(vector):
             env.envs[1].reset()
 
 
+def test_a_dropped_pixel_env_frees_its_renderer_at_once():
+    """An env dropped without close() frees its GL renderer when its last reference goes (no reference cycle that
+    keeps GL contexts alive until a garbage collection; a notebook making env after env piles them up)."""
+    import gc
+    import weakref
+
+    env = make("cartpole/balance", obs="pixels")
+    env.reset()
+    renderer = weakref.ref(env.unwrapped._renderer)
+    gc.disable()
+    try:
+        del env
+        assert renderer() is None
+    finally:
+        gc.enable()
+
+
 @pytest.mark.parametrize("layout", ["same", "eval_inside_train", "train_inside_eval", "symlinked_clip"])
 def test_train_and_held_out_media_must_not_overlap(tmp_path, layout):
     root = tmp_path / "media"

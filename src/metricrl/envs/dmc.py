@@ -147,7 +147,9 @@ class _Renderer:
 
         self.physics, self.camera_id, self.size, self.quality = physics, camera_id, size, quality
         self._owner = share is None or share._r is None or share.quality != quality
-        self._src = self if self._owner else share   # the renderer that owns the GL context
+        # the renderer that owns the GL context (None for the owner itself: a reference to self would be a cycle,
+        # keeping the GL context alive after the env is dropped until a garbage collection)
+        self._src = None if self._owner else share
         if not self._owner:
             # Same task and quality => identical models: one GL context / mujoco.Renderer serves every env of a
             # vector env (the scene is rebuilt from each env's own MjData), which avoids GL context switches.
@@ -168,6 +170,8 @@ class _Renderer:
 
     @property
     def _r(self):
+        if self._owner:
+            return self._own_r
         return self._src._own_r if self._src is not None else None
 
     def render(self) -> np.ndarray:
