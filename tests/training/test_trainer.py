@@ -919,3 +919,39 @@ def test_rerun_compares_behaviour_not_preset_prose_and_names_another_preset_once
         trainer("agent=dbc", "seed=2")
     msg = str(e.value)
     assert "(agent: 'sac' -> 'dbc'; seed: 1 -> 2)" in msg  # not a dozen agent.<field> lines before the seed
+
+
+def test_weights_that_overflow_in_the_updates_a_resume_owes_stop_as_a_divergence(tmp_path):
+    """A run pre-empted in the episode before an evaluation owes that episode's updates and the evaluation; the
+    resume does them first. Weights that overflow in those owed updates must stop the run as diverged before
+    the evaluation (whose NaN actions the env refuses with a ValueError: status failed), as the uninterrupted run
+    checks them at the episode boundary before its evaluation."""
+    from metricrl.training.trainer import Preempted
+
+    args = [*PREEMPT, "log_every=1000", f"out={tmp_path}"]  # no train.csv row owed: nothing else checks them
+    trainer = Trainer(build_config(parse_overrides(args)))
+
+    def step_then_signal(real, action):
+        out_ = real(action)
+        if trainer.counters.step + trainer.cfg.num_envs == 62:  # the episode that ends at the evaluation at 80
+            trainer._on_signal(signal.SIGTERM, None)
+        return out_
+
+    _wrap_after_build(trainer, step=step_then_signal)
+    with pytest.raises(Preempted):
+        trainer.run()
+    stopped = json.loads((tmp_path / "summary.json").read_text())
+    assert stopped["step"] == 80 and not any(int(r["step"]) == 80 for r in _rows(tmp_path / "eval.csv"))
+
+    resumed = Trainer(build_config(parse_overrides(args)))
+
+    def overflowing_update(real, batch):
+        terms = real(batch)
+        with torch.no_grad():
+            resumed.agent.actor.mlp[0].weight.fill_(float("nan"))
+        return terms
+
+    _wrap_after_build(resumed, update=overflowing_update)
+    with pytest.raises(DivergenceError, match=r"non-finite (loss terms|weights) .* at step 80 "):
+        resumed.run()
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"

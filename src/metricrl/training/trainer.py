@@ -564,6 +564,8 @@ class Trainer:
         if c.row_owed:
             self._log_train(time.time() - t, 0)
             c.row_owed = False
+        if owed:  # the episode boundary's check, before its evaluation (NaN actions would make the env raise)
+            self._raise_if_diverged()
         if c.step > 0 and c.next_eval <= c.step and c.last_eval_step != c.step:
             self.evaluate()
             while c.next_eval <= c.step:
