@@ -955,3 +955,34 @@ def test_weights_that_overflow_in_the_updates_a_resume_owes_stop_as_a_divergence
     with pytest.raises(DivergenceError, match=r"non-finite (loss terms|weights) .* at step 80 "):
         resumed.run()
     assert json.loads((tmp_path / "summary.json").read_text())["status"] == "diverged"
+
+
+@pytest.mark.parametrize("console", ["warning", "none"])
+def test_the_progress_bar_keeps_the_users_console_logging_as_set(tmp_path, capsys, console):
+    """Log lines go above the bar, but through the console the user set up: a console handler at WARNING (INFO
+    going to a file only) must not start printing INFO lines, and with no console handler on the root logger
+    (the metricrl logger writing to a file of its own) nothing must appear on the console."""
+    import logging
+
+    log_file = tmp_path / "metricrl.log"
+    file_handler = logging.FileHandler(log_file)
+    root, mlog = logging.getLogger(), logging.getLogger("metricrl")
+    old_level = mlog.level
+    if console == "warning":
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setLevel(logging.WARNING)
+        root.addHandler(handler)
+        root.addHandler(file_handler)
+    else:
+        mlog.addHandler(file_handler)
+    mlog.setLevel(logging.INFO)
+    try:
+        _run(tmp_path / "run", "agent=sac", "task=cartpole/balance", "quiet=false", "progress=true")
+    finally:
+        for h in root.handlers[-2:] if console == "warning" else ():
+            root.removeHandler(h)
+        mlog.removeHandler(file_handler)
+        mlog.setLevel(old_level)
+        file_handler.close()
+    assert "checkpoint at step 40" in log_file.read_text()  # the INFO lines went to the file ...
+    assert "checkpoint at step 40" not in capsys.readouterr().err  # ... and only there

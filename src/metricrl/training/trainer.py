@@ -682,9 +682,7 @@ class Trainer:
                                desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
         redirect = contextlib.ExitStack()
         if not bar.disable:  # log lines (checkpoints, Ctrl-C, warnings) above the bar, not glued to its line
-            from tqdm.contrib.logging import logging_redirect_tqdm
-
-            redirect.enter_context(logging_redirect_tqdm())
+            redirect.enter_context(_log_above_bar())
         c = self.counters
         try:
             if c.step == 0 and cfg.eval_at_start and c.eval_rows == 0:
@@ -817,6 +815,25 @@ class Trainer:
         tmp = self.run_dir / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2))
         os.replace(tmp, self.run_dir / "summary.json")
+
+
+@contextlib.contextmanager
+def _log_above_bar():
+    """tqdm's logging_redirect_tqdm, keeping the user's console logging as set: only when the root logger has a
+    console handler (tqdm would add one, printing lines that went to a file only), and at that handler's level
+    (tqdm's has none: a console at WARNING would print every INFO line)."""
+    import sys
+
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    console = [h for h in logging.root.handlers if isinstance(h, logging.StreamHandler)  # as tqdm tells them
+               and getattr(h, "stream", None) in (sys.stdout, sys.stderr)]
+    if not console:
+        yield
+        return
+    with logging_redirect_tqdm():
+        logging.root.handlers[-1].setLevel(console[0].level)  # tqdm's handler, put last in place of the console's
+        yield
 
 
 def _signal_name(signum: int) -> str:
