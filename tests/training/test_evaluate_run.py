@@ -280,6 +280,9 @@ def test_json_into_an_existing_folder_gets_the_default_name(run_dir, tmp_path):
     assert out == tmp_path / "step80-noise_std=2.0-seed3.json" and json.loads(out.read_text()) == row
     assert not (tmp_path.parent / f"{tmp_path.name}.tmp").exists() and [p.name for p in tmp_path.iterdir()] == [out.name]
     assert write_result(run_dir, row, tmp_path / "new" / "x.json") == tmp_path / "new" / "x.json"
+    # a row of one's own written to a named file needs no changed / eval_seed (a KeyError after 1679863)
+    mine = write_result(run_dir, {"step": 80, "return_id": 2.5}, tmp_path / "mine.json")
+    assert json.loads(mine.read_text()) == {"step": 80, "return_id": 2.5}
 
 
 def test_cli_json_destinations(run_dir, tmp_path, monkeypatch, capsys):

@@ -254,13 +254,15 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
 def write_result(run_dir: str | Path, row: dict, out: str | Path | None = None) -> Path:
     """``out`` (a folder, existing or written with a trailing /: the default name inside it) or
     ``<run_dir>/evaluations/step<step>[-<key>=<value>...][-seed<k>].json`` (atomic)."""
-    tag = "-".join(f"{k}={Path(str(v)).name if 'dir' in k else v}" for k, v in row["changed"].items())
-    name = f"step{row['step']}" + (f"-{tag}" if tag else "") + (f"-seed{row['eval_seed']}" if row["eval_seed"] else "")
-    name = f"{name[:150]}.json"
+    def name() -> str:  # only when asked for: a row of one's own with a file name needs no changed / eval_seed
+        tag = "-".join(f"{k}={Path(str(v)).name if 'dir' in k else v}" for k, v in row["changed"].items())
+        n = f"step{row['step']}" + (f"-{tag}" if tag else "") + (f"-seed{row['eval_seed']}" if row["eval_seed"] else "")
+        return f"{n[:150]}.json"
+
     if out is None:
-        out = Path(run_dir) / "evaluations" / name
+        out = Path(run_dir) / "evaluations" / name()
     elif str(out).endswith(("/", "\\")) or Path(out).is_dir():
-        out = Path(out) / name
+        out = Path(out) / name()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
