@@ -109,7 +109,8 @@ def main(argv: list[str]) -> int:
     lo, hi = (1_950_000, 2_050_000) if budget >= 2_050_000 else (0.95 * budget, budget)
     summary = {"status": "failed" if fail else "finished", "step": steps[-1] if steps else 0,
                "budget": budget, "window": [lo, hi],
-               **{k: last.get(k) for k in ("return_id", "return_ood", "df_id", "df_ood")}}
+               **{k: last.get(k) for k in ("return_id", "return_ood", "df_id", "df_ood")},
+               "fake_cwd": str(Path.cwd())}  # where relative paths (media_dir=clips) were read from
     (out / "summary.json").write_text(json.dumps(summary))
     return 1 if fail else 0
 

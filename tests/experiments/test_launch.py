@@ -222,6 +222,9 @@ def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster,
                      options={"num_cpus_per_run": 1})
     assert (s["done"], s["failed"]) == (2, 0), s
     _check_finished([dataclasses.replace(r, run_dir=root.parent / r.run_dir) for r in runs])
+    # and relative paths in the overrides (media_dir=clips, a train_cmd script) are read from here too
+    for r in runs:
+        assert json.loads((root.parent / r.run_dir / "summary.json").read_text())["fake_cwd"] == str(root.parent)
 
 
 def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):

@@ -135,9 +135,11 @@ def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
 
 
 def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: float | None = None,
-            on_start=None, die_with_parent: bool = False, blocked: Sequence[int] = ()) -> int:
+            on_start=None, die_with_parent: bool = False, blocked: Sequence[int] = (),
+            cwd: str | None = None) -> int:
     """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out).
-    ``blocked``: signals the trainer never receives (a blocked mask survives fork and exec)."""
+    ``blocked``: signals the trainer never receives (a blocked mask survives fork and exec). ``cwd``: where
+    relative paths of the command (``media_dir=clips``) are read from (None: this process's folder)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "run.log", "ab") as log:
@@ -147,7 +149,7 @@ def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: 
         try:  # blocked here for the instant of the fork only: one arriving meanwhile is delivered just after
             proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
                                     env=_env(threads, die_with_parent and execs_trainer(cmd)),
-                                    start_new_session=True)
+                                    start_new_session=True, cwd=cwd)
         finally:
             if mask is not None:
                 signal.pthread_sigmask(signal.SIG_SETMASK, mask)
@@ -432,12 +434,14 @@ def _wait_submitit(runs, left: dict, resumed: dict, out: list, bar, deadline) ->
 
 
 # ----------------------------------------------------------------------------- ray
-def _ray_execute(cmd, run_dir, threads, timeout):
+def _ray_execute(cmd, run_dir, threads, timeout, cwd=None):
     # a Ray worker can be killed outright (Ctrl-C's shutdown, a cancel, a lost node) without running any Python
     # handler: the trainer (its own session) would train on as an orphan holding the run's lock
     if why := taken(run_dir):
         return why
-    return execute(cmd, run_dir, threads, timeout, die_with_parent=True)
+    # the sweep's folder where this node has it (a shared file system): a worker's own is its raylet's
+    return execute(cmd, run_dir, threads, timeout, die_with_parent=True,
+                   cwd=cwd if cwd and os.path.isdir(cwd) else None)
 
 
 def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
@@ -477,7 +481,7 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
         # absolute paths: a worker's working directory is its raylet's (where `ray start` ran), not this one's,
         # so a relative root=runs would train into another folder (another node's disk) than the one checked here
         there = [dataclasses.replace(r, run_dir=Path(r.run_dir).absolute()) for r in runs]
-        refs = {task.remote(build_command(a, train_cmd, threads), str(a.run_dir), threads, timeout): r
+        refs = {task.remote(build_command(a, train_cmd, threads), str(a.run_dir), threads, timeout, os.getcwd()): r
                 for r, a in zip(runs, there)}
         out: list[Outcome] = []
         bar = _bar(len(runs), progress, "runs")
