@@ -586,3 +586,39 @@ def test_probability_of_improvement_uses_each_groups_own_baseline():
     assert got[("isolated", "isolated-dbc")] == ("sac-ln", 1.0)
     assert got[("dbc-normed-variants", "dbc-normed-huber-ln")] == ("dbc-normed-ln", 0.0)
     assert ("isolated", "sac-ln") not in got and ("", "isolated-dbc") not in got
+
+
+def test_runs_of_other_experiments_are_settings_of_their_own_not_duplicates(tmp_path):
+    # the same task, method and seed trained on other clips (Kinetics next to DAVIS), or with another batch
+    # size: two experiments, each scored in its own setting; before, one was dropped as a "duplicate"
+    pix = dict(obs="pixels", distraction="video", steps=1000)
+    make_run(tmp_path / "runs" / "kin", media_dir="/data/kinetics/train", media_eval_dir="/data/kinetics/eval",
+             evals=[(1000, 100, 0.5)], **pix)
+    make_run(tmp_path / "runs" / "davis", media_dir="/data/davis/train", media_eval_dir="/data/davis/eval",
+             evals=[(1000, 300, 0.5)], **pix)
+    make_run(tmp_path / "runs" / "b64", batch_size=64, steps=1000, evals=[(1000, 7, 0.5)])
+    make_run(tmp_path / "runs" / "b128", steps=1000, evals=[(1000, 9, 0.5)])  # the default batch size, unwritten
+    make_run(tmp_path / "runs" / "pilot", batch_size=128, steps=200, eval_every=100, evals=[(200, 1, 0.5)])
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=0,
+                          figures=False)
+    means = rep.per_task.set_index("setting")["mean"].to_dict()
+    assert means == {"pixels/video media_dir=kinetics/train media_eval_dir=kinetics/eval": 100.0,
+                     "pixels/video media_dir=davis/train media_eval_dir=davis/eval": 300.0,
+                     "state/gaussian std=1 dim=32 batch_size=64": 7.0,
+                     "state/gaussian std=1 dim=32 batch_size=128": 9.0}
+    # a short pilot (another budget and eval cadence) of the same experiment is still a duplicate
+    dup = {Path(r.path).name: r.duplicate_of for r in rep.records}
+    assert dup == {"kin": "", "davis": "", "b64": "", "b128": "", "pilot": str(tmp_path / "runs" / "b128")}
+
+
+def test_each_per_task_section_links_only_its_own_settings_curves(tmp_path):
+    for dist in ("video", "video_gray"):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / f"{dist}{seed}", obs="pixels", distraction=dist, seed=seed, steps=1000,
+                     evals=[(500, 10 * seed, 0.5), (1000, 20 * seed, 0.6)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=0)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    video = md.split("### return_id, pixels/video\n")[1].split("###")[0]
+    gray = md.split("### return_id, pixels/video_gray\n")[1].split("###")[0]
+    assert "curves_pixels_video_return_id.png" in video and "video_gray" not in video
+    assert "curves_pixels_video_gray_return_id.png" in gray

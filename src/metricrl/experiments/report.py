@@ -17,6 +17,7 @@ Scoring (documented in docs/experiments.md):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -28,6 +29,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
+import yaml
 from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
 
@@ -171,6 +173,7 @@ class RunRecord:
     method: str = ""
     flags: list[str] = field(default_factory=list)
     duplicate_of: str = ""   # another run dir with the same setting, task, method and seed (this one is not used)
+    config_keys: dict = field(default_factory=dict)  # the experiment's other trainer keys (_label_settings)
 
 
 def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
@@ -207,6 +210,59 @@ def _fmt_num(v: Any) -> str:
     if math.isnan(f):
         return str(v)
     return str(int(f)) if f.is_integer() else f"{f:g}"
+
+
+# trainer keys that do not make another experiment: the budget (a short pilot next to the full run is a duplicate,
+# see _mark_duplicates), the evaluation cadence and amount, the runtime, and what the setting / method already say
+_NOT_SETTING_KEYS = frozenset({
+    "seed", "steps", "window", "agent", "task", "obs", "distraction", "noise_std", "noise_dim", "noise_mean",
+    "proj_std", "pixel_noise_std", "eval_every", "eval_episodes", "eval_at_start", "df", "df_k", "df_max_anchors",
+    "log_every", "checkpoint_minutes"})
+
+
+def _config_keys(cfg: dict, run_dir: Path) -> dict[str, str]:
+    """The run's other trainer keys (defaults filled in, so that a config.yaml from a version without a key
+    compares equal), media folders as the absolute paths the trainer recorded in resolved.yaml."""
+    from metricrl.training.config import RUNTIME_KEYS, TrainConfig
+
+    out = {}
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in _NOT_SETTING_KEYS or f.name in RUNTIME_KEYS:
+            continue
+        out[f.name] = cfg.get(f.name, getattr(TrainConfig(), f.name))
+    if out.get("media_dir") or out.get("media_eval_dir"):
+        try:
+            resolved = yamlio.load((run_dir / "resolved.yaml").read_text()) or {}
+        except (OSError, ValueError, yaml.YAMLError):
+            resolved = {}
+        for k in ("media_dir", "media_eval_dir"):
+            if out.get(k):
+                out[k] = str(resolved.get(k) or os.path.abspath(os.path.expanduser(str(out[k]))))
+    return {k: json.dumps(v, sort_keys=True, default=str) for k, v in out.items()}
+
+
+def _show_key(key: str, value: str) -> str:
+    v = json.loads(value)
+    if key.endswith("_dir") and isinstance(v, str):  # a folder: its last two names (kinetics/driving_car/train)
+        v = "/".join(Path(v).parts[-2:])
+    return f"{key}={_fmt_num(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v}"
+
+
+def _label_settings(records: list["RunRecord"]) -> None:
+    """A setting's label and parameters get every other trainer key that differs between its runs (media
+    folders, num_frames, batch_size, ...): runs of different experiments are never pooled, nor one taken for a
+    duplicate of the other."""
+    by_setting: dict[str, list[RunRecord]] = {}
+    for r in records:
+        by_setting.setdefault(r.setting, []).append(r)
+    for rs in by_setting.values():
+        keys = sorted({k for r in rs for k in r.config_keys})
+        varying = [k for k in keys if len({r.config_keys.get(k) for r in rs}) > 1]
+        for r in rs:
+            for k in varying:
+                shown = _show_key(k, r.config_keys.get(k, "null"))
+                r.setting += f" {shown}"
+                r.params = {**r.params, k: shown.split("=", 1)[1]}
 
 
 def setting_of(cfg: dict) -> tuple[str, dict]:
@@ -313,7 +369,7 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
                 flags.append(f"{m}: {bad} of {len(rows)} window points NaN/inf, left out")
     rec = RunRecord(str(path), str(cfg.get("task", "?")), params["obs"], params["distraction"], setting,
                     params, str(agent), fields, int(_num(cfg.get("seed", 0), 0)), status, budget, last,
-                    win, source, npts, fallback, scores, flags=flags)
+                    win, source, npts, fallback, scores, flags=flags, config_keys=_config_keys(cfg, path))
     return rec, ev
 
 
@@ -1158,6 +1214,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     bar.close()
     found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
     missing = [str(p) for p in expected if Path(p).resolve() not in found]
+    _label_settings(records)
     _label_methods(records)
     left_out = 0
     if methods:
@@ -1497,7 +1554,11 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             md.append(f"### {m}, {s}\n")
             md.append(markdown_table(table))
             md.append("\n")
-            figlinks(f"curves_{_slug(s)}_", m)
+            # exactly this setting's curves (a prefix would also take pixels/video_gray's under pixels/video)
+            stems = {f"curves_{_slug(s)}{f'_{g}' if g else ''}_{m}" for g in figure_groups(r.method for r in records)}
+            for p in figs:
+                if p.stem in stems:
+                    md.append(f"![{p.stem}]({p.relative_to(out).as_posix()})\n")
     return "\n".join(md)
 
 
