@@ -304,3 +304,12 @@ def test_cli_json_destinations(run_dir, tmp_path, monkeypatch, capsys):
     assert cli.main(["evaluate", str(run_dir), f"json={tmp_path / 'r.json'}"]) == 1
     cap = capsys.readouterr()
     assert "could not write the result" in cap.err and json.loads(cap.out) == row
+
+
+def test_results_on_two_folders_of_the_same_name_do_not_overwrite_each_other(run_dir, tmp_path):
+    # Kinetics-style held-out folders are all called eval: the file name keeps their name plus a path hash
+    rows = [{"step": 80, "changed": {"media_eval_dir": str(tmp_path / d / "eval")}, "eval_seed": 0, "return_ood": r}
+            for d, r in (("a", 1.0), ("b", 2.0))]
+    paths = [write_result(run_dir, r, f"{tmp_path / 'out'}/") for r in rows]
+    assert paths[0] != paths[1] and all(p.name.startswith("step80-media_eval_dir=eval.") for p in paths)
+    assert [json.loads(p.read_text())["return_ood"] for p in paths] == [1.0, 2.0]

@@ -251,11 +251,20 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     return row
 
 
+def _folder_tag(folder) -> str:
+    """A folder's name plus a hash of its absolute path: Kinetics-style held-out folders are all called
+    ``eval``, and two evaluations on two of them must not overwrite one file."""
+    import hashlib
+
+    absolute = os.path.abspath(os.path.expanduser(str(folder)))
+    return f"{Path(absolute).name}.{hashlib.sha1(absolute.encode()).hexdigest()[:6]}"
+
+
 def write_result(run_dir: str | Path, row: dict, out: str | Path | None = None) -> Path:
     """``out`` (a folder, existing or written with a trailing /: the default name inside it) or
     ``<run_dir>/evaluations/step<step>[-<key>=<value>...][-seed<k>].json`` (atomic)."""
     def name() -> str:  # only when asked for: a row of one's own with a file name needs no changed / eval_seed
-        tag = "-".join(f"{k}={Path(str(v)).name if 'dir' in k else v}" for k, v in row["changed"].items())
+        tag = "-".join(f"{k}={_folder_tag(v) if 'dir' in k else v}" for k, v in row["changed"].items())
         n = f"step{row['step']}" + (f"-{tag}" if tag else "") + (f"-seed{row['eval_seed']}" if row["eval_seed"] else "")
         return f"{n[:150]}.json"
 
