@@ -865,9 +865,13 @@ def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when, extra, sig_s
     assert key("train.csv", out) == key("train.csv", ref)
 
 
-def test_log_lines_during_the_progress_bar_start_their_own_line(tmp_path, capsys):
+def test_log_lines_during_the_progress_bar_start_their_own_line(tmp_path, capsys, monkeypatch):
     # they were written at the cursor, glued to the bar: "...| 40/80 [00:01, ...][12:51:45 INFO] checkpoint at ..."
     import logging
+
+    import metricrl.training.trainer as T
+
+    monkeypatch.setattr(T, "_on_terminal", lambda: True)  # the bar is for terminals (capsys is not one)
 
     handler = logging.StreamHandler(sys.stderr)  # what the command line sets up (logging.basicConfig)
     handler.setFormatter(logging.Formatter("[%(levelname)s] %(message)s"))
@@ -958,12 +962,15 @@ def test_weights_that_overflow_in_the_updates_a_resume_owes_stop_as_a_divergence
 
 
 @pytest.mark.parametrize("console", ["warning", "none"])
-def test_the_progress_bar_keeps_the_users_console_logging_as_set(tmp_path, capsys, console):
+def test_the_progress_bar_keeps_the_users_console_logging_as_set(tmp_path, capsys, console, monkeypatch):
     """Log lines go above the bar, but through the console the user set up: a console handler at WARNING (INFO
     going to a file only) must not start printing INFO lines, and with no console handler on the root logger
     (the metricrl logger writing to a file of its own) nothing must appear on the console."""
     import logging
 
+    import metricrl.training.trainer as T
+
+    monkeypatch.setattr(T, "_on_terminal", lambda: True)
     log_file = tmp_path / "metricrl.log"
     file_handler = logging.FileHandler(log_file)
     root, mlog = logging.getLogger(), logging.getLogger("metricrl")
@@ -986,3 +993,26 @@ def test_the_progress_bar_keeps_the_users_console_logging_as_set(tmp_path, capsy
         file_handler.close()
     assert "checkpoint at step 40" in log_file.read_text()  # the INFO lines went to the file ...
     assert "checkpoint at step 40" not in capsys.readouterr().err  # ... and only there
+
+
+def test_off_a_terminal_progress_is_one_log_line_per_evaluation_not_bar_redraws(tmp_path, capsys):
+    # a sweep's run.log / a Slurm .out: tqdm wrote ~700 B/s of carriage-return redraws into the file
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("[%(levelname)s] %(message)s"))
+    root, mlog = logging.getLogger(), logging.getLogger("metricrl")
+    old_level = mlog.level
+    root.addHandler(handler)
+    mlog.setLevel(logging.INFO)
+    try:
+        _run(tmp_path, "agent=sac", "task=cartpole/balance", "steps=120", "quiet=false", "progress=true")
+    finally:
+        root.removeHandler(handler)
+        mlog.setLevel(old_level)
+    err = capsys.readouterr().err
+    assert "\r" not in err and "sac cartpole/balance:" not in err  # no bar
+    lines = [ln for ln in err.splitlines() if ln.startswith("[INFO] step ")]
+    steps = [int(r["step"]) for r in _rows(tmp_path / "eval.csv")]
+    assert [int(ln.split()[2].split("/")[0]) for ln in lines] == steps == [40, 80, 120]
+    assert all("/120 (" in ln and "return_id=" in ln and "steps/s, ETA " in ln for ln in lines)

@@ -15,6 +15,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,14 @@ log = logging.getLogger("metricrl")
 EVAL_COLUMNS = ["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id", "df_ood",
                 "pos_id", "neg_id", "pos_ood", "neg_ood", "eval_seconds"]
 PAPER_WINDOW = (1_950_000, 2_050_000)
+
+
+def _on_terminal() -> bool:
+    """stderr is a terminal (the progress bar) rather than a file or pipe (a log line per evaluation)."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
+        return False
 
 
 class DivergenceError(RuntimeError):
@@ -677,8 +686,13 @@ class Trainer:
         self._t0 = time.time()
         self._last_ckpt = time.time()
         self._install_signals()
+        # not on a terminal (a sweep's run.log, a Slurm .out, nohup): tqdm would write its redraws with
+        # carriage returns into the file (~700 B/s, 2 MB per state run); one log line per evaluation instead
+        tty = _on_terminal()
+        self._progress_lines = cfg.progress and not cfg.quiet and not tty
+        self._step0, self._time0 = self.counters.step, time.time()
         bar = self._bar = tqdm(total=cfg.steps, initial=min(self.counters.step, cfg.steps), unit="step",
-                               dynamic_ncols=True, disable=cfg.quiet or not cfg.progress,
+                               dynamic_ncols=True, disable=cfg.quiet or not cfg.progress or not tty,
                                desc=f"{cfg.agent['name']} {cfg.task}", smoothing=0.05)
         redirect = contextlib.ExitStack()
         if not bar.disable:  # log lines (checkpoints, Ctrl-C, warnings) above the bar, not glued to its line
@@ -735,6 +749,8 @@ class Trainer:
                         c.next_eval += self.eval_every
                     bar.set_postfix(ret_id=f"{row.get('return_id', float('nan')):.0f}",
                                     df_id=f"{row.get('df_id') if row.get('df_id') is not None else float('nan'):.3g}")
+                    if self._progress_lines:
+                        self._log_progress(row)
                 if self._signal is not None:
                     self._preempt()
                 if c.step >= cfg.steps:
@@ -788,6 +804,17 @@ class Trainer:
         if resumed:
             log.info("run finished after resume: %s", self.run_dir)
         return self.run_dir
+
+    def _log_progress(self, row: dict) -> None:
+        """The progress bar's content as one log line (stderr is not a terminal)."""
+        c, total = self.counters, self.cfg.steps
+        rate = (c.step - self._step0) / max(time.time() - self._time0, 1e-9)
+        eta = (total - c.step) / rate if rate > 0 else float("nan")
+        figs = " ".join(f"{k}={row[k]:.4g}" for k in ("return_id", "return_ood", "df_id", "df_ood")
+                        if row.get(k) is not None and not (isinstance(row[k], float) and math.isnan(row[k])))
+        log.info("step %d/%d (%.0f%%) %s %.0f steps/s, ETA %s", c.step, total, 100 * c.step / total, figs, rate,
+                 time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) and eta < 86400
+                 else (f"{eta / 86400:.1f} d" if math.isfinite(eta) else "?"))
 
     # ------------------------------------------------------------------ summary
     def _write_summary(self, status: str) -> None:
