@@ -220,7 +220,8 @@ Writes one PNG per distraction setting of the task (pixels: none, images, video,
 split; state: clean vs observed vector) into out_dir (default demo_out/gallery) and prints the paths.
 Env settings (docs/envs.md) go to the envs of their obs type, e.g. to preview your own media:
     metricrl envdemo gallery task=walker/walk media_dir=~/kinetics/train media_eval_dir=~/kinetics/eval
-or noise_dim=128 noise_std=4 for the state panels."""
+or noise_dim=128 noise_std=4 for the state panels; distraction=images,images_gray draws only those (a folder of
+images has no clips for the video panels). Every env is built before the first PNG, so a bad folder writes nothing."""
 
 
 def cmd_demo(args: list[str]) -> int:

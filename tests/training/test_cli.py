@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from metricrl.cli import main
@@ -58,3 +59,23 @@ def test_envdemo_passes_env_settings_to_the_envs(tmp_path, capsys, monkeypatch):
     assert "noise_dim" in capsys.readouterr().err
     assert main(["envdemo", str(tmp_path / "h"), "task=acrobot/swingup", "nosie_dim=3"]) == 2
     assert "nosie_dim" in capsys.readouterr().err and not (tmp_path / "h").exists()
+
+
+def test_envdemo_draws_the_chosen_distractions_and_checks_every_env_first(tmp_path, capsys):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for split in ("train", "eval"):  # a researcher's folders of images: no clips for the video panels
+        (tmp_path / split).mkdir()
+        for i in range(2):
+            Image.fromarray(rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)).save(tmp_path / split / f"{i}.png")
+    media = [f"media_dir={tmp_path / 'train'}", f"media_eval_dir={tmp_path / 'eval'}"]
+    out = tmp_path / "g"
+    assert main(["envdemo", str(out), "task=cartpole/balance", *media]) == 2
+    err = capsys.readouterr().err
+    assert "distraction=images,images_gray" in err and not list(out.glob("*.png"))  # nothing drawn before
+    assert main(["envdemo", str(out), "task=cartpole/balance", "distraction=images,images_gray", *media]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        f"cartpole-balance_pixels_{d}_{s}.png" for d in ("images", "images_gray") for s in ("eval", "train"))
+    assert main(["envdemo", str(out), "task=cartpole/balance", "distraction=imagse"]) == 2
+    assert "choose from none, " in capsys.readouterr().err

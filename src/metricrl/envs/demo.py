@@ -49,16 +49,28 @@ def _state_png(path: Path, obs: np.ndarray, clean: np.ndarray, title: str) -> No
     plt.close(fig)
 
 
+STATE_GALLERY = ("none", "gaussian", "random_projection")
+
+
 def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, steps: int = 5,
-                  **settings) -> list[Path]:
+                  distraction=None, **settings) -> list[Path]:
     """Write one PNG per distraction setting of ``task`` into ``out_dir``; returns the paths.
 
     Pixel tasks: none, images, images_gray, video, video_gray, noise, each for the train and the eval
     (held-out media) split. State tasks: none, gaussian, random_projection (clean vs observed vector).
-    ``settings`` (docs/envs.md) go to the envs of their obs type, e.g. ``media_dir=``, ``media_eval_dir=`` for
-    the pixel envs and ``noise_dim=`` for the state envs.
+    ``distraction``: only these (a list or "images,images_gray"; e.g. for a folder of images, which has no
+    clips for the video panels). ``settings`` (docs/envs.md) go to the envs of their obs type, e.g.
+    ``media_dir=``, ``media_eval_dir=`` for the pixel envs and ``noise_dim=`` for the state envs. Every env is
+    built (its media loaded) before the first PNG is drawn, so a bad folder writes nothing.
     """
     t = get_task(task)
+    valid = (PIXEL_DISTRACTIONS if t.pixels else ()) + (STATE_GALLERY if t.state else ())
+    wanted = valid if distraction is None else (
+        [d.strip() for d in distraction.split(",")] if isinstance(distraction, str) else list(distraction))
+    bad = [d for d in wanted if d not in valid]
+    if bad or not wanted:
+        raise ValueError(f"distraction={','.join(map(str, bad or wanted))!r}: not a distraction of {t.name}; "
+                         f"choose from {', '.join(dict.fromkeys(valid))} (comma-separated)")
     # each setting goes to the envs of its obs type (media_dir to pixel envs, noise_dim to state envs ...)
     pix = {k: v for k, v in settings.items() if k in {**COMMON_SETTINGS, **PIXEL_SETTINGS}}
     st = {k: v for k, v in settings.items() if k in {**COMMON_SETTINGS, **STATE_SETTINGS}}
@@ -77,26 +89,31 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
     except OSError as e:   # before the ~10 s of rendering: a read-only or impossible place
         raise ValueError(f"cannot create the gallery folder {str(out)!r} ({e.strerror}); pass another "
                          "out_dir") from None
-    paths = []
-    rng = np.random.default_rng(seed)
-    if t.pixels:
-        for dist in PIXEL_DISTRACTIONS:
-            for split in ("train", "eval"):
-                env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **pix)
-                obs, info = env.reset()
-                for _ in range(steps):
-                    obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
-                p = out / f"{t.domain}-{t.task}_pixels_{dist}_{split}.png"
-                _frames_png(p, obs, info["clean_obs"], f"{t.name}  pixels  {dist}  ({split})")
-                env.close()
-                paths.append(p)
-    if t.state:
-        for dist in ("none", "gaussian", "random_projection"):
-            env = make(t, obs="state", distraction=dist, seed=seed, **st)
+    envs = []  # (png path, title, env): all built first
+    try:
+        if t.pixels:
+            for dist in (d for d in PIXEL_DISTRACTIONS if d in wanted):
+                for split in ("train", "eval"):
+                    try:
+                        env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **pix)
+                    except ValueError as e:  # e.g. a folder of images has no clips for the video panels
+                        raise ValueError(f"{e} (the {dist} panels; distraction=<list> draws only some, e.g. "
+                                         "distraction=images,images_gray for a folder of images)") from e
+                    envs.append((out / f"{t.domain}-{t.task}_pixels_{dist}_{split}.png",
+                                 f"{t.name}  pixels  {dist}  ({split})", env))
+        if t.state:
+            for dist in (d for d in STATE_GALLERY if d in wanted):
+                envs.append((out / f"{t.domain}-{t.task}_state_{dist}.png", f"{t.name}  state  {dist}",
+                             make(t, obs="state", distraction=dist, seed=seed, **st)))
+        paths = []
+        rng = np.random.default_rng(seed)
+        for p, title, env in envs:
             obs, info = env.reset()
             for _ in range(steps):
                 obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
-            p = out / f"{t.domain}-{t.task}_state_{dist}.png"
-            _state_png(p, obs, info["clean_obs"], f"{t.name}  state  {dist}")
+            (_frames_png if env.obs_type == "pixels" else _state_png)(p, obs, info["clean_obs"], title)
             paths.append(p)
+    finally:
+        for _, _, env in envs:
+            env.close()
     return paths
