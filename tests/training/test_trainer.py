@@ -159,7 +159,7 @@ def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monke
             (["distraction=video", f"media_dir={a}"], f"media_dir={a} is set but media_eval_dir is not: the OOD "
              "evaluation env uses the built-in offline clips"),
             (["distraction=images_gray", f"media_eval_dir={b}"], f"media_eval_dir={b} is set but media_dir is "
-             "not: the training env uses the built-in offline clips"),
+             "not: the training env uses the built-in offline images"),  # images: not "clips"
             (["distraction=video", f"media_dir={a}", f"media_eval_dir={b}"], None),
             (["distraction=noise", f"media_dir={a}"], None),
             # settings of the other obs type (a sweep-wide override reaching every run) are warned, not refused

@@ -291,8 +291,10 @@ class Trainer:
                 unpaired = ("media_eval_dir", "media_dir", "training")
             if unpaired:
                 given, missing, env = unpaired
-                log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline clips instead; pass "
-                            "%s=<folder> of the same kind of media", given, getattr(cfg, given), missing, env, missing)
+                kind = "images" if str(cfg.distraction).startswith("images") else "clips"
+                log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline %s instead; pass "
+                            "%s=<folder> of the same kind of media", given, getattr(cfg, given), missing, env, kind,
+                            missing)
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
         self.task = get_task(cfg.task)
