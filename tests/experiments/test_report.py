@@ -622,3 +622,14 @@ def test_each_per_task_section_links_only_its_own_settings_curves(tmp_path):
     gray = md.split("### return_id, pixels/video_gray\n")[1].split("###")[0]
     assert "curves_pixels_video_return_id.png" in video and "video_gray" not in video
     assert "curves_pixels_video_gray_return_id.png" in gray
+
+
+def test_poi_of_one_run_against_one_is_flagged(tmp_path):
+    make_run(tmp_path / "runs" / "a", agent="sac", steps=1000, evals=[(1000, 1, 0.5)])
+    make_run(tmp_path / "runs" / "b", agent="simsr", steps=1000, evals=[(1000, 2, 0.5)])
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=20,
+                          figures=False)
+    poi = pd.read_csv(tmp_path / "rep" / "poi.csv")
+    row = poi[poi.method == "simsr"].iloc[0]
+    assert row.poi == 1.0 and "one run per task" in row["flags"]  # P = 1 from a single comparison: say so
+    assert rep is not None

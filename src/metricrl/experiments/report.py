@@ -574,6 +574,8 @@ def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = 
             flags.append(f"tasks in common only ({len(tasks)})")
         if dx or dy:
             flags.append(f"unequal seeds across tasks: {dx + dy} run(s) left out")
+        if mx.shape[0] == 1 or my.shape[0] == 1:  # Mann-Whitney of one run against one: P is 0, 0.5 or 1
+            flags.append("one run per task: P is 0, 0.5 or 1 per task, no CI")
         rows.append(dict(setting=setting, metric=m, group=group, method=meth, baseline=base, n_tasks=len(tasks),
                          n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
                          flags="; ".join(flags)))
