@@ -633,3 +633,18 @@ def test_poi_of_one_run_against_one_is_flagged(tmp_path):
     row = poi[poi.method == "simsr"].iloc[0]
     assert row.poi == 1.0 and "one run per task" in row["flags"]  # P = 1 from a single comparison: say so
     assert rep is not None
+
+
+def test_bars_draw_error_bars_only_where_there_is_a_ci(tmp_path, monkeypatch):
+    # a method with one seed has no CI: it drew a zero-length black cap, which reads as "no uncertainty"
+    import matplotlib.axes
+
+    drawn = []
+    real = matplotlib.axes.Axes.errorbar
+    monkeypatch.setattr(matplotlib.axes.Axes, "errorbar",
+                        lambda self, x, y, *a, **k: drawn.append((list(x), list(y))) or real(self, x, y, *a, **k))
+    for seed in (1, 2):
+        make_run(tmp_path / "runs" / f"a{seed}", agent="sac", seed=seed, steps=1000, evals=[(1000, 10 * seed, 0.5)])
+    make_run(tmp_path / "runs" / "b", agent="simsr", steps=1000, evals=[(1000, 2, 0.5)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=0)
+    assert drawn and all(xs == [0] and ys == [pytest.approx(15.0)] for xs, ys in drawn)  # sac only, not simsr

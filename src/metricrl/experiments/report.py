@@ -910,8 +910,12 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
             means = [ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
             lo = [ds.loc[m, "mean"] - ds.loc[m, "ci_lo"] if m in ds.index else np.nan for m in methods]
             hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
-            err = np.nan_to_num(np.array([lo, hi], float))
-            ax.bar(xs, np.nan_to_num(means), yerr=err, color=[colors[m] for m in methods], capsize=2)
+            err = np.array([lo, hi], float)
+            ax.bar(xs, np.nan_to_num(means), color=[colors[m] for m in methods])
+            has_ci = np.isfinite(err).all(axis=0)  # one seed: no CI, so no (zero-length) error bar either
+            if has_ci.any():
+                ax.errorbar(xs[has_ci], np.asarray(means, float)[has_ci], yerr=err[:, has_ci], fmt="none",
+                            ecolor="black", elinewidth=1, capsize=2)
             for x, v in zip(xs, means):
                 if not np.isfinite(v):
                     ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
