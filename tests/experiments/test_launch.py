@@ -227,15 +227,15 @@ def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster,
         assert json.loads((root.parent / r.run_dir / "summary.json").read_text())["fake_cwd"] == str(root.parent)
 
 
-def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
+def _slow_sweep_with_two_runs_training(tmp_path, n_seeds):
+    """A local sweep (jobs=2) of 60 s fake runs, returned once two of them have started: (process, runs)."""
     import shlex
-    import signal
     import subprocess
     import time
 
     f = tmp_path / "slow.yaml"
     f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, fake_sleep: 60}\n"
-                 "seeds: [1, 2, 3, 4]\n")
+                 f"seeds: {list(range(1, n_seeds + 1))}\n")
     root = tmp_path / "runs"
     p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "jobs=2",
                           "progress=false", f"train_cmd={shlex.join(TRAIN_CMD)}"],
@@ -244,13 +244,22 @@ def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
     deadline = time.time() + 60
     while sum((r.run_dir / "config.yaml").exists() for r in runs) < 2 and time.time() < deadline:
         time.sleep(0.1)
+    return p, runs
+
+
+def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    p, runs = _slow_sweep_with_two_runs_training(tmp_path, 4)
     p.send_signal(signal.SIGINT)
     t = time.time()
     assert p.wait(30) == 130 and time.time() - t < 20  # did not wait for the 60 s runs, nor start the others
     out = p.stdout.read().decode()
     assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
     assert sum(r.run_dir.exists() for r in runs) == 2
-    assert subprocess.run(["pgrep", "-f", str(f.parent)], capture_output=True).returncode == 1  # none left
+    assert subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True).returncode == 1  # none left
 
 
 def test_a_trainer_of_a_killed_launcher_gets_sigterm(tmp_path):
@@ -338,28 +347,16 @@ def test_a_trainer_refused_by_another_ones_lock_is_busy_not_failed(tmp_path, mon
 
 def test_a_sigterm_stops_a_local_sweep_like_ctrl_c(tmp_path):
     """`kill <sweep pid>` (or a batch system's stop) must not leave its trainers running as orphans."""
-    import shlex
     import signal
     import subprocess
-    import time
 
-    f = tmp_path / "slow.yaml"
-    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, agent: sac, fake_sleep: 60}\n"
-                 "seeds: [1, 2, 3]\n")
-    root = tmp_path / "runs"
-    p = subprocess.Popen([sys.executable, "-m", "metricrl", "sweep", str(f), f"root={root}", "jobs=2",
-                          "progress=false", f"train_cmd={shlex.join(TRAIN_CMD)}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    runs = load_sweep(str(f)).runs(root)
-    deadline = time.time() + 60
-    while sum((r.run_dir / "config.yaml").exists() for r in runs) < 2 and time.time() < deadline:
-        time.sleep(0.1)
+    p, runs = _slow_sweep_with_two_runs_training(tmp_path, 3)
     p.send_signal(signal.SIGTERM)
     assert p.wait(30) == 130
     out = p.stdout.read().decode()
     assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
     assert sum(r.run_dir.exists() for r in runs) == 2  # the third was never started
-    assert subprocess.run(["pgrep", "-f", str(f.parent)], capture_output=True).returncode == 1  # none left
+    assert subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True).returncode == 1  # none left
 
 
 def test_slurm_debug_cluster_runs_the_jobs_even_with_wait_false(tiny, capsys):

@@ -73,20 +73,9 @@ def is_finished(run_dir: str | Path) -> bool:
 def is_busy(run_dir: str | Path) -> bool:
     """A trainer holds the run's ``.lock`` right now (another sweep, a Slurm job still running after a Ctrl-C,
     a manual ``metricrl train``): launching it again would only be refused by that lock."""
-    import fcntl
+    from metricrl.training.config import run_locked
 
-    try:
-        with open(Path(run_dir) / ".lock") as f:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)  # the trainer's LOCK_EX excludes it
-            except BlockingIOError:
-                return True
-            except OSError:  # a file system without flock: cannot tell
-                return False
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-    except OSError:  # no lock file: never trained, or trained before locks existed
-        return False
-    return False
+    return run_locked(run_dir)
 
 
 def run_status(runs: Sequence[Run]) -> list[tuple[Run, str, bool]]:

@@ -29,7 +29,6 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
-import yaml
 from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
 
@@ -223,21 +222,18 @@ _NOT_SETTING_KEYS = frozenset({
 def _config_keys(cfg: dict, run_dir: Path) -> dict[str, str]:
     """The run's other trainer keys (defaults filled in, so that a config.yaml from a version without a key
     compares equal), media folders as the absolute paths the trainer recorded in resolved.yaml."""
-    from metricrl.training.config import RUNTIME_KEYS, TrainConfig
+    from metricrl.training.config import MEDIA_KEYS, RUNTIME_KEYS, TrainConfig, recorded_media
 
     out = {}
     for f in dataclasses.fields(TrainConfig):
         if f.name in _NOT_SETTING_KEYS or f.name in RUNTIME_KEYS:
             continue
         out[f.name] = cfg.get(f.name, getattr(TrainConfig(), f.name))
-    if out.get("media_dir") or out.get("media_eval_dir"):
-        try:
-            resolved = yamlio.load((run_dir / "resolved.yaml").read_text()) or {}
-        except (OSError, ValueError, yaml.YAMLError):
-            resolved = {}
-        for k in ("media_dir", "media_eval_dir"):
+    if any(out.get(k) for k in MEDIA_KEYS):
+        recorded = recorded_media(run_dir)
+        for k in MEDIA_KEYS:
             if out.get(k):
-                out[k] = str(resolved.get(k) or os.path.abspath(os.path.expanduser(str(out[k]))))
+                out[k] = recorded.get(k) or os.path.abspath(os.path.expanduser(str(out[k])))
     return {k: json.dumps(v, sort_keys=True, default=str) for k, v in out.items()}
 
 
@@ -1549,6 +1545,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append("## Relative model-update time (tab:model_update_time)\n")
         md.append(markdown_table(ut, digits=2))
     md.append("## Per task (mean ± 95% CI over seeds)\n")
+    group_tags = list(figure_groups(r.method for r in records))
     for m in dict.fromkeys(per_task.metric):
         for s in dict.fromkeys(per_task.setting):
             d = per_task[(per_task.metric == m) & (per_task.setting == s)]
@@ -1561,7 +1558,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             md.append(markdown_table(table))
             md.append("\n")
             # exactly this setting's curves (a prefix would also take pixels/video_gray's under pixels/video)
-            stems = {f"curves_{_slug(s)}{f'_{g}' if g else ''}_{m}" for g in figure_groups(r.method for r in records)}
+            stems = {f"curves_{_slug(s)}{f'_{g}' if g else ''}_{m}" for g in group_tags}
             for p in figs:
                 if p.stem in stems:
                     md.append(f"![{p.stem}]({p.relative_to(out).as_posix()})\n")

@@ -423,7 +423,36 @@ def load_run_config(path: Path) -> dict:
     return d
 
 
+def run_locked(run_dir: str | Path) -> bool:
+    """A trainer holds the run folder's ``.lock`` right now (its ``flock(LOCK_EX)`` excludes our shared probe).
+    False without a lock file, or on a file system without flock (cannot tell)."""
+    import fcntl
+
+    try:
+        with open(Path(run_dir) / ".lock") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            except OSError:
+                return False
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    except OSError:
+        return False
+    return False
+
+
 MEDIA_KEYS = ("media_dir", "media_eval_dir")
+
+
+def recorded_media(run_dir: str | Path) -> dict[str, str]:
+    """The absolute media folders the trainer recorded in the run's resolved.yaml ({} for a run from before that
+    record, or one that never started)."""
+    try:
+        resolved = load_run_config(Path(run_dir) / "resolved.yaml")
+    except ConfigError:
+        return {}
+    return {k: str(resolved[k]) for k in MEDIA_KEYS if resolved.get(k)}
 
 
 def media_abspaths(cfg: TrainConfig) -> dict[str, str]:

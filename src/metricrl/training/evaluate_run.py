@@ -20,8 +20,8 @@ import torch
 
 from metricrl import yamlio
 from metricrl.training import checkpoint as ckpt
-from metricrl.training.config import RUNTIME_KEYS, ConfigError, TrainConfig, build_config, env_settings, \
-    load_run_config, resolve_agent_spec
+from metricrl.training.config import MEDIA_KEYS, RUNTIME_KEYS, ConfigError, TrainConfig, build_config, \
+    env_settings, load_run_config, recorded_media, resolve_agent_spec, run_locked
 
 log = logging.getLogger("metricrl")
 
@@ -63,7 +63,7 @@ def _check_overrides(overrides: dict) -> None:
 
 def _media_hint(saved: dict, overrides: dict) -> str:
     """Why a media folder of the run is not found from here: config.yaml keeps the path as it was typed."""
-    rel = [k for k in ("media_dir", "media_eval_dir") if k not in overrides and saved.get(k)
+    rel = [k for k in MEDIA_KEYS if k not in overrides and saved.get(k)
            and not Path(str(saved[k])).expanduser().is_absolute()]
     if not rel:
         return ""
@@ -82,19 +82,8 @@ def run_status(run_dir: str | Path) -> str | None:
     """``training`` while a trainer holds the run's lock, else summary.json's status (finished, diverged,
     failed, interrupted, preempted, running = stopped without a word, e.g. killed); None without either."""
     run_dir = Path(run_dir)
-    lock = run_dir / ".lock"
-    if lock.is_file():
-        import fcntl
-
-        try:
-            with open(lock) as f:
-                try:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    return "training"
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-        except OSError:  # unreadable lock, a file system without flock: fall back to the summary
-            pass
+    if run_locked(run_dir):
+        return "training"
     try:
         return str(json.loads((run_dir / "summary.json").read_text())["status"])
     except (OSError, ValueError, KeyError, TypeError):
@@ -115,13 +104,9 @@ def _saved_config(run_dir: Path) -> dict:
     resolved.yaml (so that an evaluation from any working folder reads the clips the run trained on)."""
     saved = load_run_config(run_dir / "config.yaml")
     saved.pop("out", None)
-    try:
-        trained = load_run_config(run_dir / "resolved.yaml")
-    except ConfigError:
-        return saved
-    for k in ("media_dir", "media_eval_dir"):
-        if saved.get(k) and not os.path.isabs(os.path.expanduser(str(saved[k]))) and trained.get(k):
-            saved[k] = trained[k]
+    for k, trained in recorded_media(run_dir).items():
+        if saved.get(k) and not os.path.isabs(os.path.expanduser(str(saved[k]))):
+            saved[k] = trained
     return saved
 
 
@@ -213,7 +198,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     spec = resolve_agent_spec(cfg)
     # media folders given anew stand in for the run's in `base` too: a relative path in config.yaml may not resolve
     # from here; they count as changed unless they name the same folder
-    media = {k: overrides[k] for k in ("media_dir", "media_eval_dir") if k in overrides}
+    media = {k: overrides[k] for k in MEDIA_KEYS if k in overrides}
     base = build_config({**saved, **media, "out": str(run_dir)})
     compared = sorted(EVAL_KEYS - RUNTIME_KEYS | {"precision"})  # bf16 changes the numerics, device etc. do not
     changed = {k: getattr(cfg, k) for k in compared if getattr(cfg, k) != getattr(base, k)

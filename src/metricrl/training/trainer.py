@@ -27,8 +27,7 @@ from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
-    media_abspaths,
-    resolve_agent_spec, save_yaml, to_dict,
+    media_abspaths, recorded_media, resolve_agent_spec, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -245,12 +244,9 @@ class Trainer:
 
     def _check_media_folders(self) -> None:
         """A relative media_dir resumed from another working folder names other clips: refused, not trained on."""
-        try:
-            trained = load_run_config(self.run_dir / "resolved.yaml")
-        except ConfigError:
-            return  # not started yet (or unreadable: rewritten at the start-up)
+        trained = recorded_media(self.run_dir)  # {}: not started yet, or a run from before that record
         for key, here in media_abspaths(self.cfg).items():
-            was = trained.get(key)  # absent in runs from before resolved.yaml recorded the folders
+            was = trained.get(key)
             if not was or was == here:
                 continue
             if not os.path.isdir(was):  # another machine / mount: cannot tell, the folder given now is used
@@ -851,8 +847,6 @@ def _log_above_bar():
     """tqdm's logging_redirect_tqdm, keeping the user's console logging as set: only when the root logger has a
     console handler (tqdm would add one, printing lines that went to a file only), and at that handler's level
     (tqdm's has none: a console at WARNING would print every INFO line)."""
-    import sys
-
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     console = [h for h in logging.root.handlers if isinstance(h, logging.StreamHandler)  # as tqdm tells them
