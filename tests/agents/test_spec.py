@@ -53,6 +53,9 @@ def test_paper_exceptions():
     (dict(hidden_dim=1.5), "hidden_dim"),
     (dict(target_trick=True), "without a metric loss"),
     (dict(metric_loss="mse", transition="probabilistic"), "nothing trains it"),
+    # a deterministic model has no sigma: the closed form would silently drop it (mean |d mu| for L2_mean)
+    (dict(metric_loss="mse", transition="deterministic", zp=True, d_T="L2_mean",
+          next_latent="transition_gaussian"), "no sigma: use d_T='psi' with next_latent='transition_mean'"),
 ])
 def test_impossible_combinations_fail_at_construction(kw, msg):
     with pytest.raises(ValueError, match=msg):

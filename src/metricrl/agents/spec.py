@@ -263,6 +263,11 @@ class MethodSpec:
                 bad(f"the metric target uses the transition model (next_latent={self.next_latent!r}) but nothing "
                     "trains it: set zp=True or rp='next_latent'")
             if self.d_T != "psi":
+                if self.transition == "deterministic":
+                    # the reference compares a deterministic model's predictions with d_psi on the means
+                    bad(f"closed-form d_T={self.d_T!r} compares Gaussians, but transition='deterministic' has "
+                        "no sigma: use d_T='psi' with next_latent='transition_mean' (the reference's d_T for "
+                        "deterministic models), or transition='probabilistic'")
                 if self.next_latent != "transition_gaussian":
                     bad(f"closed-form d_T={self.d_T!r} compares the transition model's Gaussians: it needs "
                         f"next_latent='transition_gaussian', got {self.next_latent!r} (or use d_T='psi')")
