@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +59,49 @@ def save_state(obj, folder: Path) -> None:
 def has_state(folder: Path) -> bool:
     folder = Path(folder)
     return any((folder / n).is_file() for n in (STATE, STATE + ".tmp", PREVIOUS))
+
+
+REPLAY, REPLAY_DROPPED = "replay", "replay_dropped.json"
+
+
+def replay_dropped(folder: Path) -> dict | None:
+    """What :func:`drop_replay` recorded in a checkpoint folder ({} if the record cannot be read); None: the replay
+    buffer was not dropped."""
+    path = Path(folder) / REPLAY_DROPPED
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def drop_replay(folder: Path, step: int) -> int:
+    """Delete the replay buffer (``replay/``) of a finished run's checkpoint folder -> bytes freed. The record
+    ``replay_dropped.json`` is made durable first (temp file, fsync, rename, fsync of the folder), so a kill
+    midway leaves a checkpoint that says its replay is gone, never a half-deleted buffer that a resume would
+    load; a second call finishes a deletion cut short."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    replay = folder / REPLAY
+    freed = sum(p.stat().st_size for p in replay.iterdir() if p.is_file()) if replay.is_dir() else 0
+    if replay_dropped(folder) is None:
+        tmp = folder / (REPLAY_DROPPED + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump({"step": int(step), "bytes": freed}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / REPLAY_DROPPED)
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    if replay.exists():
+        shutil.rmtree(replay)
+    return freed
 
 
 class CheckpointError(RuntimeError):

@@ -31,7 +31,7 @@ DEFAULT_DISTRACTION = {"state": "gaussian", "pixels": "video"}
 # Keys that may differ between the original command and a resume of the same run directory.
 RUNTIME_KEYS = frozenset(
     {"steps", "out", "device", "threads", "quiet", "tensorboard", "wandb", "wandb_project",
-     "checkpoint_minutes", "log_every", "progress", "flush_denormal", "precision"}
+     "checkpoint_minutes", "keep_replay", "log_every", "progress", "flush_denormal", "precision"}
 )
 
 
@@ -83,6 +83,9 @@ class TrainConfig:
     # 3-seed check, docs/agents.md "Precision"); fp32 = the reference's numerics
     precision: str = "fp32"
     checkpoint_minutes: float = 30.0
+    # false: a finished run deletes its replay buffer's files (~20 GiB for a pixel run): evaluate / load_agent still
+    # work, extending the run (a larger `steps`) does not
+    keep_replay: bool = True
     log_every: int = 5000  # transitions between train.csv rows
     quiet: bool = False
     progress: bool = True
@@ -129,6 +132,7 @@ KEY_HELP = {
     "flush_denormal": "flush float32 denormals to zero (else CPU Adam slows ~8x after ~800 updates)",
     "precision": "pixels: fp32 | bf16 (experimental bfloat16 pixel encoder)",
     "checkpoint_minutes": "minutes between checkpoints (0: every episode boundary), plus one at the end",
+    "keep_replay": "keep checkpoint/replay/ once the run finished; false: delete it then (the run cannot be extended)",
     "log_every": "transitions between train.csv rows",
     "quiet": "no progress bar, warnings only",
     "progress": "show the progress bar (quiet=true hides it too)",

@@ -238,8 +238,9 @@ class Trainer:
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
                     "pass a new out=<dir> or delete that folder")
             self._check_media_folders()
-        save_yaml(self.config_dict, cfg_path)
         self.ckpt_dir = self.run_dir / "checkpoint"
+        self._check_replay_kept()
+        save_yaml(self.config_dict, cfg_path)
         self._signal = None
 
     def _check_media_folders(self) -> None:
@@ -647,16 +648,12 @@ class Trainer:
         from tqdm import tqdm
 
         cfg = self.cfg
-        done = self.run_dir / "summary.json"
-        if done.exists():
-            try:
-                prev = json.loads(done.read_text())
-            except (OSError, ValueError) as e:  # rewritten below; the checkpoint decides where to go on
-                log.warning("%s cannot be read (%s); it is written anew", done, e)
-                prev = {}
-            if prev.get("status") == "finished" and prev.get("step", 0) >= cfg.steps:
-                log.info("%s already finished at step %d; nothing to do", self.run_dir, prev["step"])
-                return self.run_dir
+        finished = self._finished_step()
+        if finished is not None:
+            log.info("%s already finished at step %d; nothing to do", self.run_dir, finished)
+            if not cfg.keep_replay or ckpt.replay_dropped(self.ckpt_dir) is not None:  # or finish a cut-short drop
+                self._drop_replay(finished)
+            return self.run_dir
         try:
             self._build()
         except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible spec, ...: say what
@@ -799,9 +796,48 @@ class Trainer:
             for env in (self.env, self.eval_id, self.eval_ood):
                 if env is not None:
                     env.close()
+        if not cfg.keep_replay:  # only here: a stopped, diverged or failed run keeps what a resume needs
+            self._drop_replay(c.step)
         if resumed:
             log.info("run finished after resume: %s", self.run_dir)
         return self.run_dir
+
+    def _finished_step(self) -> int | None:
+        """The step summary.json says the run finished at, when that meets the budget (nothing to do), else None."""
+        done = self.run_dir / "summary.json"
+        if not done.exists():
+            return None
+        try:
+            prev = json.loads(done.read_text())
+        except (OSError, ValueError) as e:  # rewritten by the run; the checkpoint decides where to go on
+            log.warning("%s cannot be read (%s); it is written anew", done, e)
+            return None
+        if prev.get("status") == "finished" and prev.get("step", 0) >= self.cfg.steps:
+            return int(prev["step"])
+        return None
+
+    def _check_replay_kept(self) -> None:
+        """A run whose replay buffer was dropped (keep_replay=false) cannot train on: refused before anything is
+        built or rewritten (config.yaml included), since an empty buffer must not pass for the run's."""
+        dropped = ckpt.replay_dropped(self.ckpt_dir)
+        if dropped is None or self._finished_step() is not None:
+            return
+        at = f" at step {dropped['step']}" if "step" in dropped else ""
+        raise ConfigError(
+            f"the replay buffer of {self.run_dir} was dropped when the run finished{at} (keep_replay=false): it "
+            f"cannot be extended to steps={self.cfg.steps}; start a new run (another out=, with keep_replay=true "
+            "for a run you may want to extend)")
+
+    def _drop_replay(self, step: int) -> None:
+        """keep_replay=false: delete the finished run's replay files, its last checkpoint and summary being written."""
+        try:
+            freed = ckpt.drop_replay(self.ckpt_dir, step)
+        except OSError as e:  # the run's results are complete: say so, do not fail it
+            log.warning("keep_replay=false: cannot delete the replay buffer in %s (%s); rerun the same command to "
+                        "retry", self.ckpt_dir / ckpt.REPLAY, e)
+            return
+        if freed:
+            log.info("keep_replay=false: deleted the finished run's replay buffer (%.1f MB)", freed / 2**20)
 
     def _log_progress(self, row: dict) -> None:
         """The progress bar's content as one log line (stderr is not a terminal)."""
