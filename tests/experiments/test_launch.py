@@ -46,6 +46,20 @@ def test_build_command(tiny):
     assert build_command(r)[:3] == [sys.executable, "-m", "metricrl"]
 
 
+def test_sweep_runs_drop_their_replay_unless_the_sweep_keeps_it(tiny, tmp_path):
+    sweep, root = tiny
+    r = sweep.runs(root)[0]
+    assert "keep_replay=false" in build_command(r)
+    kept = sweep.runs(root, {"keep_replay": "true"})[0]
+    assert kept.run_dir == r.run_dir  # a runtime key: the same run folder (and hash) either way
+    assert "keep_replay=true" in build_command(kept) and "keep_replay=false" not in build_command(kept)
+    f = tmp_path / "keep" / "tiny.yaml"  # the same stem: the same group folder
+    f.parent.mkdir()
+    f.write_text(TINY_SWEEP.replace("noise_std: 1}", "noise_std: 1, keep_replay: true}"))
+    in_file = load_sweep(str(f)).runs(root)[0]
+    assert in_file.run_dir == r.run_dir and "keep_replay=false" not in build_command(in_file)
+
+
 def test_local_idempotent_and_resume(tiny, capsys):
     sweep, root = tiny
     runs = sweep.runs(root, TINY)

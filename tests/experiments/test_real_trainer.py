@@ -34,6 +34,9 @@ def test_real_tiny_sweep(tmp_path):
         assert run_state(r.run_dir) == "finished"
         for name in ("config.yaml", "eval.csv", "train.csv", "summary.json"):
             assert (r.run_dir / name).is_file()
+        # sweep runs drop their replay buffer once finished (keep_replay=false unless the sweep says otherwise)
+        assert (r.run_dir / "checkpoint" / "state.pt").is_file()
+        assert not (r.run_dir / "checkpoint" / "replay").exists()
     again = launch_sweep(runs, "real", root, "local", train_cmd=[sys.executable, "-m", "metricrl", "train"],
                          jobs=2, timeout=200, progress=False)
     assert again["launched"] == 0 and again["skipped"] == 2

@@ -1,7 +1,8 @@
 """Launch sweep runs through existing engines: a local process pool, submitit (Slurm) or Ray.
 
 Every engine runs the same thing: the train command as a subprocess,
-``[*train_cmd, *run.args(), f"threads={threads}", f"out={run_dir}"]``, with its stdout/stderr
+``[*train_cmd, *run.args(), "keep_replay=false", f"threads={threads}", f"out={run_dir}"]`` (``keep_replay``
+unless the run sets it: :data:`SWEEP_RUN_DEFAULTS`), with its stdout/stderr
 appended to ``<run_dir>/run.log``. A run is finished iff ``<run_dir>/summary.json`` says
 ``"status": "finished"``; finished runs are skipped, unfinished ones are simply re-run (the trainer
 resumes from its checkpoint in the same directory).
@@ -98,9 +99,16 @@ def pending_runs(runs: Sequence[Run], max_runs: int | None = None,
     return todo[:max_runs] if max_runs is not None else todo
 
 
+#: trainer settings a sweep's runs get unless the sweep file or its command line sets them: runtime keys only (they
+#: change neither the run folder nor what a resume accepts). A finished sweep run drops its replay buffer (~20 GiB per
+#: pixel run); ``keep_replay=true`` keeps it (to extend runs later).
+SWEEP_RUN_DEFAULTS = {"keep_replay": "false"}
+
+
 def build_command(run: Run, train_cmd: Sequence[str] | None = None, threads: int = 1) -> list[str]:
     cmd = list(train_cmd) if train_cmd is not None else default_train_cmd()
-    return [*cmd, *run.args(), f"threads={threads}", f"out={run.run_dir}"]
+    defaults = [f"{k}={v}" for k, v in SWEEP_RUN_DEFAULTS.items() if k not in run.overrides]
+    return [*cmd, *run.args(), *defaults, f"threads={threads}", f"out={run.run_dir}"]
 
 
 def execs_trainer(cmd: Sequence[str]) -> bool:
