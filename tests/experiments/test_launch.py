@@ -3,6 +3,7 @@ trainer); switching it to the real `python -m metricrl train` needs no other cha
 
 import dataclasses
 import json
+import math
 import sys
 
 import pytest
@@ -414,3 +415,73 @@ def test_a_diverged_run_is_not_relaunched_unless_asked(tiny, capsys):
                      retry_diverged=True)
     assert (s["launched"], s["done"], s["diverged"]) == (1, 1, 0)
     assert json.loads(path.read_text())["status"] == "finished"
+
+
+class _FakeExecutor:
+    """submitit.AutoExecutor stand-in: records each array (one `batch()` block) and its memory request."""
+    made: list = []
+
+    def __init__(self, folder, cluster=None, **kw):
+        self.cluster, self.params, self.arrays, self._open = cluster, {}, [], None
+        _FakeExecutor.made.append(self)
+
+    def update_parameters(self, **kw):
+        self.params.update(kw)
+
+    def batch(self):
+        import contextlib
+
+        @contextlib.contextmanager
+        def cm():
+            self._open = []
+            yield
+            self.arrays.append((self.params.get("mem_gb"), self._open))
+            self._open = None
+        return cm()
+
+    def submit(self, fn):
+        self._open.append(fn.run_dir)
+        return type("Job", (), {"job_id": f"7_{len(self._open) - 1}"})()
+
+
+def test_slurm_arrays_are_cut_to_max_array_size_and_sized_per_run_memory(tmp_path, monkeypatch):
+    submitit = pytest.importorskip("submitit")
+    from metricrl.experiments import launch as L
+
+    f = tmp_path / "mixed.yaml"
+    f.write_text("grid:\n  obs: [state, pixels]\n  agent: [sac]\nbase: {task: cartpole/balance}\n"
+                 "seeds: [1, 2, 3]\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none"})
+    monkeypatch.setattr(L.shutil, "which", lambda name: f"/usr/bin/{name}")   # a login node
+    monkeypatch.setattr(submitit, "AutoExecutor", _FakeExecutor)
+    _FakeExecutor.made.clear()
+    out = L.launch_slurm(runs, train_cmd=TRAIN_CMD, progress=False, folder=tmp_path / "logs",
+                         options={"wait": "false", "max_array_size": 2})
+    assert [o.status for o in out] == ["submitted"] * 6
+    ex, = _FakeExecutor.made
+    assert ex.cluster == "slurm"       # not submitit's guess (it looks for srun, else runs the jobs here)
+    # pixels: 1M transitions of 3x84x84 uint8 frames x (1 + 2/100 padding) ~ 21.6 GB + 6 GB for the trainer
+    pixel_gb = math.ceil(1e6 * 1.02 * 3 * 84 * 84 / 1e9 + 6)
+    sizes = sorted((mem, len(a)) for mem, a in ex.arrays)
+    assert sizes == [(16.0, 1), (16.0, 2), (float(pixel_gb), 1), (float(pixel_gb), 2)], sizes
+    submitted = sorted(str(d) for _, a in ex.arrays for d in a)
+    assert submitted == sorted(str(r.run_dir) for r in runs)   # each run once
+
+
+def test_slurm_mem_gb_below_a_pixel_replay_buffer_is_refused_before_submitting(tmp_path, monkeypatch):
+    submitit = pytest.importorskip("submitit")
+    from metricrl.experiments import launch as L
+
+    f = tmp_path / "px.yaml"
+    f.write_text("grid:\n  agent: [sac]\nbase: {task: cartpole/balance, obs: pixels}\nseeds: [1]\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none"})
+    monkeypatch.setattr(L.shutil, "which", lambda name: f"/usr/bin/{name}")
+    monkeypatch.setattr(submitit, "AutoExecutor", _FakeExecutor)
+    _FakeExecutor.made.clear()
+    with pytest.raises(L.LaunchError, match=r"slurm.mem_gb=16 is too little .* replay buffer holds 2\d\.\d GB"
+                                            r".*slurm.mem_gb=2\d or more.*nothing was submitted"):
+        L.launch_slurm(runs, train_cmd=TRAIN_CMD, progress=False, options={"mem_gb": 16, "wait": "false"})
+    assert not any(ex.arrays for ex in _FakeExecutor.made)
+    # a small replay_capacity fits
+    small = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none", "replay_capacity": 100000})
+    L.launch_slurm(small, train_cmd=TRAIN_CMD, progress=False, options={"mem_gb": 16, "wait": "false"})

@@ -11,7 +11,9 @@ resumes from its checkpoint in the same directory).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
 import os
 import shlex
 import shutil
@@ -337,23 +339,74 @@ def _parse_time(value: Any) -> int:
     return days * 1440 + h * 60 + m + (1 if s else 0)
 
 
+#: what a trainer needs besides its replay buffer (torch, the envs, evaluation batches, checkpoint writes)
+TRAINER_OVERHEAD_GB = 6.0
+
+
+def run_memory_gb(run: Run) -> tuple[float, float]:
+    """-> (GB the run's job needs, GB of it its replay buffer holds once full), from its config alone (no
+    env is built: state observations are sized for the largest task, 80 dims + the noise dims)."""
+    # seeds share one config; the device is the compute nodes' (validate_runs checked the rest)
+    return _memory_gb(tuple(a for a in run.args() if not a.startswith(("seed=", "device="))))
+
+
+@functools.lru_cache(maxsize=4096)
+def _memory_gb(args: tuple[str, ...]) -> tuple[float, float]:
+    from metricrl.training import build_config, parse_overrides
+    from metricrl.training.replay import ReplayBuffer
+
+    cfg = build_config(parse_overrides(list(args)))
+    capacity = min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))   # as the trainer sizes it
+    if cfg.obs == "pixels":
+        geometry = dict(obs_shape=(9, 84, 84), frame_stack=3, obs_dtype="uint8")
+    else:
+        geometry = dict(obs_shape=(80 + int(cfg.noise_dim or 0),), frame_stack=1, obs_dtype="float32")
+    replay = ReplayBuffer.nbytes_for(capacity, cfg.num_envs, action_dim=12, **geometry) / 1e9
+    return replay + TRAINER_OVERHEAD_GB, replay
+
+
 def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
                  progress: bool = True, options: dict | None = None, folder: str | Path | None = None,
                  **_: Any) -> list[Outcome]:
     """Through ``submitit.AutoExecutor``. Options (``slurm.<key>=``): time (minutes or HH:MM:SS, default
-    24:00:00), mem_gb (16), gpus (0), cpus (= threads), partition, account, qos, constraint,
-    array_parallelism (256), max_num_timeout (requeues, 10), cluster (slurm | local | debug; default: what
-    submitit detects), folder (logs; default <root>/<sweep>/.submitit), wait (true: block until done)."""
+    24:00:00), mem_gb (auto: what each run needs, at least 16), gpus (0), cpus (= threads), partition, account,
+    qos, constraint, array_parallelism (256), max_array_size (1000: larger sweeps go as several arrays),
+    max_num_timeout (requeues, 10), cluster (slurm | local | debug; default slurm, refused without `sbatch`),
+    folder (logs; default <root>/<sweep>/.submitit), wait (true: block until done)."""
     import submitit
 
     opts = dict(options or {})
     folder = Path(opts.pop("folder", folder or "submitit_logs"))
     cluster = opts.pop("cluster", None)
-    if cluster is None and shutil.which("sbatch") is None:
-        # submitit would quietly run every job on this machine instead
-        raise LaunchError("launcher=slurm, but this machine has no Slurm (no `sbatch` on PATH): run the sweep "
-                          "from a Slurm login node, pass slurm.cluster=local to run the jobs through submitit "
-                          "here, or use launcher=local")
+    if cluster is None:
+        if shutil.which("sbatch") is None:
+            # submitit would quietly run every job on this machine instead
+            raise LaunchError("launcher=slurm, but this machine has no Slurm (no `sbatch` on PATH): run the sweep "
+                              "from a Slurm login node, pass slurm.cluster=local to run the jobs through "
+                              "submitit here, or use launcher=local")
+        cluster = "slurm"   # submitit's own detection looks for `srun` and falls back to running jobs here
+    max_array = int(opts.pop("max_array_size", 1000))
+    if max_array < 1:
+        raise LaunchError(f"slurm.max_array_size must be >= 1, got {max_array}")
+    mem_opt = str(opts.pop("mem_gb", "auto")).strip().lower()
+    need = {r.run_dir: run_memory_gb(r) for r in runs}
+    if mem_opt == "auto":
+        mem_of = {d: float(max(16, math.ceil(n))) for d, (n, _) in need.items()}
+    else:
+        try:
+            mem = float(mem_opt)
+        except ValueError:
+            raise LaunchError(f"slurm.mem_gb must be a number of GB or auto, got {mem_opt!r}") from None
+        # refused only where the buffer alone cannot fit (the trainer's own share is an estimate)
+        short = [r for r in runs if need[r.run_dir][1] + 0.5 > mem]
+        if short:
+            n, replay = need[short[0].run_dir]
+            raise LaunchError(
+                f"slurm.mem_gb={mem:g} is too little for {len(short)} of {len(runs)} runs, e.g. {short[0].run_dir}: "
+                f"its replay buffer holds {replay:.1f} GB once full, and the trainer needs ~{TRAINER_OVERHEAD_GB:g} "
+                f"GB more; pass slurm.mem_gb={math.ceil(n)} or more, slurm.mem_gb=auto (each run asks for what it "
+                "needs), or a smaller replay_capacity=; nothing was submitted")
+        mem_of = {r.run_dir: mem for r in runs}
     wait = str(opts.pop("wait", True)).lower() not in {"false", "0", "no"}
     if cluster == "debug" and not wait:
         # submitit's debug executor runs a job in this process when its result is asked for: not waiting = never
@@ -364,7 +417,6 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=max_timeout)
     params: dict[str, Any] = {
         "timeout_min": _parse_time(opts.pop("time", "24:00:00")),
-        "mem_gb": float(opts.pop("mem_gb", 16)),
         "gpus_per_node": int(opts.pop("gpus", 0)),
         "cpus_per_task": int(opts.pop("cpus", threads)),
         "tasks_per_node": 1,
@@ -385,8 +437,19 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
 
     resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
     fns = [TrainJob(build_command(r, train_cmd, threads), str(r.run_dir), threads, timeout) for r in runs]
-    with ex.batch():
-        jobs = [ex.submit(fn) for fn in fns]
+    # one array per memory request, each cut to max_array_size (Slurm's MaxArraySize is 1001 by default)
+    jobs: list[Any] = [None] * len(runs)
+    by_mem: dict[float, list[int]] = {}
+    for i, r in enumerate(runs):
+        by_mem.setdefault(mem_of[r.run_dir], []).append(i)
+    for mem, idx in by_mem.items():
+        ex.update_parameters(mem_gb=mem)
+        for start in range(0, len(idx), max_array):
+            chunk = idx[start:start + max_array]
+            with ex.batch():
+                submitted = [ex.submit(fns[i]) for i in chunk]
+            for i, j in zip(chunk, submitted):
+                jobs[i] = j
     for r, j in zip(runs, jobs):
         _log(r.run_dir, f"submitted submitit job {j.job_id} (logs in {folder})")
     if not wait:
