@@ -648,3 +648,48 @@ def test_bars_draw_error_bars_only_where_there_is_a_ci(tmp_path, monkeypatch):
     make_run(tmp_path / "runs" / "b", agent="simsr", steps=1000, evals=[(1000, 2, 0.5)])
     rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=0)
     assert drawn and all(xs == [0] and ys == [pytest.approx(15.0)] for xs, ys in drawn)  # sac only, not simsr
+
+
+def test_pixel_isolated_rows_use_sac_and_groups_without_their_own_methods_draw_nothing(tmp_path):
+    """A tree with the state isolated sweep's acting agent (sac-ln) and the pixel isolated sweep (sac + phi~
+    objectives): the pixel isolated figures and PoI compare against pixel sac (its encoder already ends in LN);
+    no figure is drawn for a group in a setting where only its reference ran (before: five panels of sac-ln
+    alone); the paper's LN table (state, IID Gaussian) is not put beside pixel pairs."""
+    root = tmp_path / "runs"
+    pix = dict(obs="pixels", distraction="video", steps=1000)
+    for seed in (1, 2):
+        for agent, ret in (("sac", 100), ("isolated-dbc", 100)):
+            make_run(root / "px" / agent / f"s{seed}", agent=agent, seed=seed,
+                     evals=[(500, ret, 0.1), (1000, ret + seed, 0.2 * seed)], **pix)
+        make_run(root / "px" / "sac-ln" / f"s{seed}", agent="sac-ln", seed=seed,
+                 evals=[(500, 90, 0.1), (1000, 90 + seed, 0.3)], **pix)
+        make_run(root / "st" / "sac-ln" / f"s{seed}", agent="sac-ln", seed=seed, steps=1000,
+                 distraction="random_projection", evals=[(500, 50, 0.1), (1000, 50 + seed, 0.3)])
+        make_run(root / "st" / "sac" / f"s{seed}", agent="sac", seed=seed, steps=1000,
+                 distraction="random_projection", evals=[(500, 40, 0.1), (1000, 40 + seed, 0.3)])
+    out = tmp_path / "rep"
+    rep = rp.build_report([root], out, reps=0, poi_reps=50)
+    names = {p.name for p in rep.files}
+    assert "bars_pixels-backgrounds_isolated_df_id.png" in names
+    assert not any("random_projection_isolated" in n or "random-projection_isolated" in n for n in names), names
+    poi = pd.read_csv(out / "poi.csv")
+    iso = poi[(poi.group == "isolated") & (poi.method == "isolated-dbc")]
+    assert set(iso.baseline) == {"sac-ln"}          # sac-ln ran on pixels here: the named base agent wins
+    ln = pd.read_csv(out / "ln_table.csv")
+    assert set(ln.setting) == {"pixels/video", "state/random_projection std=1 dim=32"}
+    assert ln.paper_R.isna().all() and ln.paper_R_ln.isna().all()   # neither is the paper's state Gaussian table
+    # without pixel sac-ln (the isolated_pixels sweep runs sac): pixel sac is the isolated rows' baseline
+    import shutil
+    shutil.rmtree(root / "px" / "sac-ln")
+    rep = rp.build_report([root], tmp_path / "rep2", reps=0, poi_reps=50)
+    poi = pd.read_csv(tmp_path / "rep2" / "poi.csv")
+    iso = poi[(poi.group == "isolated") & (poi.method == "isolated-dbc")]
+    assert set(iso.baseline) == {"sac"} and len(iso)
+    curves = [p.name for p in rep.files if p.name.startswith("curves_pixels_video_isolated")]
+    assert curves, [p.name for p in rep.files]
+
+
+def test_ln_table_has_the_papers_numbers_only_beside_state_gaussian_pairs():
+    recs = [_rec("cartpole/balance", m, sd, v + sd) for m, v in (("sac", 900.0), ("sac-ln", 950.0)) for sd in (1, 2)]
+    ln = rp.ln_table(rp.per_task_table(recs, ["return_id"]))
+    assert ln.paper_R.tolist() == [967.5]           # tab:5.2ln, SAC on cartpole/balance

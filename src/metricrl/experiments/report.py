@@ -529,12 +529,21 @@ def pick_baseline(methods: Iterable[str], baseline: str = "sac") -> str | None:
 def group_baseline(group: str, members: Sequence[str], baseline: str = "sac") -> str | None:
     """The comparison point of a figure group: ``baseline`` for the 7 methods, its -ln for the -ln group, the
     method the variants vary (DBC-normed with LN, SimSR), the acting agent's own encoder for the isolated rows
-    (sac-ln, or sac for -nobaseln); the first method in the paper's order when that one did not run."""
+    (sac-ln, or sac for -nobaseln and on pixels, whose sac already has LN); the first method in the paper's
+    order when that one did not run."""
     want = {"": baseline, "ln": baseline + "-ln", "dbc-normed-variants": "dbc-normed-ln",
             "simsr-variants": "simsr"}.get(group)
     if group.startswith("isolated"):
-        want = "sac" if group.endswith("-nobaseln") else "sac-ln"
+        want = "sac" if group.endswith("-nobaseln") or "sac-ln" not in members else "sac-ln"
     return pick_baseline(members, want or baseline)
+
+
+def with_pixel_ref(group: str, members: list[str], obs: str, methods: Iterable[str]) -> list[str]:
+    """``members`` of a figure group in a setting of ``obs``: on pixels the encoders end in LayerNorm already,
+    so plain ``sac`` is the isolated rows' acting agent there (the isolated_pixels sweep runs ``sac``)."""
+    if obs == "pixels" and group.startswith("isolated") and not group.endswith("-nobaseln"):
+        return list(dict.fromkeys(members + [m for m in methods if m.split("[")[0] == "sac"]))
+    return members
 
 
 def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = "sac", reps: int = 2000,
@@ -545,13 +554,15 @@ def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = 
     rows = []
     scores_by_metric = {m: _task_seed_scores(records, m) for m in metrics}
     groups = figure_groups(r.method for r in records)
+    methods = list(dict.fromkeys(r.method for r in records))
+    obs_of = {r.setting: r.params.get("obs", "state") for r in records}
     jobs = []
     for m in metrics:
         scores = scores_by_metric[m]
         for setting in sorted({k[0] for k in scores}):
             present = {k[1] for k in scores if k[0] == setting}
             for group, members in groups.items():
-                ms = [x for x in members if x in present]
+                ms = [x for x in with_pixel_ref(group, members, obs_of[setting], methods) if x in present]
                 base = group_baseline(group, ms, baseline)
                 jobs += [(m, setting, group, meth, base) for meth in _order_methods(ms) if meth != base]
     bar = _bar(len(jobs), f"probability of improvement ({reps} resamples)", progress)
@@ -621,13 +632,16 @@ def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
     """tab:5.2ln: per setting x task x method, R (method) and R' (method-ln), with the paper's."""
     pt = per_task[per_task.metric == "return_id"].set_index(["setting", "task", "method"])
     rows = []
+    none = (math.nan, math.nan)
     for (setting, task, meth), row in pt.iterrows():
         # isolated-<m>-ln puts LayerNorm on phi~, not on the acting agent's representation: not an R / R' pair
         if meth.endswith("-ln") or meth.startswith("isolated-") or (setting, task, meth + "-ln") not in pt.index:
             continue
         ln = pt.loc[(setting, task, meth + "-ln")]
-        pr = paper.ln_paper(task, meth, False) or (math.nan, math.nan)
-        pl = paper.ln_paper(task, meth, True) or (math.nan, math.nan)
+        # the paper's table is of state tasks with IID Gaussian noise: no paper numbers beside other settings
+        paper_setting = row["obs"] == "state" and row["distraction"] == "gaussian"
+        pr = (paper.ln_paper(task, meth, False) if paper_setting else None) or none
+        pl = (paper.ln_paper(task, meth, True) if paper_setting else None) or none
         rows.append(dict(setting=setting, task=task, method=meth, R=row["mean"], R_ci=row["ci"],
                          R_ln=ln["mean"], R_ln_ci=ln["ci"], diff=ln["mean"] - row["mean"],
                          paper_R=pr[0], paper_R_ci=pr[1], paper_R_ln=pl[0], paper_R_ln_ci=pl[1],
@@ -817,6 +831,16 @@ def figure_groups(methods: Iterable[str]) -> dict[str, list[str]]:
         groups[g] = list(dict.fromkeys(groups[g] + [m for m in methods if base[m] in rs]))
     order = {"": 0, "ln": 1}
     return {g: _order_methods(ms) for g, ms in sorted(groups.items(), key=lambda kv: (order.get(kv[0], 2), kv[0]))}
+
+
+def _group_refs(group: str) -> tuple[str, ...]:
+    """The methods :func:`figure_groups` adds to ``group`` as its reference (drawn only beside the group's own)."""
+    if group.startswith("isolated"):
+        return ("sac",) if group.endswith("-nobaseln") else ("sac-ln",)
+    if group.endswith("-variants"):
+        stem = group.removesuffix("-variants")
+        return (stem, stem + "-ln")
+    return ()
 
 
 def _param_sweeps(settings: list[str], params: dict[str, dict], param: str) -> dict[tuple, list[str]]:
@@ -1325,12 +1349,16 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
         fams.setdefault(f"{p['obs']}-{p['distraction'] if p['distraction'] in ('gaussian', 'random_projection') else 'backgrounds'}",
                         []).append(s)
     groups = figure_groups(r.method for r in used)
-    for group, members in groups.items():
+    own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
+    methods = list(dict.fromkeys(r.method for r in used))
+    for group, members_ in groups.items():
         tag = f"_{group}" if group else ""     # the main group keeps the plain file names
-        g_agg = agg[agg.method.isin(members)]
         g_poi = poi[poi.group == group] if poi is not None and not poi.empty else None
         for fam, settings in fams.items():
-            settings = [s for s in settings if (g_agg.setting == s).any()]
+            members = with_pixel_ref(group, members_, fam.split("-")[0], methods)
+            g_agg = agg[agg.method.isin(members)]
+            # a setting where only the group's reference ran (sac-ln of another sweep) is not this group's figure
+            settings = [s for s in settings if ((g_agg.setting == s) & g_agg.method.isin(own[group])).any()]
             if not settings:
                 continue
             settings = sorted(settings, key=lambda s: (params[s].get("noise_dim", 0), params[s].get("noise_std", 0), s))
@@ -1371,6 +1399,9 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
     curve_metrics = list(metrics) + (["gap_id_ood"] if {"return_id", "return_ood"} <= set(metrics) else [])
     for s in dict.fromkeys(k[0] for k in curves):
         for group, members in groups.items():
+            if not any(k[0] == s and k[2] in own[group] for k in curves):
+                continue
+            members = with_pixel_ref(group, members, params[s]["obs"], methods)
             sub = {k: v for k, v in curves.items() if k[2] in members}
             for m in curve_metrics:
                 p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
