@@ -693,3 +693,35 @@ def test_ln_table_has_the_papers_numbers_only_beside_state_gaussian_pairs():
     recs = [_rec("cartpole/balance", m, sd, v + sd) for m, v in (("sac", 900.0), ("sac-ln", 950.0)) for sd in (1, 2)]
     ln = rp.ln_table(rp.per_task_table(recs, ["return_id"]))
     assert ln.paper_R.tolist() == [967.5]           # tab:5.2ln, SAC on cartpole/balance
+
+
+def test_background_runs_on_the_bundled_offline_media_are_flagged(tmp_path, capsys):
+    from metricrl.experiments.sweeps import main_sweep
+
+    pix = dict(obs="pixels", distraction="video", steps=1000, evals=[(1000, 100, 0.5)])
+    for seed in (1, 2):
+        make_run(tmp_path / "runs" / "off" / f"s{seed}", seed=seed, **pix)
+        make_run(tmp_path / "runs" / "kin" / f"s{seed}", seed=seed, media_dir="/data/kin/train",
+                 media_eval_dir="/data/kin/eval", **pix)
+        make_run(tmp_path / "runs" / "clean" / f"s{seed}", seed=seed, obs="pixels", distraction="none",
+                 steps=1000, evals=[(1000, 100, 0.5)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
+    pt = pd.read_csv(tmp_path / "rep" / "per_task.csv")
+    flagged = pt[pt["flags"].fillna("").str.contains("offline media")]
+    assert set(flagged.setting) == {"pixels/video media_dir=None media_eval_dir=None"}   # not kin/train, not none
+    assert "**2 runs with image / video backgrounds used the bundled offline media**" in (
+        tmp_path / "rep" / "report.md").read_text()
+    # the sweep says so before launching
+    assert main_sweep(["pixel_id", f"root={tmp_path / 'sw'}", "dry_run=true", "filter=task=cheetah/run,seed=1"]) == 0
+    err = capsys.readouterr().err
+    assert "28 of 42 runs have image / video backgrounds without media_dir= and media_eval_dir=" in err
+    from PIL import Image
+
+    for sub in ("train", "eval"):
+        (tmp_path / "media" / sub).mkdir(parents=True)
+        for i in range(3):
+            Image.new("RGB", (96, 96), (40 * i, 90, 200)).save(tmp_path / "media" / sub / f"{i}.png")
+    assert main_sweep(["pixel_id", f"root={tmp_path / 'sw'}", "dry_run=true", "filter=task=cheetah/run,seed=1",
+                       f"media_dir={tmp_path / 'media' / 'train'}",
+                       f"media_eval_dir={tmp_path / 'media' / 'eval'}"]) == 0, capsys.readouterr().err
+    assert "offline" not in capsys.readouterr().err

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
+from metricrl.experiments.sweeps import MEDIA_DISTRACTIONS
 
 METRICS = ("return_id", "return_ood", "df_id", "df_ood")
 PAPER_WINDOW = paper.REPORT_WINDOW
@@ -173,6 +174,12 @@ class RunRecord:
     flags: list[str] = field(default_factory=list)
     duplicate_of: str = ""   # another run dir with the same setting, task, method and seed (this one is not used)
     config_keys: dict = field(default_factory=dict)  # the experiment's other trainer keys (_label_settings)
+
+    @property
+    def offline_media(self) -> bool:
+        """An image / video background run without media folders: the bundled clips, not the paper's."""
+        return (self.obs == "pixels" and self.distraction in MEDIA_DISTRACTIONS
+                and not all(json.loads(self.config_keys.get(k, "null")) for k in ("media_dir", "media_eval_dir")))
 
 
 def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
@@ -426,6 +433,8 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
                 flags.append("includes unfinished runs")
             if any(r.fallback for r in rs):
                 flags.append("some runs: last point, not window")
+            if any(r.offline_media for r in rs):
+                flags.append(OFFLINE_MEDIA)
             wins = {tuple(r.window) for r in rs if np.isfinite(r.scores.get(m, math.nan))}
             if len(wins) > 1:
                 flags.append(_mixed_windows(wins))
@@ -441,6 +450,7 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
 
 
 #: a fixed image in the ID env makes every positive equal its anchor (pos = 0, decisions #12): see docs
+OFFLINE_MEDIA = "offline media (no media_dir / media_eval_dir: the bundled clips, not the paper's Kinetics)"
 _TRIVIAL_DF = "ID DF = 1 by construction (one fixed image: positives equal their anchors; use df_ood)"
 
 
@@ -1501,6 +1511,10 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     else:
         md.append("All runs finished and scored inside their window.\n")
     md.append("\nAll runs with status and window: `runs.csv`.\n")
+    if n_off := sum(r.offline_media for r in records):
+        md.append(f"\n**{_n(n_off, 'run')} with image / video backgrounds used the bundled offline media** (no "
+                  "`media_dir` / `media_eval_dir`), not the paper's Kinetics-400 clips: their cells are flagged "
+                  f"\"{OFFLINE_MEDIA}\".\n")
 
     def figlinks(prefix: str, metric: str | None = None) -> None:
         sel = [p for p in figs if p.name.startswith(prefix) and (metric is None or p.stem.endswith("_" + metric))]

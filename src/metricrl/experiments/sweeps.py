@@ -416,6 +416,23 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
                          f"{shown}{more}")
 
 
+MEDIA_DISTRACTIONS = ("images", "images_gray", "video", "video_gray")
+
+
+def offline_media_warning(runs: list[Run]) -> str:
+    """A warning when pixel runs with image / video backgrounds have no media folders: they train on the bundled
+    offline clips, not on the paper's Kinetics-400 driving_car clips ('' when none does)."""
+    off = [r for r in runs if r.overrides.get("obs") == "pixels" and r.overrides.get("distraction") in
+           MEDIA_DISTRACTIONS and not (r.overrides.get("media_dir") and r.overrides.get("media_eval_dir"))]
+    if not off:
+        return ""
+    return (f"{len(off)} of {len(runs)} runs have image / video backgrounds without media_dir= and media_eval_dir=: "
+            "they use the bundled offline media (382 training frames, one 120-frame eval clip; docs/envs.md "
+            "\"Offline default\"), not the paper's Kinetics-400 driving_car clips (817 train / 90 eval). Pass "
+            "media_dir=<train clips> media_eval_dir=<held-out clips> to reproduce the paper; the report flags "
+            "these runs")
+
+
 # ----------------------------------------------------------------------------- filtering
 def parse_filter(expr: str) -> list[tuple[str, bool, list[str]]]:
     """``task=cheetah/*,agent=sac|simsr,seed!=3`` -> [(key, negate, [glob, ...]), ...] (all must hold)."""
@@ -611,6 +628,8 @@ def main_sweep(argv: list[str]) -> int:
     except (SweepError, ValueError) as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
+    if warn := offline_media_warning(runs):
+        print(f"metricrl sweep: warning: {warn}", file=sys.stderr)
 
     if dry_run:
         from collections import Counter
