@@ -14,6 +14,7 @@ median over rounds of the mean wall-clock time of a block of consecutive updates
 from __future__ import annotations
 
 import argparse
+import csv
 import statistics
 import time
 
@@ -98,6 +99,9 @@ def main(argv=None):
                     help="pixel encoder precision(s), comma-separated: fp32, bf16 (state always runs fp32)")
     ap.add_argument("--no-flush-denormal", action="store_true",
                     help="keep float32 denormals (the runner flushes them: flush_denormal=true)")
+    ap.add_argument("--csv", default=None,
+                    help="also write method,obs,precision,ms rows here (`metricrl report --update-times FILE` "
+                         "turns them into tab:model_update_time)")
     args = ap.parse_args(argv)
     torch.set_flush_denormal(not args.no_flush_denormal)  # before the first parallel op, like the runner
     if args.threads:
@@ -107,6 +111,7 @@ def main(argv=None):
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     print(f"torch {torch.__version__}, device={dev}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
           f"sequential_update={not args.fused}, flush_denormal={not args.no_flush_denormal}")
+    rows: list[tuple] = []
     for mode in ("state", "pixel"):
         if (mode == "pixel" and args.no_pixel) or (mode == "state" and args.no_state):
             continue
@@ -116,6 +121,7 @@ def main(argv=None):
         precisions = args.precision.split(",") if pixel else ["fp32"]
         res = time_presets(args.presets, pixel, iters, rounds, args.batch_size, not args.fused, args.warm,
                            precisions, args.device)
+        rows += [(name, "pixels" if pixel else "state", p, ms) for (name, p), ms in res.items()]
         for prec in precisions:
             sub = {name: ms for (name, p), ms in res.items() if p == prec}
             sac = sub.get("sac")
@@ -135,6 +141,12 @@ def main(argv=None):
                 elif pixel and len(precisions) > 1 and prec != precisions[0]:
                     line += f"{ms / res[(name, precisions[0])]:>9.2f}"
                 print(line)
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["method", "obs", "precision", "ms"])
+            w.writerows((n, o, p, f"{ms:.4f}") for n, o, p, ms in rows)
+        print(f"\nwrote {args.csv}: metricrl report <runs> --update-times {args.csv}")
 
 
 if __name__ == "__main__":

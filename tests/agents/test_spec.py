@@ -17,6 +17,10 @@ def test_presets_listed_with_descriptions():
                                "isolated-zp", "isolated-deepmdp", "isolated-dbc-zp", "isolated-mico-ln",
                                "isolated-simsr-zp-ln-nobaseln"):
         assert name in p and isinstance(p[name], str) and p[name]
+    # `metricrl presets` tells every preset apart (isolated-simsr-zp once read exactly like isolated-simsr)
+    same = {d: [n for n in p if p[n] == d] for d in p.values()}
+    assert all(len(ns) == 1 for ns in same.values()), [ns for ns in same.values() if len(ns) > 1]
+    assert "+ ZP (gradient into phi_tilde)" in p["isolated-simsr-zp"] and "detached" not in p["isolated-simsr-zp"]
     with pytest.raises(ValueError, match="valid presets"):
         get_preset("dbc_normed")
 

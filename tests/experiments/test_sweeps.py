@@ -197,7 +197,7 @@ def test_filter():
 def test_cli_list_and_dry_run(capsys, tmp_path):
     assert main_sweep(["--list"]) == 0
     out = capsys.readouterr().out
-    assert "paper" in out and "20580 runs" in out and "370 task configs" in out
+    assert "paper" in out and "20580 runs" in out and "370 task configs (294 distinct)" in out   # 370 - 20 - 56
     assert main_sweep(["ablation_ln", f"root={tmp_path}", "dry_run=true", "filter=task=hopper/hop,agent=dbc*",
                        "steps=1000"]) == 0
     out = capsys.readouterr().out.strip().splitlines()

@@ -152,7 +152,10 @@ for _m in ("dbc", "dbc-normed", "mico", "simsr"):
     _d, _kw = _ISO[_m]
     _kw = dict(_kw, transition=_kw.get("transition", "probabilistic") if _kw.get("transition", "none") != "none"
                else "probabilistic", zp=True, zp_detach=False)
-    _ISO[f"{_m}-zp"] = (_d.replace(" on phi_tilde", " + ZP on phi_tilde", 1), _kw)
+    # ZP now trains phi_tilde through the model: a note on detached models no longer holds
+    _head, _, _note = _d.partition(" (")
+    _ISO[f"{_m}-zp"] = (_head.replace(" metric loss", " metric loss + ZP (gradient into phi_tilde)", 1)
+                        + ("" if not _note or "detached" in _note else f" ({_note}"), _kw)
 for _m, (_d, _kw) in _ISO.items():
     for _iso_ln in (False, True):
         for _base_ln in (True, False):

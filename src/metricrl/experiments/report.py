@@ -668,6 +668,8 @@ def update_time_table(path: str | Path) -> pd.DataFrame:
     if missing:
         raise ValueError(f"{path}: update-time CSV needs columns method, obs, ms (missing {sorted(missing)})")
     df["obs"] = df["obs"].replace({"pixel": "pixels"})
+    if "precision" in df and (df["precision"] == "fp32").any():
+        df = df[df["precision"] == "fp32"]    # the paper's numerics (bench_update.py --csv also writes bf16 rows)
     g = df.groupby(["obs", "method"], as_index=False)["ms"].mean()
     rows = []
     for obs, d in g.groupby("obs"):

@@ -521,8 +521,11 @@ def list_sweeps(out=None) -> None:
     for name, path in named_sweeps().items():
         try:
             sw = load_sweep(path)
-            n, ntc = len(sw.runs()), len(sw.task_configurations())
-            print(f"{name:22s} {n:7d} runs  {ntc:4d} task configs  {sw.description}", file=out)
+            n, tcs = len(sw.runs()), sw.task_configurations()
+            # composite sweeps count each part's configurations, as the paper's 370 does; say where they repeat
+            distinct = len({tuple(sorted((k, fmt(v)) for k, v in c.items())) for c in tcs})
+            rep = f" ({distinct} distinct)" if distinct != len(tcs) else ""
+            print(f"{name:22s} {n:7d} runs  {len(tcs):4d} task configs{rep}  {sw.description}", file=out)
         except SweepError as e:  # pragma: no cover - a broken packaged file
             print(f"{name:22s} ERROR {e}", file=out)
 
