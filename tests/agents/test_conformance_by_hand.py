@@ -9,6 +9,8 @@ import math
 
 import pytest
 import torch
+
+from metricrl.nets import models
 import torch.nn.functional as F
 
 from metricrl.agents import Batch, get_preset, make_agent
@@ -124,6 +126,8 @@ def test_every_loss_of_an_update_by_hand(name, monkeypatch):
             for p in tgt.parameters():
                 p.add_(0.05 * torch.randn(p.shape, generator=g))
     monkeypatch.setattr(torch, "randn_like", lambda t, **kw: torch.full_like(t, EPS))
+    # isolated agents' model samples come from their own generator (agent.branch_rng): fixed the same way
+    monkeypatch.setattr(models, "_randn", lambda t, generator=None: torch.full_like(t, EPS))
     losses = ag.loss_graph(Batch(x, a, r, xn))
 
     with torch.no_grad():

@@ -16,6 +16,7 @@ actor reuse the features computed at the parameters the update started from (one
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from collections.abc import Callable
@@ -152,32 +153,18 @@ class Agent:
         # ---- latent branch: phi (ordinary) or phi_tilde (isolated) ------------------------------------
         nets: dict[str, nn.Module] = dict(encoder=self.encoder, actor=self.actor, critic=self.critic,
                                           encoder_target=self.encoder_target, critic_target=self.critic_target)
-        if s.isolated:
-            self.metric_encoder = make_encoder(self.obs_shape, s.iso_feature_dim,
-                                               s.resolved_post(self.pixel, isolated_encoder=True), **mn)
-            self.metric_encoder_target = copy.deepcopy(self.metric_encoder)
-            for p in self.metric_encoder_target.parameters():
-                p.requires_grad_(False)
-            nets.update(metric_encoder=self.metric_encoder, metric_encoder_target=self.metric_encoder_target)
-            branch_dim, branch_max_norm = s.iso_feature_dim, s.iso_max_norm
-        else:
-            self.metric_encoder, self.metric_encoder_target = self.encoder, self.encoder_target
-            branch_dim, branch_max_norm = s.feature_dim, s.max_norm
-        self.branch_dim = branch_dim
-        self.transition = self.reward_decoder = self.reward_var_decoder = None
-        if s.transition != "none":
-            self.transition = make_transition_model(
-                s.transition, branch_dim, self.action_dim, s.model_hidden_dim, s.ensemble_size,
-                sigma_min=s.sigma_min, sigma_max=s.sigma_max, max_norm_p=s.max_norm_p,
-                max_norm_radius=self.max_norm_radius if branch_max_norm else None)
-            nets["transition"] = self.transition
-        if s.rp != "none":
-            in_dim = branch_dim + (self.action_dim if s.rp == "state_action" else 0)
-            self.reward_decoder = RewardDecoder(in_dim, s.model_hidden_dim)
-            nets["reward_decoder"] = self.reward_decoder
-        if s.reward_variance:
-            self.reward_var_decoder = StateRewardVarianceDecoder(branch_dim, s.model_hidden_dim)
-            nets["reward_var_decoder"] = self.reward_var_decoder
+        # Isolated agents (paper §4.4: "regardless of the metric learning method, a SAC agent collects data"):
+        # phi_tilde and its models are initialised and sampled from their own generator, so the acting agent
+        # draws exactly what sac-ln draws: same weights, actions and data for every phi_tilde objective.
+        self.branch_rng: torch.Generator | None = None
+        fork = torch.random.fork_rng(devices=[]) if s.isolated else contextlib.nullcontext()
+        with fork:
+            if s.isolated:
+                seed = int(torch.randint(0, 2**62, (1,)).item())   # from a copy of the global state
+                torch.manual_seed(seed)
+                self.branch_rng = torch.Generator(device=self.device)
+                self.branch_rng.manual_seed(seed + 1)
+            self._build_branch(s, nets, mn)
         self.nets = nn.ModuleDict(nets).to(self.device)
         for m in self.nets.modules():
             if isinstance(m, PixelEncoder):
@@ -227,6 +214,35 @@ class Agent:
         if s.isolated:
             self._soft.append((list(self.metric_encoder_target.parameters()),
                                list(self.metric_encoder.parameters()), s.encoder_tau))
+
+    def _build_branch(self, s: MethodSpec, nets: dict[str, nn.Module], mn: dict) -> None:
+        """phi_tilde (isolated) and the transition / reward models, added to ``nets``."""
+        if s.isolated:
+            self.metric_encoder = make_encoder(self.obs_shape, s.iso_feature_dim,
+                                               s.resolved_post(self.pixel, isolated_encoder=True), **mn)
+            self.metric_encoder_target = copy.deepcopy(self.metric_encoder)
+            for p in self.metric_encoder_target.parameters():
+                p.requires_grad_(False)
+            nets.update(metric_encoder=self.metric_encoder, metric_encoder_target=self.metric_encoder_target)
+            branch_dim, branch_max_norm = s.iso_feature_dim, s.iso_max_norm
+        else:
+            self.metric_encoder, self.metric_encoder_target = self.encoder, self.encoder_target
+            branch_dim, branch_max_norm = s.feature_dim, s.max_norm
+        self.branch_dim = branch_dim
+        self.transition = self.reward_decoder = self.reward_var_decoder = None
+        if s.transition != "none":
+            self.transition = make_transition_model(
+                s.transition, branch_dim, self.action_dim, s.model_hidden_dim, s.ensemble_size,
+                sigma_min=s.sigma_min, sigma_max=s.sigma_max, max_norm_p=s.max_norm_p,
+                max_norm_radius=self.max_norm_radius if branch_max_norm else None)
+            nets["transition"] = self.transition
+        if s.rp != "none":
+            in_dim = branch_dim + (self.action_dim if s.rp == "state_action" else 0)
+            self.reward_decoder = RewardDecoder(in_dim, s.model_hidden_dim)
+            nets["reward_decoder"] = self.reward_decoder
+        if s.reward_variance:
+            self.reward_var_decoder = StateRewardVarianceDecoder(branch_dim, s.model_hidden_dim)
+            nets["reward_var_decoder"] = self.reward_var_decoder
 
     # ------------------------------------------------------------------------------------------------
     def resolved(self) -> dict[str, Any]:
@@ -286,7 +302,7 @@ class Agent:
     def _permutation(self, n: int) -> torch.Tensor:
         if self.permutation_fn is not None:
             return self.permutation_fn(n).to(self.device)
-        return sample_permutation(n, self.device)
+        return sample_permutation(n, self.device, self.branch_rng)
 
     def _encode_online(self, obs, next_obs, need_next: bool):
         """-> (h, z, h_next, z_next): z with gradient, h_next / z_next without."""
@@ -324,7 +340,7 @@ class Agent:
             terms["aux/zp"] = zp.detach()
             total = total + s.lambda_ZP * zp
         if s.rp == "next_latent":
-            r_hat = self.reward_decoder(self.transition.sample(pred(s.rp_detach)))
+            r_hat = self.reward_decoder(self.transition.sample(pred(s.rp_detach), self.branch_rng))
             rp = F.mse_loss(r_hat, reward)
             terms["aux/rp"] = rp.detach()
             total = total + s.lambda_RP * rp
@@ -353,7 +369,7 @@ class Agent:
                         pm = self.transition(z, action)
                     pm = type(pm)(*(None if t is None else t.detach() for t in pm))
                     if s.next_latent == "transition_sample":
-                        next_mean = self.transition.sample(pm)
+                        next_mean = self.transition.sample(pm, self.branch_rng)
                     else:
                         next_mean, next_std = self.transition.gaussian(pm)
                         if s.next_latent == "transition_mean":
@@ -531,14 +547,15 @@ class Agent:
 
     def checkpoint_state(self) -> dict:
         """Everything needed to continue training bit-identically: nets (incl. targets), optimizers, log_alpha,
-        grad_steps. The agent owns no RNG of its own (it draws from the global torch RNG, which the runner
-        checkpoints)."""
+        grad_steps, and an isolated agent's branch generator (everything else draws from the global torch RNG,
+        which the runner checkpoints)."""
         return copy.deepcopy({
             "spec": self.spec.to_dict(),
             "nets": self.nets.state_dict(),
             "log_alpha": self.log_alpha.detach(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "grad_steps": self.grad_steps,
+            "branch_rng": None if self.branch_rng is None else self.branch_rng.get_state(),
         })
 
     def load_checkpoint_state(self, state: dict) -> None:
@@ -552,6 +569,8 @@ class Agent:
             o.load_state_dict(state["optimizers"][k])
             self._step[k].reset()
         self.grad_steps = int(state["grad_steps"])
+        if self.branch_rng is not None and state.get("branch_rng") is not None:  # older checkpoints: none kept
+            self.branch_rng.set_state(state["branch_rng"])
 
 
 def make_agent(spec_or_name: MethodSpec | str, obs_shape, action_dim: int, action_repeat: float,

@@ -48,10 +48,10 @@ class TransitionModel(nn.Module):
             std = self.sigma_min + (self.sigma_max - self.sigma_min) * torch.sigmoid(self.fc_sigma(h))
         return Prediction(self._norm(mu), mu, std)
 
-    def sample(self, pred: Prediction) -> torch.Tensor:
+    def sample(self, pred: Prediction, generator: torch.Generator | None = None) -> torch.Tensor:
         if pred.std is None:
             return pred.mean
-        return self._norm(pred.raw_mean + pred.std * torch.randn_like(pred.raw_mean))
+        return self._norm(pred.raw_mean + pred.std * _randn(pred.raw_mean, generator))
 
     @staticmethod
     def nll(pred: Prediction, target: torch.Tensor) -> torch.Tensor:
@@ -63,6 +63,13 @@ class TransitionModel(nn.Module):
     @staticmethod
     def gaussian(pred: Prediction) -> tuple[torch.Tensor, torch.Tensor | None]:
         return pred.mean, pred.std
+
+
+def _randn(like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """randn_like(like), from ``generator`` when given (isolated agents' own stream), else the global RNG."""
+    if generator is None:
+        return torch.randn_like(like)
+    return torch.randn(like.shape, generator=generator, dtype=like.dtype, device=like.device)
 
 
 class EnsembleTransitionModel(nn.Module):
@@ -84,12 +91,12 @@ class EnsembleTransitionModel(nn.Module):
         std = torch.stack([p.std for p in preds]) if self.probabilistic else None
         return Prediction(torch.stack([p.mean for p in preds]), torch.stack([p.raw_mean for p in preds]), std)
 
-    def sample(self, pred: Prediction) -> torch.Tensor:
-        k = torch.randint(len(self.members), (1,), device=pred.mean.device)
+    def sample(self, pred: Prediction, generator: torch.Generator | None = None) -> torch.Tensor:
+        k = torch.randint(len(self.members), (1,), device=pred.mean.device, generator=generator)
         if pred.std is None:
             return pred.mean.index_select(0, k)[0]
         raw, std = pred.raw_mean.index_select(0, k)[0], pred.std.index_select(0, k)[0]
-        return self.members[0]._norm(raw + std * torch.randn_like(raw))
+        return self.members[0]._norm(raw + std * _randn(raw, generator))
 
     @staticmethod
     def nll(pred: Prediction, target: torch.Tensor) -> torch.Tensor:
