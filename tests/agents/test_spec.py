@@ -41,6 +41,35 @@ def test_paper_exceptions():
     assert simsr.encoder_post == "l2_norm" and simsr.zp and simsr.next_latent == "transition_sample"
 
 
+@pytest.mark.parametrize("preset, kw", [
+    ("isolated-zp", dict(zp=False)),
+    ("isolated-zp", dict(lambda_ZP=0.0)),                     # trained nothing, silently (phi_tilde's DF: random)
+    ("isolated-deepmdp", dict(zp_detach=True, rp_detach=True)),
+    ("isolated-dbc", dict(lambda_M=0.0)),
+    ("isolated-simsr", dict(lambda_M=0.0)),
+])
+def test_an_isolated_phi_tilde_that_no_loss_trains_is_refused(preset, kw):
+    # before: accepted, then "stack expects a non-empty TensorList" at the first update (or no learning at all)
+    with pytest.raises(ValueError, match="no loss trains phi_tilde"):
+        get_preset(preset).replace(**kw)
+
+
+def test_an_update_whose_latent_losses_all_skip_the_encoder_runs():
+    import torch
+
+    from metricrl.agents import Batch, make_agent
+    spec = get_preset("dbc").replace(lambda_M=0.0, zp_detach=True, rp_detach=True)   # SAC + detached models
+    ag = make_agent(spec, (6,), 2, action_repeat=4)
+    g = torch.Generator().manual_seed(0)
+    b = Batch(torch.randn(8, 6, generator=g), torch.rand(8, 2, generator=g), torch.rand(8, generator=g),
+              torch.randn(8, 6, generator=g))
+    before = {k: v.clone() for k, v in ag.transition.state_dict().items()}
+    for _ in range(2):
+        terms = ag.update(b)
+    assert torch.isfinite(terms["aux/zp"]) and ag.grad_steps == 2
+    assert any(not torch.equal(before[k], v) for k, v in ag.transition.state_dict().items())  # the model trains
+
+
 @pytest.mark.parametrize("kw, msg", [
     (dict(d_R="rap", metric_loss="mse", transition="probabilistic"), "reward variance"),
     (dict(reward_variance=True, lambda_SR=0.0), "reward signal"),
@@ -52,7 +81,7 @@ def test_paper_exceptions():
     (dict(metric_loss="mse", transition="none"), "needs a transition model"),
     (dict(zp=True), "need a transition model"),
     (dict(metric_loss="mse", transition="probabilistic", d_T="psi"), "next_latent"),
-    (dict(isolated=True), "nothing to learn"),
+    (dict(isolated=True), "no loss trains phi_tilde"),
     (dict(encoder_post="tanh"), "encoder_post"),
     (dict(hidden_dim=1.5), "hidden_dim"),
     (dict(target_trick=True), "without a metric loss"),

@@ -69,6 +69,8 @@ class _AdamStep:
 
     def __call__(self, grads) -> None:
         key = tuple(g is not None for g in grads)
+        if not any(key):   # no loss reached these parameters this step (e.g. every latent loss detached)
+            return
         c = self._cache
         if c is None or c[0] != key:
             for p, g in zip(self.params, grads):

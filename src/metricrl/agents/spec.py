@@ -126,6 +126,13 @@ class MethodSpec:
         """Whether anything besides the RL loss trains an encoder (phi, or phi_tilde when isolated)."""
         return self.has_metric or self.zp or self.rp != "none" or self.reward_variance
 
+    @property
+    def trains_branch_encoder(self) -> bool:
+        """Whether a latent loss with a positive weight has a gradient into the branch encoder (phi / phi_tilde)."""
+        return (self.has_metric or (self.zp and not self.zp_detach and self.lambda_ZP > 0)
+                or (self.rp != "none" and not self.rp_detach and self.lambda_RP > 0)
+                or (self.reward_variance and self.lambda_SR > 0))
+
     def inert_fields(self) -> dict[str, str]:
         """Fields whose value cannot change what this spec trains, with the reason (``agent.lambda_M=0.3`` on
         SAC, ``agent.beta`` without MICo's distance, ...): the runner warns when a command line sets one."""
@@ -278,8 +285,10 @@ class MethodSpec:
                 bad("the target trick / EMA next latents need an EMA encoder: encoder_tau must be > 0")
         elif self.metric_loss is None and self.target_trick:
             bad("target_trick=True without a metric loss has no effect; set metric_loss")
-        if self.isolated and not self.has_latent_losses:
-            bad("isolated=True but phi_tilde has nothing to learn: set a metric loss, zp or rp")
+        if self.isolated and not self.trains_branch_encoder:
+            bad("isolated=True but no loss trains phi_tilde, so its DF would be that of a random encoder: set a "
+                "metric loss with lambda_M > 0, or zp=True with zp_detach=False and lambda_ZP > 0, or rp with "
+                "rp_detach=False and lambda_RP > 0, or reward_variance=True")
 
 
 def _field_kinds() -> dict[str, tuple[type, bool]]:
