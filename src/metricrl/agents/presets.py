@@ -160,8 +160,10 @@ for _m, (_d, _kw) in _ISO.items():
     for _iso_ln in (False, True):
         for _base_ln in (True, False):
             _n = f"isolated-{_m}" + ("-ln" if _iso_ln else "") + ("" if _base_ln else "-nobaseln")
-            _desc = (f"isolated: {_d}; base SAC {'with' if _base_ln else 'without'} LN"
-                     + ("; LN on phi_tilde" if _iso_ln else ""))
+            # pixel encoders end in LayerNorm by default (encoder_post=auto): these two switches are state-only
+            _auto = _kw.get("iso_encoder_post", "auto") == "auto"
+            _desc = (f"isolated: {_d}; base SAC {'with LN' if _base_ln else 'without LN (state; pixels keep it)'}"
+                     + (f"; LN on phi_tilde{' (pixels: there anyway)' if _auto else ''}" if _iso_ln else ""))
             _add(_n, _desc, **dict(_ISO_BASE, **_kw, layer_norm=_base_ln, iso_layer_norm=_iso_ln))
 
 BENCHMARKED = ("sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr")
