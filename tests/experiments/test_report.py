@@ -1,5 +1,8 @@
 import json
 import math
+import re
+import tracemalloc
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +151,110 @@ def test_poi_and_unequal_seeds():
     assert len(poi) == 1 and poi.baseline.iloc[0] == "sac" and poi.poi.iloc[0] == pytest.approx(1.0)
 
 
+def _rliable_poi_ci(x, y, reps, global_seed):
+    """The CI the report computed before (rliable's own bootstrap), with the global np.random seeded: rliable 1.2
+    draws its resamples from it, ignoring random_state. The global state is restored."""
+    rly, rmetrics = rp.rliable_modules()
+    state = np.random.get_state()
+    try:
+        np.random.seed(global_seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            _, ci = rly.get_interval_estimates({"p": [x, y]}, rmetrics.probability_of_improvement, reps=reps,
+                                               random_state=np.random.RandomState(global_seed))
+    finally:
+        np.random.set_state(state)
+    return tuple(float(v) for v in np.ravel(ci["p"]))
+
+
+def _poi_examples():
+    """(runs x tasks) pairs: continuous, integer scores (ties within and across methods), unequal run counts,
+    one run on a side, identical columns."""
+    rng = np.random.default_rng(5)
+    out = [(rng.normal(1, 1, (5, 3)), rng.normal(0, 1, (4, 3))),
+           (rng.integers(0, 4, (6, 4)).astype(float), rng.integers(0, 4, (3, 4)).astype(float)),
+           (rng.integers(0, 3, (1, 5)).astype(float), rng.integers(0, 3, (7, 5)).astype(float)),
+           (rng.normal(0, 1, (12, 20)), rng.normal(0.2, 1, (12, 20)))]
+    x = rng.integers(0, 5, (4, 3)).astype(float)
+    y = x.copy()
+    y[:, 2] = rng.integers(0, 5, 4)
+    return out + [(x, y), (x, x.copy())]
+
+
+def test_poi_point_estimate_is_rliables_exactly():
+    rmetrics = rp.rliable_modules()[1]
+    for x, y in _poi_examples():
+        for a, b in ((x, y), (y, x)):
+            p, _, _ = rp.rliable_poi(a, b, reps=0)
+            assert p == float(rmetrics.probability_of_improvement(a, b)) and p == pytest.approx(oracle_poi(a, b))
+
+
+def test_poi_bootstrap_ci_matches_rliable_and_is_deterministic(monkeypatch):
+    # same draws as rliable after np.random.seed(seed) (rliable's choice order, from RandomState(seed)): equal CI
+    for x, y in _poi_examples()[:3] + _poi_examples()[4:5]:
+        assert rp.rliable_poi(x, y, reps=200, seed=3)[1:] == _rliable_poi_ci(x, y, 200, 3)
+    # several chunks of resamples give the same draws and bounds as one
+    x, y = _poi_examples()[1]
+    one = rp.rliable_poi(x, y, reps=500, seed=1)
+    monkeypatch.setattr(rp, "_POI_CHUNK", 7 * (6 + 3) * 4)   # 7 resamples per chunk, a short last one
+    assert rp.rliable_poi(x, y, reps=500, seed=1) == one
+    monkeypatch.undo()
+    # against rliable's bootstrap with other draws (another global seed): within Monte-Carlo noise. Tolerance per
+    # bound: 4 sqrt(2) sd, sd = that bound's spread over 20 seeds of our bootstrap (~0.01 at 1000 resamples): two
+    # independent estimates differ with sd sqrt(2) sd, so 4 sigma of it. The exact match above is the sharp check.
+    x = np.random.default_rng(7).integers(0, 6, (6, 3)).astype(float) + 0.5
+    y = np.random.default_rng(8).integers(0, 6, (5, 3)).astype(float)
+    p, lo, hi = rp.rliable_poi(x, y, reps=1000)
+    sd = np.array([rp.rliable_poi(x, y, reps=1000, seed=s)[1:] for s in range(1, 21)]).std(axis=0, ddof=1)
+    ref = _rliable_poi_ci(x, y, 1000, 2024)
+    assert 0 < sd.max() < 0.03 and lo < p < hi
+    assert abs(lo - ref[0]) <= 4 * math.sqrt(2) * sd[0] and abs(hi - ref[1]) <= 4 * math.sqrt(2) * sd[1]
+    # deterministic: the global np.random neither matters nor is touched
+    state = np.random.get_state()[1].copy()
+    np.random.seed(99)
+    before = np.random.get_state()[1].copy()
+    assert rp.rliable_poi(x, y, reps=1000) == (p, lo, hi)
+    assert (np.random.get_state()[1] == before).all() and not (before == state).all()
+
+
+def test_poi_edge_cases_and_memory(monkeypatch):
+    x, y = _poi_examples()[0]
+    p, lo, hi = rp.rliable_poi(x, y, reps=0)
+    assert 0 <= p <= 1 and math.isnan(lo) and math.isnan(hi)
+    p, lo, hi = rp.rliable_poi(x[:1], y[:1], reps=100)                # one run against one: no CI
+    assert p == pytest.approx(oracle_poi(x[:1], y[:1])) and math.isnan(lo) and math.isnan(hi)
+    p, lo, hi = rp.rliable_poi(x[:1], y, reps=100)                   # one run on one side only: a CI
+    assert lo <= p <= hi
+    # 12 x 12 runs x 20 tasks x 2000 resamples stays well under ~200 MB
+    rng = np.random.default_rng(0)
+    tracemalloc.start()
+    try:
+        p, lo, hi = rp.rliable_poi(rng.normal(0, 1, (12, 20)), rng.normal(0, 1, (12, 20)), reps=2000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 2 ** 20 and lo < p < hi
+    monkeypatch.setitem(rp._RLIABLE, "mods", None)                  # as before: no rliable, no PoI
+    assert all(math.isnan(v) for v in rp.rliable_poi(x, y, reps=10))
+
+
+def test_t_bands_equal_per_point_t_interval():
+    rng = np.random.default_rng(0)
+    v = rng.normal(500, 100, (9, 60))
+    v[rng.random(v.shape) < 0.4] = np.nan                 # n varies from point to point
+    v[0, 5], v[2, 6] = np.inf, -np.inf                     # non-finite values are left out, as t_interval does
+    v[:, 7] = np.nan                                       # n = 0: mean and half-width NaN
+    v[1:, 8], v[0, 8] = np.nan, 480.0                      # n = 1: the value, half-width NaN
+    v[:, 9] = 3.0                                          # constant: half-width 0
+    mean, half, n = rp.t_bands(v)
+    ref = [rp.t_interval(c) for c in v.T]
+    assert n.tolist() == [c for *_, c in ref] and len(set(n.tolist())) >= 5 and {0, 1} <= set(n.tolist())
+    np.testing.assert_allclose(mean, [a for a, _, _ in ref], rtol=1e-13, atol=0)   # NaNs must match too
+    np.testing.assert_allclose(half, [b for _, b, _ in ref], rtol=1e-13, atol=0)
+    assert mean[8] == v[0, 8] and np.isnan(half[8]) and np.isnan(mean[7]) and half[9] == 0
+    assert rp.t_bands(v, level=0.9)[1][0] == pytest.approx(rp.t_interval(v[:, 0], level=0.9)[1], rel=1e-13)
+
+
 def test_without_rliable(tmp_path, monkeypatch):
     _synthetic(tmp_path)
     monkeypatch.setitem(rp._RLIABLE, "mods", None)
@@ -244,6 +351,7 @@ include:
     # the long parts show progress bars on stderr (the bootstrap of a paper-sized sweep takes minutes) ...
     assert "reading runs" in cap.err and "bootstrap CIs (200 resamples)" in cap.err
     assert "probability of improvement" in cap.err and "writing figures" in cap.err
+    assert re.search(r"\bfigures: +\d+%", cap.err)   # the figure step's own bar
     # ... and --quiet silences them for cluster logs
     assert rp.main_report([str(root), "--out", str(tmp_path / "rep4"), "--quiet", "--reps", "50",
                            "--metric", "return_id"]) == 0

@@ -58,6 +58,26 @@ def t_interval(values: Iterable[float], level: float = CI_LEVEL) -> tuple[float,
     return float(x.mean()), half, n
 
 
+def t_bands(values: np.ndarray, level: float = CI_LEVEL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`t_interval` of every column of a (runs x points) array at once: (mean, half-width, n) arrays over
+    each column's finite values (NaN / inf left out); mean NaN with none, half-width NaN with fewer than 2.
+    One vectorised t quantile over the distinct n (the curves' per-point t_interval was most of a figure)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=float)
+    ok = np.isfinite(v)
+    n = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(ok, v, 0.0).sum(axis=0) / n
+        sd = np.sqrt((np.where(ok, v - mean, 0.0) ** 2).sum(axis=0) / (n - 1))
+    half = np.full(n.shape, math.nan)
+    many = n >= 2
+    if many.any():
+        ns, inv = np.unique(n[many], return_inverse=True)
+        half[many] = stats.t.ppf(0.5 + level / 2, ns - 1)[inv] * sd[many] / np.sqrt(n[many])
+    return mean, half, n
+
+
 def iqm(x: np.ndarray) -> float:
     from scipy import stats
 
@@ -124,22 +144,49 @@ def rliable_aggregate(mat: np.ndarray, reps: int = 2000, level: float = CI_LEVEL
     return out
 
 
+_POI_CHUNK = 2 ** 20  # rliable_poi: bootstrap draws per chunk of resamples (~25 MB of intermediates)
+
+
 def rliable_poi(x: np.ndarray, y: np.ndarray, reps: int = 2000, level: float = CI_LEVEL, seed: int = 0
                 ) -> tuple[float, float, float]:
     """rliable's probability of improvement P(X > Y) (Mann-Whitney per task, averaged over tasks) of two
-    (runs x tasks) matrices over the same tasks, with its stratified independent bootstrap CI."""
-    mods = rliable_modules()
-    if mods is None:
+    (runs x tasks) matrices over the same tasks, with its stratified independent bootstrap percentile CI.
+
+    Computed with numpy, as rliable 1.2 defines it (``metrics.probability_of_improvement`` in
+    ``rly.get_interval_estimates``, which cost a scipy Mann-Whitney test per task per resample): per task
+    U / (n_x n_y) = P(X > Y) + P(X = Y) / 2 over all run pairs, averaged over tasks; per resample each task's
+    x runs and y runs are drawn with replacement, independently, in rliable's order (x's then y's index
+    matrix, ``choice``), but from ``RandomState(seed)``: rliable draws from the global np.random whatever
+    random_state says, so its CIs changed between reports. The point estimate and the CI equal rliable's
+    (the latter after ``np.random.seed(seed)``). Resamples are evaluated in chunks (bounded memory)."""
+    if rliable_modules() is None:  # as before: without rliable the report has no probability of improvement
         return math.nan, math.nan, math.nan
-    rly, rmetrics = mods
-    point = float(rmetrics.probability_of_improvement(x, y))
-    if reps <= 0 or (x.shape[0] < 2 and y.shape[0] < 2):
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    nx, ny, n_tasks = x.shape[0], y.shape[0], x.shape[1]
+    # g[t, i, j] = 1 if x_i > y_j on task t, 0.5 if equal, else 0: U of a resample = sum_ij cx_i g_ij cy_j
+    # (cx, cy: how often each run was drawn), all sums of halves, so exact in float64 in any order
+    xt, yt = x.T[:, :, None], y.T[:, None, :]
+    g = (xt > yt) + 0.5 * (xt == yt)
+    point = float(np.mean(g.sum(axis=(1, 2)) / (nx * ny)))
+    if reps <= 0 or (nx < 2 and ny < 2):
         return point, math.nan, math.nan
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        _, ci = rly.get_interval_estimates({"p": [x, y]}, rmetrics.probability_of_improvement, reps=reps,
-                                           confidence_interval_size=level, random_state=np.random.RandomState(seed))
-    return point, float(np.ravel(ci["p"])[0]), float(np.ravel(ci["p"])[1])
+    rs = np.random.RandomState(seed)
+    chunk = max(1, min(reps, _POI_CHUNK // max(1, n_tasks * (nx + ny))))
+    boot = np.empty(reps)
+    cells = np.arange(chunk * n_tasks).reshape(chunk, 1, n_tasks)  # (resample, task) cell of each draw
+    for start in range(0, reps, chunk):
+        c = min(chunk, reps - start)
+        ix, iy = np.empty((c, nx, n_tasks), np.intp), np.empty((c, ny, n_tasks), np.intp)
+        for r in range(c):
+            ix[r], iy[r] = rs.choice(nx, (nx, n_tasks)), rs.choice(ny, (ny, n_tasks))
+        cx = np.bincount((cells[:c] * nx + ix).ravel(), minlength=c * n_tasks * nx).reshape(c, n_tasks, nx)
+        cy = np.bincount((cells[:c] * ny + iy).ravel(), minlength=c * n_tasks * ny).reshape(c, n_tasks, ny)
+        # (task, resample, y run) = sum_i cx g, then sum_j with cy: U per (task, resample)
+        u = (np.matmul(cx.transpose(1, 0, 2).astype(float), g) * cy.transpose(1, 0, 2)).sum(axis=2)
+        boot[start:start + c] = np.mean(np.ascontiguousarray(u.T) / (nx * ny), axis=1)
+    alpha = (1.0 - level) / 2  # arch's percentile interval, as rliable calls it
+    lo, hi = np.percentile(boot, [100 * alpha, 100 * (1.0 - alpha)])
+    return point, float(lo), float(hi)
 
 
 def seed_t_aggregate(per_task_by_seed: Sequence[dict[int, float]], level: float = CI_LEVEL) -> dict[str, float]:
@@ -1005,9 +1052,8 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             steps, per_run = _align_curves(runs, metric)
             if not len(steps):
                 continue
-            mci = [t_interval(col) for col in per_run.T]
-            mean = np.array([a for a, _, _ in mci])
-            half = np.nan_to_num(np.array([b for _, b, _ in mci]))
+            mean, half, _ = t_bands(per_run)  # t_interval per step, vectorised
+            half = np.nan_to_num(half)
             ax.plot(steps, mean, color=colors[m], label=m, lw=1.2, marker="o" if len(steps) <= 12 else None, ms=2.5)
             lo, hi = _METRIC_RANGE.get(metric.split("_")[0], (-np.inf, np.inf))
             # a t-band over few seeds can be wide: clip it to the metric's possible range
@@ -1339,7 +1385,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         if progress:
             print("writing figures ...", file=sys.stderr, flush=True)
         try:
-            figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi)
+            figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
             warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             fig_error = f"{type(e).__name__}: {e}"
@@ -1352,7 +1398,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     return Report(records, per_task, agg, files, bad)
 
 
-def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) -> list[Path]:
+def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False
+             ) -> list[Path]:
     figs: list[Path] = []
     params = {r.setting: r.params for r in used}
     fams: dict[str, list[str]] = {}
@@ -1363,10 +1410,24 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
     groups = figure_groups(r.method for r in used)
     own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
     methods = list(dict.fromkeys(r.method for r in used))
+    # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
+    # ID - OOD reward gap over training (Fig. gengap_*)
+    curves: dict[tuple, list[pd.DataFrame]] = {}
+    used_paths = {r.path for r in used}
+    for rec, ev in curves_src:
+        if rec.path in used_paths and not ev.empty:
+            if {"return_id", "return_ood"} <= set(ev.columns) and ev["return_ood"].notna().any():
+                ev = ev.assign(gap_id_ood=ev["return_id"] - ev["return_ood"])
+            curves.setdefault((rec.setting, rec.task, rec.method), []).append(ev)
+    curve_metrics = list(metrics) + (["gap_id_ood"] if {"return_id", "return_ood"} <= set(metrics) else [])
+    curve_settings = list(dict.fromkeys(k[0] for k in curves))
+    # steps: each group x family's summary figures, each (setting, group, metric) curve figure, gap + heatmaps
+    bar = _bar(len(groups) * (len(fams) + len(curve_settings) * len(curve_metrics)) + 1, "figures", progress)
     for group, members_ in groups.items():
         tag = f"_{group}" if group else ""     # the main group keeps the plain file names
         g_poi = poi[poi.group == group] if poi is not None and not poi.empty else None
         for fam, settings in fams.items():
+            bar.update(1)
             members = with_pixel_ref(group, members_, fam.split("-")[0], methods)
             g_agg = agg[agg.method.isin(members)]
             # a setting where only the group's reference ran (sac-ln of another sweep) is not this group's figure
@@ -1399,23 +1460,15 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
                         p = fdir / f"sensitivity_{name}_{param}_{_slug(ftag)}_{m}.png"
                         fig_sensitivity(g_agg, params, m, title, param, fixed, ss, p)
                         figs.append(p)
-    # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
-    # ID - OOD reward gap over training (Fig. gengap_*)
-    curves: dict[tuple, list[pd.DataFrame]] = {}
-    used_paths = {r.path for r in used}
-    for rec, ev in curves_src:
-        if rec.path in used_paths and not ev.empty:
-            if {"return_id", "return_ood"} <= set(ev.columns) and ev["return_ood"].notna().any():
-                ev = ev.assign(gap_id_ood=ev["return_id"] - ev["return_ood"])
-            curves.setdefault((rec.setting, rec.task, rec.method), []).append(ev)
-    curve_metrics = list(metrics) + (["gap_id_ood"] if {"return_id", "return_ood"} <= set(metrics) else [])
-    for s in dict.fromkeys(k[0] for k in curves):
+    for s in curve_settings:
         for group, members in groups.items():
             if not any(k[0] == s and k[2] in own[group] for k in curves):
+                bar.update(len(curve_metrics))
                 continue
             members = with_pixel_ref(group, members, params[s]["obs"], methods)
             sub = {k: v for k, v in curves.items() if k[2] in members}
             for m in curve_metrics:
+                bar.update(1)
                 p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
                 if fig_curves(sub, s, m, p):
                     figs.append(p)
@@ -1428,6 +1481,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None) 
             p = fdir / f"ln_heatmap_{_slug(s)}.png"
             fig_ln_heatmap(ln, s, p)
             figs.append(p)
+    bar.update(1)
+    bar.close()
     return figs
 
 
