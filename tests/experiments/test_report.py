@@ -487,6 +487,20 @@ def test_a_method_has_the_same_colour_in_every_figure():
     b = rp._colors(["simsr", "sac", "dbc[lambda_M=0.3]", "dbc[lambda_M=0.5]"])
     assert a["sac"] == b["sac"] and a["simsr"] == b["simsr"]
     assert len({a["sac"], a["sac-ln"], a["dbc"], a["simsr"], b["dbc[lambda_M=0.3]"], b["dbc[lambda_M=0.5]"]}) == 6
+    # a user's method keeps its colour whatever else is drawn beside it (before: the next free one, by position)
+    assert rp._colors(["sac", "my-method"])["my-method"] == rp._colors(["my-method"])["my-method"] == \
+        rp._colors(["simsr", "dbc", "my-method"])["my-method"]
+    # the isolated rows of Fig. 5.3compared: each phi_tilde objective in its metric's colour in every row
+    rows = [rp._colors(["sac-ln", "isolated-dbc", "isolated-mico", "isolated-simsr", "isolated-zp"]),
+            rp._colors(["sac-ln", "isolated-dbc-ln", "isolated-mico-ln", "isolated-simsr-ln", "isolated-zp-ln"]),
+            rp._colors(["sac-ln", "isolated-mico-zp-ln", "isolated-simsr-zp-ln"])]
+    assert rows[0]["isolated-mico"] == rows[1]["isolated-mico-ln"] == rows[2]["isolated-mico-zp-ln"] == a_mico()
+    assert rows[2]["isolated-simsr-zp-ln"] == a["simsr"] != rows[2]["isolated-mico-zp-ln"]
+    assert len(set(rows[0].values())) == 5
+
+
+def a_mico():
+    return rp._colors(["mico"])["mico"]
 
 
 def test_runs_table_does_not_compare_records(tmp_path, monkeypatch):
@@ -833,3 +847,50 @@ def test_background_runs_on_the_bundled_offline_media_are_flagged(tmp_path, caps
                        f"media_dir={tmp_path / 'media' / 'train'}",
                        f"media_eval_dir={tmp_path / 'media' / 'eval'}"]) == 0, capsys.readouterr().err
     assert "offline" not in capsys.readouterr().err
+
+
+def test_foreign_config_files_do_not_hide_or_fake_runs(tmp_path):
+    """A Hydra output or a sweep file named config.yaml above or beside the runs: before, the search stopped there
+    (every run below was skipped) or scored it as a method "?" in a setting "state/none"."""
+    root = tmp_path / "runs"
+    for seed in (1, 2):
+        make_run(root / "sweep" / "sac" / f"s{seed}", seed=seed, steps=1000, evals=[(1000, 100 + seed, 0.5)])
+    (root / "sweep" / "config.yaml").write_text("sweep: x\n")
+    (root / "hydra_out").mkdir()
+    (root / "hydra_out" / "config.yaml").write_text("defaults: []\nlr: 0.1\n")
+    rep = rp.build_report([root], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
+    assert sorted((r.method, r.seed) for r in rep.records) == [("sac", 1), ("sac", 2)]
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert md.count("not a metricrl run") == 2
+
+
+def test_aggregates_flag_unfinished_and_last_point_runs_and_cis_repeat(tmp_path):
+    root = tmp_path / "runs"
+    for seed in (1, 2, 3):
+        for task in ("cartpole/balance", "walker/walk"):
+            make_run(root / task.replace("/", "-") / f"s{seed}", task=task, seed=seed, steps=1000,
+                     evals=[(500, 10 * seed, 0.1), (1000, 100 + 7 * seed, 0.2)])
+    make_run(root / "going", task="cheetah/run", seed=1, steps=1000, status="running", evals=[(500, 50, 0.1)])
+    make_run(root / "going2", task="cheetah/run", seed=2, steps=1000, evals=[(1000, 60, 0.1)])
+    a = rp.build_report([root], tmp_path / "rep", reps=300, poi_reps=0, figures=False)
+    agg = pd.read_csv(tmp_path / "rep" / "aggregate.csv")
+    flags = agg[agg.metric == "return_id"]["flags"].iloc[0]
+    assert "includes unfinished runs" in flags and "some runs: last point, not window" in flags
+    b = rp.build_report([root], tmp_path / "rep2", reps=300, poi_reps=0, figures=False)
+    assert a is not b
+    assert pd.read_csv(tmp_path / "rep2" / "aggregate.csv").equals(agg)   # rliable's global np.random: seeded
+
+
+def test_setting_order_latex_digits_and_one_line_cells():
+    params = {f"std={sd} dim={m}": {"obs": "state", "distraction": "gaussian", "noise_std": sd, "noise_dim": m}
+              for sd, m in ((1.0, 128), (1.0, 16), (8.0, 32), (1.0, 2), (0.2, 32), (1.0, 32))}
+    params.update({d: {"obs": "pixels", "distraction": d} for d in ("video", "images", "none", "noise",
+                                                                     "images_gray", "video_gray")})
+    order = sorted(params, key=lambda s: rp.setting_key(s, params[s]))
+    assert order == ["std=0.2 dim=32", "std=1.0 dim=32", "std=8.0 dim=32", "std=1.0 dim=2", "std=1.0 dim=16",
+                     "std=1.0 dim=128", "none", "images_gray", "images", "video_gray", "video", "noise"]
+    recs = [_rec("cartpole/balance", "sac", sd, 0.1234 + 0.01 * sd, df_id=0.4321 + 0.01 * sd) for sd in (1, 2)]
+    pt = rp.per_task_table(recs, ["df_id"])
+    assert "0.447" in rp.latex_per_task(pt, "s", "df_id")             # mean of 0.4421, 0.4521 to 3 digits (was 0.4)
+    md = rp.markdown_table(pd.DataFrame([{"run": "a", "flags": "unreadable: while parsing\n  in line 3\n"}]))
+    assert md.count("\n") == 3                                        # header, rule, one row

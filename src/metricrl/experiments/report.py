@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import sys
 import warnings
 from dataclasses import dataclass, field
@@ -135,10 +136,17 @@ def rliable_aggregate(mat: np.ndarray, reps: int = 2000, level: float = CI_LEVEL
         return out
     rly, rmetrics = mods
     func = lambda x: np.array([rmetrics.aggregate_mean(x), rmetrics.aggregate_iqm(x)])  # noqa: E731
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator
-        point, ci = rly.get_interval_estimates({"m": mat}, func, reps=reps, confidence_interval_size=level,
-                                               random_state=np.random.RandomState(seed))
+    # rliable 1.2 draws its resamples from the global np.random whatever random_state says: seed it for the call
+    # (the same runs give the same CIs in every report) and give the caller's state back
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator
+            point, ci = rly.get_interval_estimates({"m": mat}, func, reps=reps, confidence_interval_size=level,
+                                                   random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(state)
     out.update(mean=float(point["m"][0]), iqm=float(point["m"][1]), lo=float(ci["m"][0, 0]),
                hi=float(ci["m"][1, 0]), iqm_lo=float(ci["m"][0, 1]), iqm_hi=float(ci["m"][1, 1]))
     return out
@@ -229,19 +237,35 @@ class RunRecord:
                 and not all(json.loads(self.config_keys.get(k, "null")) for k in ("media_dir", "media_eval_dir")))
 
 
-def find_run_dirs(dirs: Iterable[str | Path]) -> list[Path]:
-    """Every folder under ``dirs`` (recursively, following no symlinks) holding a config.yaml."""
+_RUN_KEYS = re.compile(r"^(task|agent):", re.M)
+
+
+def is_run_config(path: Path) -> bool:
+    """Whether a config.yaml is a metricrl run's (top-level ``task:`` and ``agent:``), not another tool's (Hydra,
+    a sweep file) that would hide the runs below it; a text check, no YAML parse."""
+    try:
+        return len(set(_RUN_KEYS.findall(path.read_text(errors="replace")))) == 2
+    except OSError:
+        return True   # unreadable: load_run says why
+
+
+def find_run_dirs(dirs: Iterable[str | Path], not_runs: list[Path] | None = None) -> list[Path]:
+    """Every folder under ``dirs`` (recursively, following no symlinks) holding a metricrl run's config.yaml;
+    folders whose config.yaml is something else are appended to ``not_runs`` and searched further."""
     found: list[Path] = []
     for d in dirs:
         d = Path(d)
-        if (d / "config.yaml").is_file():
+        if (d / "config.yaml").is_file() and is_run_config(d / "config.yaml"):
             found.append(d)
             continue
         for root, subdirs, files in os.walk(d):
             subdirs[:] = sorted(s for s in subdirs if s not in {"checkpoint", "tb", ".submitit"})
             if "config.yaml" in files:
-                found.append(Path(root))
-                subdirs[:] = []
+                if is_run_config(Path(root) / "config.yaml"):
+                    found.append(Path(root))
+                    subdirs[:] = []
+                elif not_runs is not None:
+                    not_runs.append(Path(root))
     # one folder reached twice (`report runs runs/x`, a relative and an absolute spelling, a symlinked root) is
     # one run: keep its first spelling
     seen: dict[Path, Path] = {}
@@ -339,6 +363,19 @@ def setting_of(cfg: dict) -> tuple[str, dict]:
     elif dist == "noise" and obs == "pixels" and cfg.get("pixel_noise_std") not in (None, 1, 1.0):
         add("pixel_noise_std", "std")
     return label, params
+
+
+_DIST_ORDER = ("gaussian", "random_projection", "none", "images_gray", "images", "video_gray", "video", "noise")
+
+
+def setting_key(setting: str, params: dict) -> tuple:
+    """The paper's order of settings: state before pixels; IID Gaussian, then random projection; the sigma sweep
+    (m = 32, by sigma) before the m sweep (by m); pixel backgrounds none, images_gray, images, video_gray, video,
+    noise; anything else by its label."""
+    d = str(params.get("distraction", ""))
+    dim, std = _num(params.get("noise_dim", 32), 32.0), _num(params.get("noise_std", 0), 0.0)
+    return (params.get("obs") != "state", _DIST_ORDER.index(d) if d in _DIST_ORDER else len(_DIST_ORDER),
+            dim != 32, dim, std, setting)
 
 
 def window_for(budget: float, window: tuple[float, float] | None) -> tuple[tuple[float, float], str]:
@@ -467,7 +504,8 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
     groups: dict[tuple, list[RunRecord]] = {}
     for r in records:
         groups.setdefault((r.setting, r.task, r.method), []).append(r)
-    for (setting, task, method), rs in sorted(groups.items()):
+    for (setting, task, method), rs in sorted(groups.items(), key=lambda kv: (setting_key(kv[0][0], kv[1][0].params),
+                                                                          kv[0][1:])):
         for m in metrics:
             vals = [r.scores.get(m, math.nan) for r in rs]
             if not any(np.isfinite(v) for v in vals):
@@ -527,7 +565,9 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
     for (setting, _), by_task in groups.items():
         all_tasks.setdefault(setting, set()).update(by_task)
     bar = _bar(len(groups) * len(metrics), f"bootstrap CIs ({reps} resamples)", progress)
-    for (setting, meth), by_task in sorted(groups.items()):
+    params = {r.setting: r.params for r in records}
+    for (setting, meth), by_task in sorted(groups.items(), key=lambda kv: (setting_key(kv[0][0], params[kv[0][0]]),
+                                                                           kv[0][1])):
         for m in metrics:
             bar.update(1)
             per_task = {t: {r.seed: r.scores.get(m, math.nan) for r in rs} for t, rs in by_task.items()}
@@ -554,7 +594,12 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
                              f"task ({dropped} run(s) left out)")
             if mat.shape[0] < 2:
                 flags.append("a task with one seed: no CI" if n_runs > len(per_task) else "one seed per task: no CI")
-            wins = {tuple(r.window) for rs in by_task.values() for r in rs if np.isfinite(r.scores.get(m, math.nan))}
+            scored = [r for rs in by_task.values() for r in rs if np.isfinite(r.scores.get(m, math.nan))]
+            if any(r.status != "finished" for r in scored):
+                flags.append("includes unfinished runs")
+            if any(r.fallback for r in scored):
+                flags.append("some runs: last point, not window")
+            wins = {tuple(r.window) for r in scored}
             if len(wins) > 1:
                 flags.append(_mixed_windows(wins))
             if _trivial_df(m, next(iter(by_task.values()))[0].distraction):
@@ -747,7 +792,9 @@ def markdown_table(df: pd.DataFrame, digits: int = 1) -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
     for _, row in df.iterrows():
-        lines.append("| " + " | ".join(_cell(row[c], digits).replace("|", "\\|") for c in cols) + " |")
+        # a cell is one line (a YAML error message spans several, which ends the table)
+        lines.append("| " + " | ".join(" ".join(_cell(row[c], digits).split()).replace("|", "\\|")
+                                       for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -755,10 +802,11 @@ def _tex(s: str) -> str:
     return str(s).replace("\\", "/").replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("#", r"\#")
 
 
-def _tex_pm(mean: float, ci: float) -> str:
+def _tex_pm(mean: float, ci: float, digits: int = 1) -> str:
     if not np.isfinite(mean):
         return "--"
-    return f"{mean:.1f}{{\\footnotesize $\\pm${ci:.1f}}}" if np.isfinite(ci) else f"{mean:.1f}"
+    return (f"{mean:.{digits}f}{{\\footnotesize $\\pm${ci:.{digits}f}}}" if np.isfinite(ci)
+            else f"{mean:.{digits}f}")
 
 
 def latex_per_task(per_task: pd.DataFrame, setting: str, metric: str) -> str:
@@ -772,7 +820,8 @@ def latex_per_task(per_task: pd.DataFrame, setting: str, metric: str) -> str:
              r"\toprule", "Task & " + " & ".join(_tex(m) for m in methods) + r" \\", r"\midrule"]
     idx = d.set_index(["task", "method"])
     for t in tasks:
-        cells = [(_tex_pm(idx.loc[(t, m), "mean"], idx.loc[(t, m), "ci"]) if (t, m) in idx.index else "--")
+        cells = [(_tex_pm(idx.loc[(t, m), "mean"], idx.loc[(t, m), "ci"], 3 if metric.startswith(("df", "pos", "neg"))
+                          else 1) if (t, m) in idx.index else "--")
                  for m in methods]
         lines.append(_tex(t) + " & " + " & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{adjustbox}", r"\end{table}", ""]
@@ -935,19 +984,36 @@ def _plt():
 
 def _colors(methods: Sequence[str]) -> dict[str, Any]:
     """The same colour for a method in every figure: the paper's 7 methods a fixed tab20 pair each (dark: the
-    method, light: its -ln variant); any other method the next free colour, in the order given."""
+    method, light: its -ln variant); an isolated phi_tilde objective its metric's colour (isolated-dbc-zp-ln as
+    dbc in each row of Fig. 5.3compared; isolated-zp as DeepMDP's light shade); any other method a colour picked
+    by its name (the next free one where two names meet)."""
+    import zlib
+
     plt = _plt()
     tab20, extra = plt.get_cmap("tab20"), plt.get_cmap("tab20b")
     fixed = {m: tab20(2 * i) for i, m in enumerate(paper.METHODS)}
     fixed.update({m + "-ln": tab20(2 * i + 1) for i, m in enumerate(paper.METHODS)})
+    fixed["zp"] = fixed["deepmdp-ln"]
     spare = [tab20(i) for i in range(2 * len(paper.METHODS), 20)] + [extra(i) for i in range(extra.N)]
-    out, k = {}, 0
+    out, used = {}, set()
     for m in methods:
-        if m in fixed:
-            out[m] = fixed[m]
-        else:
-            out[m] = spare[k % len(spare)]
-            k += 1
+        base = m    # dbc[lambda_M=0.3] next to dbc[lambda_M=0.5]: two colours of their own, not dbc's
+        if base.startswith("isolated-") and "[" not in base:
+            rest = base[len("isolated-"):]
+            for tok in ("-nobaseln", "-ln", "-zp"):
+                if rest.endswith(tok) and rest != tok[1:]:
+                    rest = rest[: -len(tok)]
+            base = rest
+        if m in fixed or base in fixed:
+            out[m] = fixed[m] if m in fixed else fixed[base]
+            continue
+        k = zlib.crc32(m.encode()) % len(spare)
+        for _ in range(len(spare)):
+            if k not in used:
+                break
+            k = (k + 1) % len(spare)
+        used.add(k)
+        out[m] = spare[k]
     return out
 
 
@@ -1284,7 +1350,10 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     records: list[RunRecord] = []
     curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
     bad: list[tuple[str, str]] = []
-    run_dirs = find_run_dirs(dirs)
+    not_runs: list[Path] = []
+    run_dirs = find_run_dirs(dirs, not_runs)
+    bad += [(str(d), "not a metricrl run (its config.yaml has no top-level task: and agent:): skipped; the "
+                     "folders below it were searched") for d in not_runs]
     bar = _bar(len(run_dirs), "reading runs", progress)
     for d in run_dirs:
         bar.update(1)
@@ -1434,7 +1503,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             settings = [s for s in settings if ((g_agg.setting == s) & g_agg.method.isin(own[group])).any()]
             if not settings:
                 continue
-            settings = sorted(settings, key=lambda s: (params[s].get("noise_dim", 0), params[s].get("noise_std", 0), s))
+            settings = sorted(settings, key=lambda s: setting_key(s, params[s]))
             title = fam + (f" ({group})" if group else "")
             name = _slug(fam) + tag
             for m in metrics:
