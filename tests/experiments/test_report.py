@@ -894,3 +894,15 @@ def test_setting_order_latex_digits_and_one_line_cells():
     assert "0.447" in rp.latex_per_task(pt, "s", "df_id")             # mean of 0.4421, 0.4521 to 3 digits (was 0.4)
     md = rp.markdown_table(pd.DataFrame([{"run": "a", "flags": "unreadable: while parsing\n  in line 3\n"}]))
     assert md.count("\n") == 3                                        # header, rule, one row
+
+
+def test_an_isolated_sweep_alone_draws_no_ln_figure_of_sac_ln_alone(tmp_path):
+    root = tmp_path / "runs"
+    for seed in (1, 2):
+        for agent, ret in (("sac-ln", 100), ("isolated-dbc", 100), ("isolated-mico", 90)):
+            make_run(root / agent / f"s{seed}", agent=agent, seed=seed, steps=1000,
+                     evals=[(500, ret, 0.1), (1000, ret + seed, 0.2 * seed)])
+    rep = rp.build_report([root], tmp_path / "rep", reps=0, poi_reps=0)
+    names = {p.name for p in rep.files}
+    assert "bars_state-gaussian_isolated_df_id.png" in names
+    assert not any("_ln_" in n for n in names), sorted(names)

@@ -1478,6 +1478,9 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
                         []).append(s)
     groups = figure_groups(r.method for r in used)
     own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
+    if "ln" in own and any(g.startswith("isolated") for g in groups):
+        # sac-ln as the isolated rows' acting agent: no "ln" figure of sac-ln alone besides
+        own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
     methods = list(dict.fromkeys(r.method for r in used))
     # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
     # ID - OOD reward gap over training (Fig. gengap_*)
