@@ -1017,6 +1017,16 @@ def _colors(methods: Sequence[str]) -> dict[str, Any]:
     return out
 
 
+METRIC_LABELS = {"return_id": "episodic return (ID)", "return_ood": "episodic return (OOD)",
+                 "df_id": "denoising factor (ID)", "df_ood": "denoising factor (OOD)",
+                 "gap_id_ood": "return gap ID - OOD"}
+
+
+def _label(metric: str) -> str:
+    """An axis label for an eval.csv column."""
+    return METRIC_LABELS.get(metric, metric)
+
+
 def _slug(s: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in s).strip("_")
 
@@ -1068,7 +1078,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
             ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
             ax.set_title(s.split("/", 1)[-1], fontsize=8)
             ax.grid(axis="y", alpha=0.3)
-        axes[i][0].set_ylabel(metric)
+        axes[i][0].set_ylabel(_label(metric))
     fig.suptitle(f"{family}: {metric}, mean over tasks (95% CI)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -1135,7 +1145,7 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             ax.axis("off")
             continue
         if i % ncol == 0:
-            ax.set_ylabel(metric, fontsize=7)
+            ax.set_ylabel(_label(metric), fontsize=7)
         if i >= len(tasks) - ncol:
             ax.set_xlabel("env steps", fontsize=7)
     if not drew:
@@ -1174,7 +1184,7 @@ def fig_sensitivity(agg: pd.DataFrame, params: dict[str, dict], metric: str, fam
     ax.set_xticks(xs, [_fmt_num(x) for x in xs])
     ax.minorticks_off()
     ax.set_xlabel({"noise_std": "noise std σ", "noise_dim": "noise dim m"}.get(param, param))
-    ax.set_ylabel(metric)
+    ax.set_ylabel(_label(metric))
     ax.set_title(f"{family}: {metric} vs {param} ({', '.join(f'{k}={_fmt_num(v)}' for k, v in fixed)}), "
                  "mean over tasks, 95% CI", fontsize=8)
     ax.grid(alpha=0.3)
@@ -1215,8 +1225,8 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
             ax.tick_params(axis="x", labelsize=7)
             ax.grid(axis="x", alpha=0.3)
             ax.set_title(f"{name}, {s}", fontsize=8)
-        axes[-1][0].set_xlabel(metric, fontsize=8)
-        axes[-1][1].set_xlabel(metric, fontsize=8)
+        axes[-1][0].set_xlabel(_label(metric), fontsize=8)
+        axes[-1][1].set_xlabel(_label(metric), fontsize=8)
     fig.suptitle(f"{family}: {metric} over tasks\n(rliable 95% stratified-bootstrap CIs; black: point estimate)",
                  fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
