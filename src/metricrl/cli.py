@@ -157,7 +157,7 @@ def cmd_evaluate(args: list[str]) -> int:
     print(f"{run_dir} at step {row['step']} ({changed}; eval_seed={row['eval_seed']}, {row['eval_seconds']:.1f} s)")
     for tag in ("id", "ood"):
         if f"return_{tag}" in row:
-            df = f"  DF {row[f'df_{tag}']:.3f} (pos {row[f'pos_{tag}']:.3g}, neg {row[f'neg_{tag}']:.3g})" \
+            df = f"  DF of {row.get('df_encoder', 'phi')} {row[f'df_{tag}']:.3f} (pos {row[f'pos_{tag}']:.3g}, neg {row[f'neg_{tag}']:.3g})" \
                 if f"df_{tag}" in row else ""
             print(f"  {tag.upper():3s} return {row[f'return_{tag}']:.1f}{df}")
     print(f"written: {path}")

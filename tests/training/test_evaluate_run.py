@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 import yaml
@@ -130,6 +131,11 @@ def test_load_agent_holds_the_checkpoints_weights_and_phi_tilde_for_isolated_age
     saved = torch.load(iso / "checkpoint" / "state.pt", weights_only=False)["agent"]["nets"]
     assert agent.eval_encoder is agent.metric_encoder is not agent.encoder
     assert torch.equal(agent.eval_encoder.trunk[0].weight, saved["metric_encoder.trunk.0.weight"])
+    # `metricrl evaluate` says whose DF it is, and it is eval.csv's
+    row = evaluate_run(iso)
+    assert row["df_encoder"] == "phi_tilde" and evaluate_run(run_dir)["df_encoder"] == "phi"
+    last = pd.read_csv(iso / "eval.csv").iloc[-1]
+    assert row["df_id"] == pytest.approx(last["df_id"], abs=1e-6)
 
 
 def test_missing_run_or_checkpoint(tmp_path):

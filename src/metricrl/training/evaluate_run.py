@@ -231,6 +231,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
             if env is not None:
                 env.close()
     row["changed"] = changed
+    row["df_encoder"] = "phi_tilde" if spec.isolated else "phi"   # what the DF scored (agent.eval_encoder)
     row["eval_seed"] = int(eval_seed)
     row["run_status"] = status
     return row
