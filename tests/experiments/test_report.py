@@ -906,3 +906,10 @@ def test_an_isolated_sweep_alone_draws_no_ln_figure_of_sac_ln_alone(tmp_path):
     names = {p.name for p in rep.files}
     assert "bars_state-gaussian_isolated_df_id.png" in names
     assert not any("_ln_" in n for n in names), sorted(names)
+
+
+def test_ln_table_lists_methods_in_the_papers_order():
+    recs = [_rec("cartpole/balance", m, sd, 1.0 + sd) for m in ("simsr", "simsr-ln", "dbc", "dbc-ln", "sac",
+                                                                  "sac-ln", "mico", "mico-ln") for sd in (1, 2)]
+    ln = rp.ln_table(rp.per_task_table(recs, ["return_id"]))
+    assert ln.method.tolist() == ["sac", "dbc", "mico", "simsr"]      # tab:5.2ln's columns (was alphabetical)

@@ -748,8 +748,12 @@ def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
                          R_ln=ln["mean"], R_ln_ci=ln["ci"], diff=ln["mean"] - row["mean"],
                          paper_R=pr[0], paper_R_ci=pr[1], paper_R_ln=pl[0], paper_R_ln_ci=pl[1],
                          paper_diff=pl[0] - pr[0]))
-    return pd.DataFrame(rows, columns=["setting", "task", "method", "R", "R_ci", "R_ln", "R_ln_ci", "diff",
-                                       "paper_R", "paper_R_ci", "paper_R_ln", "paper_R_ln_ci", "paper_diff"])
+    out = pd.DataFrame(rows, columns=["setting", "task", "method", "R", "R_ci", "R_ln", "R_ln_ci", "diff",
+                                      "paper_R", "paper_R_ci", "paper_R_ln", "paper_R_ln_ci", "paper_diff"])
+    rank = {m: i for i, m in enumerate(_order_methods(out.method.unique()))}   # the paper's method order
+    order = sorted(range(len(out)), key=lambda i: (list(dict.fromkeys(out.setting)).index(out.setting.iat[i]),
+                                                   out.task.iat[i], rank[out.method.iat[i]]))
+    return out.iloc[order].reset_index(drop=True)
 
 
 def update_time_table(path: str | Path) -> pd.DataFrame:
