@@ -240,13 +240,19 @@ class RunRecord:
 _RUN_KEYS = re.compile(r"^(task|agent):", re.M)
 
 
-def is_run_config(path: Path) -> bool:
-    """Whether a config.yaml is a metricrl run's (top-level ``task:`` and ``agent:``), not another tool's (Hydra,
-    a sweep file) that would hide the runs below it; a text check, no YAML parse."""
+_RUN_FILES = ("eval.csv", "summary.json", "resolved.yaml", "train.csv", "checkpoint")
+
+
+def is_run_dir(folder: Path) -> bool:
+    """Whether a folder with a config.yaml is a metricrl run: the config has top-level ``task:`` and ``agent:``, or
+    the folder holds a run's other files (a run whose config.yaml was damaged: load_run says why). Another tool's
+    config.yaml (Hydra, a sweep file) would otherwise hide the runs below it. A text check, no YAML parse."""
     try:
-        return len(set(_RUN_KEYS.findall(path.read_text(errors="replace")))) == 2
+        if len(set(_RUN_KEYS.findall((folder / "config.yaml").read_text(errors="replace")))) == 2:
+            return True
     except OSError:
         return True   # unreadable: load_run says why
+    return any((folder / f).exists() for f in _RUN_FILES)
 
 
 def find_run_dirs(dirs: Iterable[str | Path], not_runs: list[Path] | None = None) -> list[Path]:
@@ -255,13 +261,13 @@ def find_run_dirs(dirs: Iterable[str | Path], not_runs: list[Path] | None = None
     found: list[Path] = []
     for d in dirs:
         d = Path(d)
-        if (d / "config.yaml").is_file() and is_run_config(d / "config.yaml"):
+        if (d / "config.yaml").is_file() and is_run_dir(d):
             found.append(d)
             continue
         for root, subdirs, files in os.walk(d):
             subdirs[:] = sorted(s for s in subdirs if s not in {"checkpoint", "tb", ".submitit"})
             if "config.yaml" in files:
-                if is_run_config(Path(root) / "config.yaml"):
+                if is_run_dir(Path(root)):
                     found.append(Path(root))
                     subdirs[:] = []
                 elif not_runs is not None:
