@@ -913,3 +913,11 @@ def test_ln_table_lists_methods_in_the_papers_order():
                                                                   "sac-ln", "mico", "mico-ln") for sd in (1, 2)]
     ln = rp.ln_table(rp.per_task_table(recs, ["return_id"]))
     assert ln.method.tolist() == ["sac", "dbc", "mico", "simsr"]      # tab:5.2ln's columns (was alphabetical)
+
+
+def test_a_damaged_summary_is_not_reported_as_missing(tmp_path):
+    d = make_run(tmp_path / "runs" / "a", steps=1000, evals=[(1000, 5, 0.5)])
+    (d / "summary.json").write_text('{"status": "fin')                  # a copy cut short
+    make_run(tmp_path / "runs" / "b", seed=2, steps=1000, evals=[(1000, 6, 0.5)], status=None)
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
+    assert {r.seed: r.status for r in rep.records} == {1: "summary.json unreadable", 2: "no summary"}

@@ -430,7 +430,10 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
     try:
         summary = json.loads((path / "summary.json").read_text())
     except (OSError, ValueError):
-        summary = {}
+        # a damaged summary (a copy cut short) is not a missing one: say which
+        summary = {"status": "summary.json unreadable"} if (path / "summary.json").exists() else {}
+    if not isinstance(summary, dict):
+        summary = {"status": "summary.json unreadable"}
     ev = read_eval(path / "eval.csv") if (path / "eval.csv").is_file() else pd.DataFrame()
     budget = int(_num(summary.get("budget", cfg.get("steps", paper.DEFAULT_BUDGET)), paper.DEFAULT_BUDGET))
     own = cfg.get("window")  # the run's own `window=` (its summary.json's): used unless --window is given
