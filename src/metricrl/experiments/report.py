@@ -1281,8 +1281,9 @@ def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], pa
         ax.grid(axis="x", alpha=0.3)
         base = ", ".join(sorted(set(ds.baseline)))
         ax.set_title(f"{s}", fontsize=8)
-        if i >= len(settings) - ncol:
+        if i >= len(settings) - ncol:    # the last panel of its column: sharex hid its tick labels if a row follows
             ax.set_xlabel(f"P(method > {base})", fontsize=8)
+            ax.tick_params(axis="x", labelbottom=True)
     fig.suptitle(f"{family}: probability of improvement on {metric}\n(rliable; dot: estimate, bar: 95% CI; "
                  "0.5 = no difference)", fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
