@@ -648,6 +648,8 @@ def test_levels_use_the_compared_methods_and_ln_pairs_skip_isolated():
     assert (lv.n_methods == 2).all()
     assert lv.loc["walker/run", "min"] == pytest.approx(501.5) and lv.loc["walker/run", "max"] == pytest.approx(901.5)
     assert lv.loc["walker/run", "avg"] == pytest.approx(701.5)
+    assert lv.loc["walker/run", "max_min"] == pytest.approx(901.5 / 501.5)
+    assert lv.loc["walker/run", "paper_max_min"] == 6.6          # tab:state_levels: 776.1 / 117.4
     ln = rp.ln_table(pt)
     assert set(ln.method) == {"sac"} and ln["diff"].tolist() == pytest.approx([100.0, 100.0])
 

@@ -729,13 +729,15 @@ def task_levels_table(per_task: pd.DataFrame) -> pd.DataFrame:
         for task, d in df.groupby("task"):
             by_method = d.groupby("method")["mean"].mean()
             ref = paper.task_level(task, obs) or {}
-            rows.append(dict(obs=obs, task=task, avg=float(d["mean"].mean()), max=float(by_method.max()),
-                             min=float(by_method.min()), n_settings=d.setting.nunique(),
+            hi, lo = float(by_method.max()), float(by_method.min())
+            rows.append(dict(obs=obs, task=task, avg=float(d["mean"].mean()), max=hi, min=lo,
+                             # how well the task tells agents apart (the paper's Max/Min column)
+                             max_min=hi / lo if lo > 0 else math.nan, n_settings=d.setting.nunique(),
                              n_methods=len(by_method), paper_avg=ref.get("avg", math.nan),
                              paper_max=ref.get("max", math.nan), paper_min=ref.get("min", math.nan),
-                             paper_level=ref.get("level", "")))
+                             paper_max_min=ref.get("ratio", math.nan), paper_level=ref.get("level", "")))
     out = pd.DataFrame(rows, columns=["obs", "task", "avg", "paper_avg", "max", "paper_max", "min", "paper_min",
-                                      "paper_level", "n_settings", "n_methods"])
+                                      "max_min", "paper_max_min", "paper_level", "n_settings", "n_methods"])
     return out.sort_values(["obs", "paper_avg"], ascending=[True, False], na_position="last")
 
 
