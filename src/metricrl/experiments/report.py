@@ -1533,7 +1533,11 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             if not settings:
                 continue
             settings = sorted(settings, key=lambda s: setting_key(s, params[s]))
-            title = fam + (f" ({group})" if group else "")
+            note = ""
+            if group.startswith("isolated"):   # the paper's name for the acting agent's own encoder
+                refs = [m for m in members if m.split("[")[0] in ("sac", "sac-ln")]
+                note = f"; {'/'.join(refs) or 'sac-ln'} = phi~ by the Q loss"
+            title = fam + (f" ({group}{note})" if group else "")
             name = _slug(fam) + tag
             for m in metrics:
                 if (g_agg.setting.isin(settings) & (g_agg.metric == m)).any():
