@@ -763,15 +763,18 @@ def test_bars_draw_error_bars_only_where_there_is_a_ci(tmp_path, monkeypatch):
     # a method with one seed has no CI: it drew a zero-length black cap, which reads as "no uncertainty"
     import matplotlib.axes
 
-    drawn = []
-    real = matplotlib.axes.Axes.errorbar
+    drawn, texts = [], []
+    real, real_text = matplotlib.axes.Axes.errorbar, matplotlib.axes.Axes.text
     monkeypatch.setattr(matplotlib.axes.Axes, "errorbar",
                         lambda self, x, y, *a, **k: drawn.append((list(x), list(y))) or real(self, x, y, *a, **k))
+    monkeypatch.setattr(matplotlib.axes.Axes, "text",
+                        lambda self, x, y, s, *a, **k: texts.append((x, s)) or real_text(self, x, y, s, *a, **k))
     for seed in (1, 2):
         make_run(tmp_path / "runs" / f"a{seed}", agent="sac", seed=seed, steps=1000, evals=[(1000, 10 * seed, 0.5)])
     make_run(tmp_path / "runs" / "b", agent="simsr", steps=1000, evals=[(1000, 2, 0.5)])
     rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=0)
     assert drawn and all(xs == [0] and ys == [pytest.approx(15.0)] for xs, ys in drawn)  # sac only, not simsr
+    assert (1, "no CI") in texts and (0, "no CI") not in texts      # simsr's bar says why it has no whisker
 
 
 def test_pixel_isolated_rows_use_sac_and_groups_without_their_own_methods_draw_nothing(tmp_path):

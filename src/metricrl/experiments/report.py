@@ -1086,9 +1086,12 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
             if has_ci.any():
                 ax.errorbar(xs[has_ci], np.asarray(means, float)[has_ci], yerr=err[:, has_ci], fmt="none",
                             ecolor="black", elinewidth=1, capsize=2)
-            for x, v in zip(xs, means):
+            for x, v, ci in zip(xs, means, has_ci):
                 if not np.isfinite(v):
                     ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
+                            transform=ax.get_xaxis_transform())
+                elif not ci:   # without a mark a missing whisker reads as a tiny CI
+                    ax.text(x, 0.03, "no CI", ha="center", va="bottom", fontsize=6, color="dimgray", rotation=90,
                             transform=ax.get_xaxis_transform())
             ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
             ax.set_title(s.split("/", 1)[-1], fontsize=8)
