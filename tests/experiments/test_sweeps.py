@@ -203,6 +203,7 @@ def test_cli_list_and_dry_run(capsys, tmp_path):
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].startswith("48 runs")  # dbc, dbc-normed, dbc-ln, dbc-normed-ln x 12 seeds
     assert "steps=1000" in out[0] and str(tmp_path) in out[0]
+    assert out[0].endswith("keep_replay=false")   # what the launch adds is shown too
     assert not any(tmp_path.iterdir())  # nothing launched
     assert main_sweep(["ablation_ln", "dry_run=true", "max_runs=3", "seeds=1"]) == 0
     assert "would launch 3" in capsys.readouterr().out

@@ -643,7 +643,8 @@ def main_sweep(argv: list[str]) -> int:
         for r, state, busy in status:
             mark = "launch" if r.run_dir in pend else ("skip" if state in ("finished", "diverged") and not busy
                                                        else "busy" if busy else "hold")
-            print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args())}")
+            added = [f"{k}={v}" for k, v in launch_mod.SWEEP_RUN_DEFAULTS.items() if k not in r.overrides]
+            print(f"[{state:8s}|{mark:6s}] {r.run_dir}  {' '.join(r.args() + added)}")
         states = Counter(state for _, state, _ in status)
         n_fin = states.get("finished", 0)
         others = ", ".join(f"{n} {k}" for k, n in sorted(states.items()) if k != "finished")
