@@ -21,9 +21,20 @@ Loader.add_implicit_resolver(
 )
 
 
+class _PyLoader(yaml.SafeLoader):
+    """The pure-Python loader with the same resolvers: for text libyaml cannot encode (a lone surrogate, as argv
+    holds for non-UTF-8 path bytes), where it would raise UnicodeEncodeError instead of a YAMLError."""
+
+
+_PyLoader.yaml_implicit_resolvers = Loader.yaml_implicit_resolvers
+
+
 def load(text: str) -> Any:
     """``yaml.safe_load`` with :class:`Loader`."""
-    return yaml.load(text, Loader=Loader)
+    try:
+        return yaml.load(text, Loader=Loader)
+    except UnicodeEncodeError:
+        return yaml.load(text, Loader=_PyLoader)
 
 
 __all__ = ["Loader", "load"]

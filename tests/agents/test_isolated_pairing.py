@@ -59,3 +59,33 @@ def test_phi_tilde_stream_is_checkpointed():
         resumed.update(b)
     a, b = whole.nets.state_dict(), resumed.nets.state_dict()
     assert all(torch.equal(a[p], b[p]) for p in a)
+
+
+def test_building_an_isolated_agent_leaves_every_global_rng_as_it_was(monkeypatch):
+    # torch.manual_seed inside the construction's fork would also reseed CUDA's generators for good (the fork
+    # restores the CPU one only): the acting agent's GPU draws would then differ from sac-ln's
+    torch.manual_seed(0)
+    make_agent("sac-ln", (12,), 3, action_repeat=4)
+    after_sac_ln = torch.get_rng_state()
+    torch.manual_seed(0)
+    calls = []
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda s: calls.append(s))
+    make_agent("isolated-simsr", (12,), 3, action_repeat=4)
+    assert calls == [] and torch.equal(torch.get_rng_state(), after_sac_ln)
+
+
+def test_a_branch_stream_saved_on_another_device_is_restarted_not_a_crash():
+    torch.manual_seed(0)
+    a = make_agent("isolated-zp", (12,), 3, action_repeat=4)
+    for b in _batches(n=2):
+        a.update(b)
+    state = a.checkpoint_state()
+    assert state["branch_rng"]["device"] == "cpu"
+    state["branch_rng"] = {"device": "cuda", "state": torch.zeros(16, dtype=torch.uint8)}   # a GPU run's
+    b = make_agent("isolated-zp", (12,), 3, action_repeat=4)
+    with pytest.warns(UserWarning, match="saved on cuda and this agent runs on cpu"):
+        b.load_checkpoint_state(state)
+    b.update(_batches(n=1)[0])                                   # trains on
+    legacy = a.checkpoint_state()
+    legacy.pop("branch_rng")                                     # a checkpoint from before the branch stream
+    make_agent("isolated-zp", (12,), 3, action_repeat=4).load_checkpoint_state(legacy)

@@ -274,3 +274,12 @@ def test_dbc_normed_ablation_is_on_layernorm():
         assert spec.layer_norm
         assert spec.metric_loss == ("huber" if "huber" in a else base.metric_loss)
         assert spec.target_trick == ("target" in a)
+
+
+def test_pixel_runs_on_the_default_background_get_the_offline_media_warning(tmp_path):
+    from metricrl.experiments.sweeps import offline_media_warning
+
+    f = tmp_path / "px.yaml"
+    f.write_text("base: {obs: pixels, task: cheetah/run}\ngrid:\n  agent: [sac]\nseeds: [1, 2]\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs")       # no distraction: the pixel default, video
+    assert offline_media_warning(runs).startswith("2 of 2 runs have image / video backgrounds")

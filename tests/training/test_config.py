@@ -150,3 +150,11 @@ def test_python_none_is_null_for_nullable_keys():
     assert cfg("obs=pixels", "distraction=None").distraction == "video"
     with pytest.raises(ConfigError, match="steps must be an integer, got 'None'"):
         cfg("steps=None")
+
+
+def test_a_path_with_non_utf8_bytes_stays_text():
+    # argv holds such bytes as lone surrogates; libyaml cannot encode them (UnicodeEncodeError, not a YAMLError)
+    import os
+
+    from metricrl.training import parse_overrides
+    assert parse_overrides([os.fsdecode(b"out=/data/runs/caf\xe9")]) == {"out": os.fsdecode(b"/data/runs/caf\xe9")}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -163,9 +164,11 @@ class Agent:
         with fork:
             if s.isolated:
                 seed = int(torch.randint(0, 2**62, (1,)).item())   # from a copy of the global state
-                torch.manual_seed(seed)
+                # the CPU generator only (the fork restores it); torch.manual_seed would reseed CUDA's for good
+                torch.default_generator.manual_seed(seed)
+                self._branch_seed = seed + 1
                 self.branch_rng = torch.Generator(device=self.device)
-                self.branch_rng.manual_seed(seed + 1)
+                self.branch_rng.manual_seed(self._branch_seed)
             self._build_branch(s, nets, mn)
         self.nets = nn.ModuleDict(nets).to(self.device)
         for m in self.nets.modules():
@@ -557,7 +560,8 @@ class Agent:
             "log_alpha": self.log_alpha.detach(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "grad_steps": self.grad_steps,
-            "branch_rng": None if self.branch_rng is None else self.branch_rng.get_state(),
+            "branch_rng": None if self.branch_rng is None else {"device": self.branch_rng.device.type,
+                                                                "state": self.branch_rng.get_state()},
         })
 
     def load_checkpoint_state(self, state: dict) -> None:
@@ -571,8 +575,17 @@ class Agent:
             o.load_state_dict(state["optimizers"][k])
             self._step[k].reset()
         self.grad_steps = int(state["grad_steps"])
-        if self.branch_rng is not None and state.get("branch_rng") is not None:  # older checkpoints: none kept
-            self.branch_rng.set_state(state["branch_rng"])
+        saved = state.get("branch_rng")
+        if self.branch_rng is not None and saved is not None:    # older checkpoints: none kept
+            if saved["device"] == self.branch_rng.device.type:
+                self.branch_rng.set_state(saved["state"])
+            else:
+                # a CUDA generator's state does not fit a CPU one (a GPU run evaluated or resumed on CPU): a stream
+                # of its own per step, so training goes on deterministically; evaluation never draws from it
+                self.branch_rng.manual_seed(self._branch_seed + 7919 * self.grad_steps)
+                warnings.warn(f"phi_tilde's random stream was saved on {saved['device']} and this agent runs on "
+                              f"{self.branch_rng.device.type}: it restarts from a seed (the acting agent is unaffected)",
+                              stacklevel=2)
 
 
 def make_agent(spec_or_name: MethodSpec | str, obs_shape, action_dim: int, action_repeat: float,

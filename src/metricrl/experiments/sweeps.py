@@ -422,8 +422,9 @@ MEDIA_DISTRACTIONS = ("images", "images_gray", "video", "video_gray")
 def offline_media_warning(runs: list[Run]) -> str:
     """A warning when pixel runs with image / video backgrounds have no media folders: they train on the bundled
     offline clips, not on the paper's Kinetics-400 driving_car clips ('' when none does)."""
-    off = [r for r in runs if r.overrides.get("obs") == "pixels" and r.overrides.get("distraction") in
-           MEDIA_DISTRACTIONS and not (r.overrides.get("media_dir") and r.overrides.get("media_eval_dir"))]
+    off = [r for r in runs if r.overrides.get("obs") == "pixels"
+           and r.overrides.get("distraction", DEFAULT_DISTRACTION["pixels"]) in MEDIA_DISTRACTIONS
+           and not (r.overrides.get("media_dir") and r.overrides.get("media_eval_dir"))]
     if not off:
         return ""
     return (f"{len(off)} of {len(runs)} runs have image / video backgrounds without media_dir= and media_eval_dir=: "
