@@ -353,10 +353,11 @@ def run_memory_gb(run: Run) -> tuple[float, float]:
 @functools.lru_cache(maxsize=4096)
 def _memory_gb(args: tuple[str, ...]) -> tuple[float, float]:
     from metricrl.training import build_config, parse_overrides
+    from metricrl.training.config import replay_capacity
     from metricrl.training.replay import ReplayBuffer
 
     cfg = build_config(parse_overrides(list(args)))
-    capacity = min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))   # as the trainer sizes it
+    capacity = replay_capacity(cfg)
     if cfg.obs == "pixels":
         geometry = dict(obs_shape=(9, 84, 84), frame_stack=3, obs_dtype="uint8")
     else:

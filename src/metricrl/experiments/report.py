@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
-from metricrl.experiments.sweeps import MEDIA_DISTRACTIONS
+from metricrl.experiments.sweeps import uses_offline_media
 
 METRICS = ("return_id", "return_ood", "df_id", "df_ood")
 PAPER_WINDOW = paper.REPORT_WINDOW
@@ -233,8 +233,8 @@ class RunRecord:
     @property
     def offline_media(self) -> bool:
         """An image / video background run without media folders: the bundled clips, not the paper's."""
-        return (self.obs == "pixels" and self.distraction in MEDIA_DISTRACTIONS
-                and not all(json.loads(self.config_keys.get(k, "null")) for k in ("media_dir", "media_eval_dir")))
+        return uses_offline_media(self.obs, self.distraction,
+                                  *(json.loads(self.config_keys.get(k, "null")) for k in ("media_dir", "media_eval_dir")))
 
 
 _RUN_KEYS = re.compile(r"^(task|agent):", re.M)
@@ -918,6 +918,15 @@ def _order_methods(methods: Iterable[str]) -> list[str]:
     return sorted(set(methods), key=key)
 
 
+def isolated_parts(name: str) -> tuple[str, str]:
+    """``isolated-<objective>[-zp][-ln][-nobaseln]`` -> (objective, suffix), e.g. ("dbc", "-zp-ln")."""
+    rest, suffix = name[len("isolated-"):], ""
+    for tok in ("-nobaseln", "-ln", "-zp"):
+        if rest.endswith(tok) and rest != tok[1:]:
+            rest, suffix = rest[: -len(tok)], tok + suffix
+    return rest, suffix
+
+
 def figure_groups(methods: Iterable[str]) -> dict[str, list[str]]:
     """Which methods share a figure, so that one folder with every sweep's runs still draws the paper's figures:
     ``""`` the paper's 7 methods and any other method (a user's), ``"ln"`` their ``-ln`` variants (Fig. 5.2RP),
@@ -931,10 +940,7 @@ def figure_groups(methods: Iterable[str]) -> dict[str, list[str]]:
     for m in methods:
         b = base[m]
         if b.startswith("isolated-"):
-            rest, suffix = b[len("isolated-"):], ""
-            for tok in ("-nobaseln", "-ln", "-zp"):  # isolated-<objective>[-zp][-ln][-nobaseln]
-                if rest.endswith(tok) and rest != tok[1:]:
-                    rest, suffix = rest[: -len(tok)], tok + suffix
+            suffix = isolated_parts(b)[1]
             g = "isolated" + suffix
             refs[g] = ("sac",) if suffix.endswith("-nobaseln") else ("sac-ln",)
         else:
@@ -1014,11 +1020,7 @@ def _colors(methods: Sequence[str]) -> dict[str, Any]:
     for m in methods:
         base = m    # dbc[lambda_M=0.3] next to dbc[lambda_M=0.5]: two colours of their own, not dbc's
         if base.startswith("isolated-") and "[" not in base:
-            rest = base[len("isolated-"):]
-            for tok in ("-nobaseln", "-ln", "-zp"):
-                if rest.endswith(tok) and rest != tok[1:]:
-                    rest = rest[: -len(tok)]
-            base = rest
+            base = isolated_parts(base)[0]
         if m in fixed or base in fixed:
             out[m] = fixed[m] if m in fixed else fixed[base]
             continue

@@ -419,12 +419,17 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
 MEDIA_DISTRACTIONS = ("images", "images_gray", "video", "video_gray")
 
 
+def uses_offline_media(obs: str, distraction: str, media_dir, media_eval_dir) -> bool:
+    """A pixel run with image / video backgrounds and without both media folders: the bundled clips."""
+    return obs == "pixels" and distraction in MEDIA_DISTRACTIONS and not (media_dir and media_eval_dir)
+
+
 def offline_media_warning(runs: list[Run]) -> str:
     """A warning when pixel runs with image / video backgrounds have no media folders: they train on the bundled
     offline clips, not on the paper's Kinetics-400 driving_car clips ('' when none does)."""
-    off = [r for r in runs if r.overrides.get("obs") == "pixels"
-           and r.overrides.get("distraction", DEFAULT_DISTRACTION["pixels"]) in MEDIA_DISTRACTIONS
-           and not (r.overrides.get("media_dir") and r.overrides.get("media_eval_dir"))]
+    off = [r for r in runs if uses_offline_media(
+        r.overrides.get("obs"), r.overrides.get("distraction", DEFAULT_DISTRACTION["pixels"]),
+        r.overrides.get("media_dir"), r.overrides.get("media_eval_dir"))]
     if not off:
         return ""
     return (f"{len(off)} of {len(runs)} runs have image / video backgrounds without media_dir= and media_eval_dir=: "

@@ -256,6 +256,11 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
     return cfg
 
 
+def replay_capacity(cfg: TrainConfig) -> int:
+    """The replay buffer a new run allocates: no larger than its budget (a resumed run keeps its buffer's)."""
+    return min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))
+
+
 def resolve_agent_spec(cfg: TrainConfig):
     """The MethodSpec of this run: the named preset with the `agent.*` overrides applied."""
     from metricrl.agents import get_preset

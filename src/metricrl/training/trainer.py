@@ -27,7 +27,7 @@ from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
-    media_abspaths, recorded_media, resolve_agent_spec, save_yaml, to_dict,
+    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -320,7 +320,7 @@ class Trainer:
         pixels = cfg.obs == "pixels"
         # Short runs get a buffer no larger than their budget; a resumed run keeps its buffer's capacity
         # (raising `steps` later then evicts the oldest transitions beyond the original budget).
-        capacity = min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))
+        capacity = replay_capacity(cfg)
         manifest = self.ckpt_dir / "replay" / "manifest.json"
         if manifest.exists() and ckpt.has_state(self.ckpt_dir):
             old = json.loads(manifest.read_text())["config"]["capacity"]
