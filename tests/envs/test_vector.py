@@ -1,5 +1,6 @@
 import pickle
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -85,24 +86,37 @@ def test_attributes_shared_bank_and_eval_banks():
 
 
 def test_physics_error_truncates_with_warning():
-    from dm_control.rl.control import PhysicsError
-
     v = make_vector("cheetah/run", obs="state", distraction="none", seed=0, num_envs=2, time_limit=40)
     v.reset()
-    phys = v.envs[1]._physics
-    orig = phys.step
-
-    def boom(*a, **k):
-        raise PhysicsError("simulated instability")
-
-    phys.step = boom
-    with pytest.warns(RuntimeWarning, match="physics error"):
+    v.envs[1]._physics.data.qvel[0] = np.inf  # a real instability: MuJoCo warns (and resets) in the next step
+    with pytest.warns(RuntimeWarning, match="physics error.*Warning\\(s\\) raised: mjWARN_BADQ(POS|VEL)"):
         obs, r, term, trunc, info = v.step(np.zeros((2, 6)))
     assert trunc.all() and not term.any() and info["physics_error"].tolist() == [False, True]
-    phys.step = orig
     v.reset()
     _, _, _, trunc, _ = v.step(np.zeros((2, 6)))
     assert not trunc.any()
+
+
+def test_physics_error_stops_the_action_repeat_where_dm_control_raises():
+    """The reward of the substep that went invalid (and of later ones) is not summed, as with Physics.step."""
+    e = make("cheetah/run", obs="state", distraction="none", seed=0, action_repeat=4)
+    e.reset()
+    calls = []
+    orig = e._mj_step
+
+    def step(m, d):
+        orig(m, d)
+        calls.append(1)
+        if len(calls) == 2:
+            e._physics.data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)].number += 1
+
+    e._mj_step = step
+    with pytest.warns(RuntimeWarning, match="mjWARN_BADQACC"):
+        _, reward, _, trunc, info = e.step(np.zeros(6))
+    assert len(calls) == 2 and trunc and "mjWARN_BADQACC" in info["physics_error"]
+    one = make("cheetah/run", obs="state", distraction="none", seed=0, action_repeat=1)
+    one.reset()
+    assert reward == one.step(np.zeros(6))[1]  # the first substep's reward only
 
 
 @pytest.mark.parametrize("task", ["reacher/easy", "walker/walk"])
@@ -117,3 +131,23 @@ def test_shared_renderer_frames_match_single_envs(task):
     eo, *_ = e.step(a[2])
     np.testing.assert_array_equal(vo[2], eo)
     assert not np.array_equal(vo[0], vo[2])
+
+
+def test_direct_mujoco_step_equals_dm_control_physics_step():
+    """The env's own substep (mj_step2 / mj_step / mj_step1 calls) gives bit-identical trajectories to dm_control's
+    Physics.step, for every task: RK4 ones (cartpole, acrobot), n_sub_steps > 1 (walker 10, quadruped 4)."""
+    from metricrl.envs.tasks import TASKS
+
+    for name in TASKS:
+        envs = [make(name, obs="state", distraction="none", seed=3) for _ in range(2)]
+        ref = envs[1]
+        ref._mj_step = lambda m, d, ref=ref: ref._physics.step(ref._nsub)
+        out = []
+        for e in envs:
+            rng = np.random.default_rng(0)
+            traj = [e.reset()[0]]
+            for _ in range(15):
+                obs, r, _, _, _ = e.step(rng.uniform(-1, 1, e.action_dim))
+                traj += [obs, np.array([r])]
+            out.append(np.concatenate([t.ravel() for t in traj]))
+        np.testing.assert_array_equal(out[0], out[1], err_msg=name)

@@ -7,6 +7,7 @@ import os
 import warnings
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from . import distractions as D
@@ -196,6 +197,14 @@ class _Renderer:
         self._src = None
 
 
+def _physics_error(new: np.ndarray):
+    """The PhysicsError dm_control's ``Physics.check_invalid_state`` raises for these new warnings."""
+    from dm_control.rl.control import PhysicsError
+
+    names = np.compress(new, list(mujoco.mjtWarning.__members__))
+    return PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
+
+
 def _rngs(seed: int):
     return (np.random.RandomState(int(seed) % 2**32),
             np.random.default_rng(np.random.SeedSequence([int(seed), 1])),
@@ -248,6 +257,10 @@ class DistractingDMCEnv(gym.Env):
                               task_kwargs={"random": self._task_random, "time_limit": float("inf")},
                               visualize_reward=False)
         self._physics, self._task, self._nsub = self._dm._physics, self._dm._task, self._dm._n_sub_steps
+        self._legacy_step = bool(self._physics.legacy_step)
+        # one mj_step (then mj_step1 for the legacy step) unless the legacy step splits it (not with RK4)
+        self._whole_mj_step = (not self._legacy_step
+                               or self._physics.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4.value)
         aspec = self._dm.action_spec()
         self._a_low = aspec.minimum.astype(np.float64)
         self._a_scale = (aspec.maximum - aspec.minimum).astype(np.float64) / 2.0
@@ -348,13 +361,19 @@ class DistractingDMCEnv(gym.Env):
         a = self._a_low + (a + 1.0) * self._a_scale
         reward, error = 0.0, None
         ph, task = self._physics, self._task
+        m, d = ph.model.ptr, ph.data.ptr
+        warnings_now = d.warning.number  # a view: MuJoCo's counters of invalid-state warnings
+        before = warnings_now.copy()
         try:
-            with ph.check_invalid_state():
-                for _ in range(self.action_repeat):
-                    task.before_step(a, ph)
-                    ph.step(self._nsub)
-                    task.after_step(ph)
-                    reward += float(task.get_reward(ph) or 0.0)
+            for _ in range(self.action_repeat):
+                task.before_step(a, ph)
+                self._mj_step(m, d)
+                if (warnings_now > before).any():  # where Physics.step raises, before this substep's reward
+                    raise _physics_error(warnings_now > before)
+                task.after_step(ph)
+                reward += float(task.get_reward(ph) or 0.0)
+            if (warnings_now > before).any():  # from task code, as Physics.check_invalid_state would
+                raise _physics_error(warnings_now > before)
         except Exception as e:  # dm_control.rl.control.PhysicsError
             from dm_control.rl.control import PhysicsError
 
@@ -368,6 +387,19 @@ class DistractingDMCEnv(gym.Env):
             self._t = self.max_steps
             return reward, True, {"physics_error": str(error)}
         return reward, self._t >= self.max_steps, None
+
+    def _mj_step(self, m, d) -> None:
+        """dm_control's ``Physics.step(n_sub_steps)`` on (model, data) (its legacy step: mj_step2 first, mj_step1
+        last, so that observations see up-to-date positions), without its per-call Python: ~6 of ~20 us."""
+        n = self._nsub
+        if self._whole_mj_step:
+            mujoco.mj_step(m, d, n)
+        else:
+            mujoco.mj_step2(m, d)
+            if n > 1:
+                mujoco.mj_step(m, d, n - 1)
+        if self._legacy_step:
+            mujoco.mj_step1(m, d)
 
     def render(self):
         if self._renderer is None:  # a state env: render on demand, in the standard look
