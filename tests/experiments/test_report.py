@@ -451,6 +451,17 @@ def test_nan_and_inf_eval_values_are_flagged_and_left_out(tmp_path):
     assert "no finite value in the window" in (out / "report.md").read_text()
 
 
+def test_a_repeated_eval_step_is_scored_once_and_flagged(tmp_path):
+    # eval.csv files concatenated by hand: step 1000 twice; the window mean over 900 and 1000 must weigh each once
+    make_run(tmp_path / "r" / "s1", seed=1, steps=1000, evals=[(900, 10, 0.5), (1000, 99, 0.1), (1000, 30, 0.3)])
+    rec, ev = rp.load_run(tmp_path / "r" / "s1", window=(900, 1000))
+    assert rec.scores["return_id"] == pytest.approx((10 + 30) / 2) and rec.n_points == 2
+    assert ev["step"].tolist() == [900, 1000]
+    assert any("repeats 1 step" in f for f in rec.flags)
+    make_run(tmp_path / "r" / "s2", seed=2, steps=1000, evals=[(900, 10, 0.5), (1000, 30, 0.3)])
+    assert not rp.load_run(tmp_path / "r" / "s2", window=(900, 1000))[0].flags
+
+
 def test_curves_of_seeds_with_different_eval_steps_are_aligned():
     a = pd.DataFrame({"step": [100, 200, 300, 400], "return_id": [10.0, 20.0, 30.0, 40.0]})
     b = pd.DataFrame({"step": [150, 300, 450], "return_id": [15.0, 30.0, 45.0]})

@@ -435,6 +435,10 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
     if not isinstance(summary, dict):
         summary = {"status": "summary.json unreadable"}
     ev = read_eval(path / "eval.csv") if (path / "eval.csv").is_file() else pd.DataFrame()
+    dups = 0
+    if not ev.empty and "step" in ev:  # the trainer writes each step once; concatenated files may not
+        dups = int(ev.duplicated("step", keep="last").sum())
+        ev = ev.drop_duplicates("step", keep="last").reset_index(drop=True)
     budget = int(_num(summary.get("budget", cfg.get("steps", paper.DEFAULT_BUDGET)), paper.DEFAULT_BUDGET))
     own = cfg.get("window")  # the run's own `window=` (its summary.json's): used unless --window is given
     if window is None and isinstance(own, (list, tuple)) and len(own) == 2 and all(
@@ -449,6 +453,8 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
     flags = []
     if status != "finished":
         flags.append(f"unfinished ({status})")
+    if dups:
+        flags.append(f"eval.csv repeats {dups} step(s); the last row of each is scored")
     if ev.empty:
         flags.append("no eval points")
     elif fallback:
