@@ -217,6 +217,54 @@ def test_poi_bootstrap_ci_matches_rliable_and_is_deterministic(monkeypatch):
     assert (np.random.get_state()[1] == before).all() and not (before == state).all()
 
 
+def _rliable_aggregate(mat, reps, global_seed, level=0.95):
+    """rliable's own stratified bootstrap of (mean of task means, IQM), with the global np.random seeded (rliable
+    1.2 draws its resamples from it): (point estimates, lower bounds, upper bounds)."""
+    rly, rmetrics = rp.rliable_modules()
+    func = lambda x: np.array([rmetrics.aggregate_mean(x), rmetrics.aggregate_iqm(x)])  # noqa: E731
+    state = np.random.get_state()
+    try:
+        np.random.seed(global_seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = rly.get_interval_estimates({"m": mat}, func, reps=reps, confidence_interval_size=level,
+                                                   random_state=np.random.RandomState(global_seed))
+    finally:
+        np.random.set_state(state)
+    return point["m"], ci["m"][0], ci["m"][1]
+
+
+def test_aggregate_bootstrap_matches_rliable_and_is_deterministic(monkeypatch):
+    rng = np.random.default_rng(11)
+    mats = [rng.normal(0, 1, (5, 3)), rng.integers(0, 4, (6, 4)).astype(float),   # ties: IQM's cut of equal values
+            rng.normal(500, 200, (10, 20)), rng.normal(0, 1, (2, 1)), rng.normal(0, 1, (3, 7)),
+            rng.normal(0, 1, (7, 1))]
+    for mat in mats:
+        for level in (0.95, 0.9):
+            point, lo, hi = _rliable_aggregate(mat, 300, 4, level)
+            out = rp.rliable_aggregate(mat, reps=300, level=level, seed=4)
+            np.testing.assert_allclose([out["mean"], out["iqm"]], point, rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose([out["lo"], out["iqm_lo"]], lo, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose([out["hi"], out["iqm_hi"]], hi, rtol=1e-12, atol=1e-12)
+            assert out["lo"] <= out["mean"] <= out["hi"] or mat.shape[0] < 3
+    # chunks of resamples give the same draws as one; the global np.random is neither used nor touched
+    mat = mats[1]
+    one = rp.rliable_aggregate(mat, reps=500, seed=1)
+    monkeypatch.setattr(rp, "_POI_CHUNK", 7 * mat.size)                 # 7 resamples per chunk, a short last one
+    state = np.random.get_state()[1].copy()
+    assert rp.rliable_aggregate(mat, reps=500, seed=1) == one
+    assert (np.random.get_state()[1] == state).all()
+    monkeypatch.undo()
+    # against an independent bootstrap (other draws): within Monte-Carlo noise
+    mat = mats[2]
+    ref = oracle_bootstrap([mat[:, j] for j in range(mat.shape[1])], reps=2000)
+    out = rp.rliable_aggregate(mat, reps=2000)
+    for k in ("lo", "hi", "iqm_lo", "iqm_hi"):
+        assert out[k] == pytest.approx(ref[k], abs=0.15 * (out["hi"] - out["lo"])), k
+    one_run = rp.rliable_aggregate(mat[:1], reps=100)                   # one run per task: no CI
+    assert one_run["mean"] == pytest.approx(mat[0].mean()) and math.isnan(one_run["lo"])
+
+
 def test_poi_edge_cases_and_memory(monkeypatch):
     x, y = _poi_examples()[0]
     p, lo, hi = rp.rliable_poi(x, y, reps=0)

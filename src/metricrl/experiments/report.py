@@ -128,27 +128,38 @@ def rliable_aggregate(mat: np.ndarray, reps: int = 2000, level: float = CI_LEVEL
                       ) -> dict[str, float]:
     """Mean (over tasks of per-task means) and IQM of a (runs x tasks) matrix with rliable's
     stratified-bootstrap percentile CIs (runs resampled within each task). CIs are NaN with one run per
-    task, reps <= 0, or without rliable."""
+    task, reps <= 0, or without rliable.
+
+    Computed with numpy, as rliable 1.2 does it (``rly.get_interval_estimates`` with ``aggregate_mean`` and
+    ``aggregate_iqm``: a Python loop of arch resamples, ~0.4 s per call): per resample one
+    ``choice(runs, (runs, tasks))`` run index per cell, in rliable's order, from ``RandomState(seed)`` (rliable
+    draws them from the global np.random whatever random_state says, so its CIs changed between reports); the
+    mean of task means and scipy's 25 % trimmed mean of each resample; arch's percentile interval. Equal to
+    rliable's after ``np.random.seed(seed)``, up to float rounding (tested)."""
+    mat = np.asarray(mat, float)
     out = dict(mean=float(np.mean(mat.mean(axis=0))) if mat.size else math.nan,
                iqm=iqm(mat.ravel()), lo=math.nan, hi=math.nan, iqm_lo=math.nan, iqm_hi=math.nan)
-    mods = rliable_modules()
-    if mods is None or mat.shape[0] < 2 or reps <= 0:
+    if rliable_modules() is None or mat.ndim != 2 or mat.shape[0] < 2 or reps <= 0:
         return out
-    rly, rmetrics = mods
-    func = lambda x: np.array([rmetrics.aggregate_mean(x), rmetrics.aggregate_iqm(x)])  # noqa: E731
-    # rliable 1.2 draws its resamples from the global np.random whatever random_state says: seed it for the call
-    # (the same runs give the same CIs in every report) and give the caller's state back
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator
-            point, ci = rly.get_interval_estimates({"m": mat}, func, reps=reps, confidence_interval_size=level,
-                                                   random_state=np.random.RandomState(seed))
-    finally:
-        np.random.set_state(state)
-    out.update(mean=float(point["m"][0]), iqm=float(point["m"][1]), lo=float(ci["m"][0, 0]),
-               hi=float(ci["m"][1, 0]), iqm_lo=float(ci["m"][0, 1]), iqm_hi=float(ci["m"][1, 1]))
+    n_runs, n_tasks = mat.shape
+    cells = n_runs * n_tasks
+    cut = int(0.25 * cells)  # scipy.stats.trim_mean(x, 0.25) keeps the sorted values [cut, cells - cut)
+    rs = np.random.RandomState(seed)
+    chunk = max(1, min(reps, _POI_CHUNK // cells))
+    means, iqms = np.empty(reps), np.empty(reps)
+    tasks = np.arange(n_tasks)
+    for start in range(0, reps, chunk):
+        c = min(chunk, reps - start)
+        # one call draws what c successive (runs, tasks) calls would: legacy RandomState streams are fixed
+        idx = rs.choice(n_runs, (c, n_runs, n_tasks))
+        x = mat[idx, tasks]                                         # (resample, run, task)
+        means[start:start + c] = x.mean(axis=1).mean(axis=1)
+        flat = np.partition(x.reshape(c, cells), (cut, cells - cut - 1), axis=1)
+        iqms[start:start + c] = flat[:, cut:cells - cut].mean(axis=1)
+    alpha = (1.0 - level) / 2  # arch's percentile interval, as rliable calls it
+    q = [100 * alpha, 100 * (1.0 - alpha)]
+    out["lo"], out["hi"] = (float(v) for v in np.percentile(means, q))
+    out["iqm_lo"], out["iqm_hi"] = (float(v) for v in np.percentile(iqms, q))
     return out
 
 
