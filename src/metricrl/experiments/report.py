@@ -425,8 +425,11 @@ def read_eval(path: Path) -> pd.DataFrame:
     except (OSError, pd.errors.EmptyDataError, pd.errors.ParserError):
         return pd.DataFrame()
     for c in df.columns:
-        df[c] = pd.to_numeric(df[c], errors="coerce")
-    return df.replace([np.inf, -np.inf], np.nan)
+        if not pd.api.types.is_numeric_dtype(df[c]):  # a stray text cell: that value is not a number
+            df[c] = pd.to_numeric(df[c], errors="coerce")
+    if np.isinf(df.to_numpy(float)).any():
+        df = df.replace([np.inf, -np.inf], np.nan)
+    return df
 
 
 def load_run(path: str | Path, window: tuple[float, float] | None = None,
