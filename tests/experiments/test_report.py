@@ -985,3 +985,19 @@ def test_a_damaged_summary_is_not_reported_as_missing(tmp_path):
     make_run(tmp_path / "runs" / "b", seed=2, steps=1000, evals=[(1000, 6, 0.5)], status=None)
     rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
     assert {r.seed: r.status for r in rep.records} == {1: "summary.json unreadable", 2: "no summary"}
+
+
+def test_relative_run_folders_with_absolute_missing_runs_keep_their_common_root(tmp_path, monkeypatch):
+    # `report sw --root /abs/sw --sweep ...`: run folders as typed (relative), the sweep's expected runs absolute
+    monkeypatch.chdir(tmp_path)
+    for seed in (1, 2):
+        make_run(Path("sw") / f"sac-{seed}", seed=seed, evals=[(2_000_000, 1, 0)], status="running")
+    gone = tmp_path / "sw" / "sac-3"
+    rp.build_report(["sw"], tmp_path / "rep", expected=[str(gone)], figures=False, reps=10, poi_reps=0)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "**Runs found**: 2 under `sw`:" in md
+    assert "Paths relative to `sw`." in md
+    attention = md.split("## Runs needing attention", 1)[1].split("All runs with status", 1)[0]
+    rows = [line.split("|")[1].strip() for line in attention.splitlines() if line.startswith("| sac-")]
+    assert rows == ["sac-1", "sac-2", "sac-3"] and str(tmp_path) not in attention
+    assert rp._common_root(["/abs/x/run1", "/abs/y/run2"]) == "/abs"  # outside the working directory: absolute

@@ -1618,10 +1618,17 @@ def _n(k: int, word: str) -> str:
 
 
 def _common_root(paths: Sequence[str]) -> str:
-    try:
-        return os.path.commonpath([str(Path(p).parent) for p in paths]) if paths else ""
-    except ValueError:
+    """The folder above every path: relative to the working directory when it lies inside it (as the run folders
+    were given), else absolute. Relative run folders next to absolute ones (``report sw --root /abs/sw --sweep``)
+    share it: commonpath of a mix raises, so the paths are made absolute first."""
+    if not paths:
         return ""
+    try:
+        root = os.path.commonpath([os.path.abspath(os.path.dirname(os.path.normpath(str(p)))) for p in paths])
+    except ValueError:  # Windows: paths on different drives
+        return ""
+    rel = os.path.relpath(root)
+    return root if rel == os.pardir or rel.startswith(os.pardir + os.sep) else rel
 
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
