@@ -1001,3 +1001,30 @@ def test_relative_run_folders_with_absolute_missing_runs_keep_their_common_root(
     rows = [line.split("|")[1].strip() for line in attention.splitlines() if line.startswith("| sac-")]
     assert rows == ["sac-1", "sac-2", "sac-3"] and str(tmp_path) not in attention
     assert rp._common_root(["/abs/x/run1", "/abs/y/run2"]) == "/abs"  # outside the working directory: absolute
+
+
+def test_a_baseline_that_names_no_method_is_an_error_listing_the_methods(tmp_path, capsys):
+    for agent in ("sac", "simsr", "dbc"):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / agent / f"s{seed}", agent=agent, seed=seed, evals=[(2_000_000, seed, 0.1)])
+    for agent in ("sac", "dbc"):  # a setting without simsr
+        make_run(tmp_path / "runs" / "px" / agent, agent=agent, obs="pixels", distraction="none",
+                 evals=[(2_000_000, 9, 0.1)])
+    out = tmp_path / "rep"
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--quiet",
+                           "--baseline", "sacc"]) == 2
+    err = capsys.readouterr().err
+    assert "--baseline sacc is not a method of this report; the methods found: sac, dbc, simsr" in err
+    assert not (out / "report.md").exists()  # before the bootstrap and the files
+    # filtered out by --methods: not a method of this report either
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--quiet",
+                           "--baseline", "simsr", "--methods", "sac", "dbc"]) == 2
+    assert "the methods found: sac, dbc" in capsys.readouterr().err
+    # a baseline missing from one setting only still works: that setting falls back to its first method
+    pytest.importorskip("rliable")
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--quiet",
+                           "--baseline", "simsr", "--poi-reps", "0", "--metric", "return_id"]) == 0
+    poi = pd.read_csv(out / "poi.csv")
+    assert sorted(poi[["setting", "method", "baseline"]].values.tolist()) == [
+        ["pixels/none", "dbc", "sac"], ["state/gaussian std=1 dim=32", "dbc", "simsr"],
+        ["state/gaussian std=1 dim=32", "sac", "simsr"]]

@@ -1386,10 +1386,12 @@ def _why_missing(path: str | Path) -> str:
 def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
-                 finished_only: bool = False, expected: Sequence[str | Path] = (), baseline: str = "sac",
+                 finished_only: bool = False, expected: Sequence[str | Path] = (), baseline: str | None = None,
                  poi_reps: int = 500, progress: bool = False, methods: Sequence[str] | None = None) -> Report:
     """Read every run under ``dirs`` and write the report files into ``out``. ``methods``: glob patterns
-    (``sac``, ``dbc-normed*``); only the runs whose method (or agent preset) matches one are reported."""
+    (``sac``, ``dbc-normed*``); only the runs whose method (or agent preset) matches one are reported.
+    ``baseline``: the probability of improvement's baseline method, which must be one of the methods reported (a
+    setting without it falls back to the first method there); None: ``sac``, else the first method."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     metrics = list(metrics or METRICS)
@@ -1433,6 +1435,10 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         left_out, records = len(records) - len(keep), keep
         kept = {Path(r.path).resolve() for r in records}
         curves_src = [(r, ev) for r, ev in curves_src if Path(r.path).resolve() in kept]
+    if baseline is not None and records and baseline not in {r.method for r in records}:  # a typo: sacc
+        raise ValueError(f"--baseline {baseline} is not a method of this report; the methods found: "
+                         + ", ".join(_order_methods({r.method for r in records})))
+    baseline = "sac" if baseline is None else baseline
     _mark_duplicates(records)
     used = [r for r in records if (r.status == "finished" or not finished_only) and not r.duplicate_of]
     present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
@@ -1816,8 +1822,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--agg-ci", choices=("bootstrap", "seed-t"), default="bootstrap",
                    help="CI across tasks: stratified bootstrap (default) or t over per-seed task averages")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
-    p.add_argument("--baseline", default="sac",
-                   help="baseline of the probability of improvement (default sac; else the first method)")
+    p.add_argument("--baseline",
+                   help="baseline method of the probability of improvement; must be a method found (default: "
+                        "sac, else the first method); a setting without it uses its first method")
     p.add_argument("--poi-reps", type=int, default=500,
                    help="bootstrap resamples of the probability of improvement (default 500; 0: no CI)")
     p.add_argument("--methods", nargs="+", metavar="PATTERN",
