@@ -1028,3 +1028,36 @@ def test_a_baseline_that_names_no_method_is_an_error_listing_the_methods(tmp_pat
     assert sorted(poi[["setting", "method", "baseline"]].values.tolist()) == [
         ["pixels/none", "dbc", "sac"], ["state/gaussian std=1 dim=32", "dbc", "simsr"],
         ["state/gaussian std=1 dim=32", "sac", "simsr"]]
+
+
+def test_agent_fields_without_effect_do_not_split_a_method(tmp_path):
+    def run(name, agent, seed, lam, value):
+        d = make_run(tmp_path / "runs" / name, agent=agent, seed=seed, evals=[(2_000_000, value, 0.1)])
+        cfg = yaml.safe_load((d / "config.yaml").read_text())
+        cfg["agent"]["lambda_M"] = lam
+        (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+
+    run("sac-1", "sac", 1, 0.3, 10)
+    run("sac-2", "sac", 2, 0.5, 20)
+    run("sac-2-again", "sac", 2, 0.3, 25)   # seed 2 again, only lambda_M (inert on SAC) differs: a duplicate
+    for seed in (1, 2):                     # on DBC lambda_M weighs its metric loss: it still splits the method
+        run(f"dbc-a{seed}", "dbc", seed, 0.3, 30)
+        run(f"dbc-b{seed}", "dbc", seed, 0.5, 40)
+    out = tmp_path / "rep"
+    rep = rp.build_report([tmp_path / "runs"], out, figures=False, reps=10, poi_reps=0, metrics=["return_id"])
+    assert {r.method for r in rep.records} == {"sac", "dbc[lambda_M=0.3]", "dbc[lambda_M=0.5]"}
+    dup = [r for r in rep.records if r.duplicate_of]
+    assert [Path(r.path).name for r in dup] == ["sac-2-again"] and Path(dup[0].duplicate_of).name == "sac-2"
+    assert "agent fields with no effect for this method differ: lambda_M=0.3 vs 0.5" in dup[0].flags[-1]
+    per_task = pd.read_csv(out / "per_task.csv")
+    sac = per_task[(per_task.method == "sac") & (per_task.metric == "return_id")]
+    assert sac["mean"].tolist() == [pytest.approx(15.0)]   # seeds 1 and 2, each once
+    md = (out / "report.md").read_text()
+    assert ("**Agent fields with no effect** differ between runs of one preset and do not split its method "
+            "(the trainer warned about them): `sac`: lambda_M (it has no metric loss (metric_loss=null)).") in md
+    if rp.rliable_modules() is not None:
+        poi = pd.read_csv(out / "poi.csv")
+        assert set(poi.baseline) == {"sac"}
+    assert "lambda_M" in rp.inert_agent_fields("sac", {"lambda_M": 0.3})
+    assert "lambda_M" not in rp.inert_agent_fields("dbc", {"lambda_M": 0.3})
+    assert rp.inert_agent_fields("no-such-preset", {"lambda_M": 0.3}) == {}

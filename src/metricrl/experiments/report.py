@@ -505,26 +505,69 @@ def _mark_duplicates(records: list[RunRecord]) -> None:
             if r is not keep:
                 r.duplicate_of = keep.path
                 other = f"; budget {r.budget:,} vs {keep.budget:,}" if r.budget != keep.budget else ""
+                inert = [k for k in sorted(set(r.agent_fields) | set(keep.agent_fields))
+                         if _agent_json(r.agent_fields.get(k)) != _agent_json(keep.agent_fields.get(k))]
+                if inert:  # the method label leaves them out (_label_methods): say they differ
+                    other += ("; agent fields with no effect for this method differ: " + ", ".join(
+                        f"{k}={r.agent_fields.get(k)} vs {keep.agent_fields.get(k)}" for k in inert))
                 r.flags.append(f"duplicate of {keep.path} (same setting, task, method and seed{other}): not used")
 
 
-def _label_methods(records: list[RunRecord]) -> None:
+def _agent_json(v: Any) -> str:
+    return json.dumps(v, sort_keys=True, default=str)
+
+
+_INERT_CACHE: dict[tuple[str, str], dict[str, str]] = {}
+
+
+def inert_agent_fields(agent: str, fields: dict) -> dict[str, str]:
+    """The agent fields of a run that cannot change what it trains (``lambda_M`` on SAC), with the reason: the
+    spec's own :meth:`MethodSpec.inert_fields` of the preset with the recorded fields applied. Empty when the
+    preset or a field is unknown here (a plugin not loaded, a config.yaml of another version)."""
+    key = (agent, _agent_json(fields))
+    if key not in _INERT_CACHE:
+        from metricrl.agents.presets import get_preset
+        from metricrl.agents.spec import MethodSpec
+
+        try:
+            known = set(MethodSpec.field_names()) - {"name"}
+            spec = get_preset(agent).replace(**{k: v for k, v in fields.items() if k in known})
+            _INERT_CACHE[key] = spec.inert_fields()
+        except Exception:  # noqa: BLE001 - no spec to ask: every field counts
+            _INERT_CACHE[key] = {}
+    return _INERT_CACHE[key]
+
+
+def _label_methods(records: list[RunRecord]) -> dict[str, dict[str, str]]:
     """Method = agent preset name, plus the agent fields that differ between runs of that preset on the same
-    task and setting (fields resolved per task, e.g. from the action repeat, do not split a method)."""
+    task and setting (fields resolved per task, e.g. from the action repeat, do not split a method), leaving out
+    a run's fields that have no effect for its spec (:func:`inert_agent_fields`: ``agent.lambda_M=0.3`` on SAC
+    is still ``sac``). Returns preset -> {field: why} for the fields that differ but were not shown for that."""
     by_agent: dict[str, list[RunRecord]] = {}
     for r in records:
         by_agent.setdefault(r.agent, []).append(r)
+    ignored: dict[str, dict[str, str]] = {}
     for agent, rs in by_agent.items():
+        inert = {id(r): inert_agent_fields(agent, r.agent_fields) for r in rs}
         keys = sorted({k for r in rs for k in r.agent_fields})
         cells: dict[tuple, list[RunRecord]] = {}
         for r in rs:
             cells.setdefault((r.task, r.setting), []).append(r)
         varying = [k for k in keys if any(
-            len({json.dumps(r.agent_fields.get(k), sort_keys=True, default=str) for r in c}) > 1
+            len({_agent_json(r.agent_fields.get(k)) for r in c if k not in inert[id(r)]}) > 1
             for c in cells.values())]
+        for k in keys:
+            if k in varying:
+                continue
+            for c in cells.values():
+                why = [inert[id(r)][k] for r in c if k in inert[id(r)]]
+                if why and len({_agent_json(r.agent_fields.get(k)) for r in c}) > 1:
+                    ignored.setdefault(agent, {})[k] = why[0]
+                    break
         for r in rs:
-            extra = ",".join(f"{k}={r.agent_fields.get(k)}" for k in varying)
+            extra = ",".join(f"{k}={r.agent_fields.get(k)}" for k in varying if k not in inert[id(r)])
             r.method = f"{agent}[{extra}]" if extra else agent
+    return ignored
 
 
 # ----------------------------------------------------------------------------- tables
@@ -1421,7 +1464,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     found = {Path(r.path).resolve() for r in records} | {Path(p).resolve() for p, _ in bad}
     missing = [str(p) for p in expected if Path(p).resolve() not in found]
     _label_settings(records)
-    _label_methods(records)
+    inert = _label_methods(records)
     left_out = 0
     if methods:
         from fnmatch import fnmatchcase
@@ -1520,7 +1563,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     # markdown
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
-                                 (methods, left_out) if methods else None))
+                                 (methods, left_out) if methods else None,
+                                 {a: f for a, f in inert.items() if any(r.agent == a for r in records)}))
     return Report(records, per_task, agg, files, bad)
 
 
@@ -1638,7 +1682,8 @@ def _common_root(paths: Sequence[str]) -> str:
 
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
-              missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None) -> str:
+              missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None,
+              inert=None) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1671,6 +1716,11 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             md.append("- **Methods split by agent fields** that differ between runs of one preset on the same task "
                       "and setting (check this is intended, e.g. not code changed between seeds): "
                       + ", ".join(f"`{m}`" for m in split) + ".")
+        if inert:
+            md.append("- **Agent fields with no effect** differ between runs of one preset and do not split its "
+                      "method (the trainer warned about them): " + "; ".join(
+                          f"`{a}`: " + ", ".join(f"{k} ({why})" for k, why in sorted(f.items()))
+                          for a, f in sorted(inert.items())) + ".")
     wins = runs_df.dropna(subset=["window_lo"]) if "window_lo" in runs_df else runs_df.iloc[0:0]
     if not wins.empty:
         md.append("- **Reporting windows**: " + "; ".join(
