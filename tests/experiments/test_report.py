@@ -1061,3 +1061,31 @@ def test_agent_fields_without_effect_do_not_split_a_method(tmp_path):
     assert "lambda_M" in rp.inert_agent_fields("sac", {"lambda_M": 0.3})
     assert "lambda_M" not in rp.inert_agent_fields("dbc", {"lambda_M": 0.3})
     assert rp.inert_agent_fields("no-such-preset", {"lambda_M": 0.3}) == {}
+
+
+def test_a_metric_no_run_logs_is_said_not_left_as_empty_sections(tmp_path, capsys):
+    _synthetic(tmp_path)
+    out = tmp_path / "rep"
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--quiet",
+                           "--metric", "df_ood"]) == 0
+    note = "df_ood: no run logs it (state runs have no OOD evaluation)"
+    assert f"metricrl report: not reported: {note}" in capsys.readouterr().err
+    md = (out / "report.md").read_text()
+    assert f"- **Metrics not reported**: {note}." in md
+    aggs = md.split("## Aggregates over tasks\n", 1)[1].split("##", 1)[0]
+    per_task = md.split("## Per task (mean ± 95% CI over seeds)\n", 1)[1]
+    assert aggs.strip() == f"Nothing to aggregate: {note}." and per_task.strip() == f"Nothing to show: {note}."
+    # pixels without a held-out background: another reason; a metric logged but never finite: that instead
+    make_run(tmp_path / "px", obs="pixels", distraction="none", evals=[(2_000_000, 5, "nan")])
+    make_run(tmp_path / "px2", seed=2, obs="pixels", distraction="none",
+             evals=[(1_000_000, 5, 0.1), (2_000_000, 5, "nan")])
+    rep = rp.build_report([tmp_path / "px", tmp_path / "px2"], out, figures=False, reps=10, poi_reps=0,
+                          metrics=["return_ood", "df_id"])
+    assert rep.not_reported == [
+        "return_ood: no run logs it (only pixel runs with image / video backgrounds have an OOD evaluation, on "
+        "held-out media)",
+        "df_id: no run has a finite value of it in its reporting window (see runs.csv's flags)"]
+    # the default metrics: report.md still says which are absent, stderr stays quiet while some are reported
+    rep = rp.build_report([tmp_path / "runs"], out, figures=False, reps=10, poi_reps=0)
+    assert rep.not_reported == [] and "- **Metrics not reported**: return_ood: no run logs it (state runs" in (
+        out / "report.md").read_text()

@@ -1413,6 +1413,7 @@ class Report:
     aggregate: pd.DataFrame
     files: list[Path]
     unreadable: list[tuple[str, str]] = field(default_factory=list)  # (run dir, why)
+    not_reported: list[str] = field(default_factory=list)  # "df_ood: no run logs it (...)", one per metric
 
 
 def _why_missing(path: str | Path) -> str:
@@ -1426,6 +1427,25 @@ def _why_missing(path: str | Path) -> str:
     return "expected by the sweep, no run dir"
 
 
+_BACKGROUNDS_WITH_OOD = ("images", "images_gray", "video", "video_gray")
+
+
+def why_not_reported(metric: str, used: Sequence[RunRecord], logged: bool) -> str:
+    """Why no used run has a score for ``metric`` (``logged``: some used run's eval.csv has a value of it)."""
+    if not used:
+        return f"{metric}: no run is scored (all unfinished with --finished-only, or none read)"
+    if logged:
+        return f"{metric}: no run has a finite value of it in its reporting window (see runs.csv's flags)"
+    why = ""
+    if metric.endswith("_ood") and not any(r.obs == "pixels" and r.distraction in _BACKGROUNDS_WITH_OOD
+                                           for r in used):
+        why = (" (state runs have no OOD evaluation)" if all(r.obs == "state" for r in used) else
+               " (only pixel runs with image / video backgrounds have an OOD evaluation, on held-out media)")
+    elif metric.startswith("df") and all(r.distraction == "none" for r in used):
+        why = " (the DF needs a distraction; these runs have none)"
+    return f"{metric}: no run logs it{why}"
+
+
 def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[float, float] | None = None,
                  metrics: Sequence[str] | None = None, update_times: str | Path | None = None,
                  agg_ci: str = "bootstrap", reps: int = 2000, figures: bool = True,
@@ -1437,6 +1457,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     setting without it falls back to the first method there); None: ``sac``, else the first method."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
+    requested = bool(metrics)  # --metric: say on stderr why one has nothing to report
     metrics = list(metrics or METRICS)
     unknown = set(metrics) - set(METRICS)
     if unknown:
@@ -1485,6 +1506,10 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     _mark_duplicates(records)
     used = [r for r in records if (r.status == "finished" or not finished_only) and not r.duplicate_of]
     present = [m for m in metrics if any(np.isfinite(r.scores.get(m, math.nan)) for r in used)]
+    used_ids = {id(r) for r in used}  # identity: `r in used` compared whole records, O(runs²)
+    used_evs = [ev for r, ev in curves_src if id(r) in used_ids]
+    not_reported = [why_not_reported(m, used, any(m in ev and ev[m].notna().any() for ev in used_evs))
+                    for m in metrics if m not in present]
     per_task = per_task_table(used, present)
     agg = aggregate_table(used, present, agg_ci, reps, progress)
     gaps = gap_records(used)
@@ -1500,7 +1525,6 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         return p
 
     # runs table (every run, with its status and window)
-    used_ids = {id(r) for r in used}  # identity: `r in used` compared whole records, O(runs²)
     runs_df = pd.DataFrame([dict(path=r.path, task=r.task, setting=r.setting, method=r.method, seed=r.seed,
                                  status=r.status, budget=r.budget, last_step=r.last_step, window_lo=r.window[0],
                                  window_hi=r.window[1], window_source=r.window_source, n_points=r.n_points,
@@ -1564,8 +1588,9 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
                                  (methods, left_out) if methods else None,
-                                 {a: f for a, f in inert.items() if any(r.agent == a for r in records)}))
-    return Report(records, per_task, agg, files, bad)
+                                 {a: f for a, f in inert.items() if any(r.agent == a for r in records)},
+                                 not_reported))
+    return Report(records, per_task, agg, files, bad, not_reported if (requested or not present) else [])
 
 
 def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False
@@ -1683,7 +1708,7 @@ def _common_root(paths: Sequence[str]) -> str:
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
               missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None,
-              inert=None) -> str:
+              inert=None, not_reported=()) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1721,6 +1746,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                       "method (the trainer warned about them): " + "; ".join(
                           f"`{a}`: " + ", ".join(f"{k} ({why})" for k, why in sorted(f.items()))
                           for a, f in sorted(inert.items())) + ".")
+    if records and not_reported:
+        md.append("- **Metrics not reported**: " + "; ".join(not_reported) + ".")
     wins = runs_df.dropna(subset=["window_lo"]) if "window_lo" in runs_df else runs_df.iloc[0:0]
     if not wins.empty:
         md.append("- **Reporting windows**: " + "; ".join(
@@ -1769,6 +1796,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             md.append(f"![{p.stem}]({p.relative_to(out).as_posix()})\n")
 
     md.append("## Aggregates over tasks\n")
+    if agg.empty and not_reported:
+        md.append("Nothing to aggregate: " + "; ".join(not_reported) + ".\n")
     for m in dict.fromkeys(agg.metric):
         d = agg[agg.metric == m]
         dg = 3 if m.startswith("df") else 1
@@ -1837,6 +1866,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append("## Relative model-update time (tab:model_update_time)\n")
         md.append(markdown_table(ut, digits=2))
     md.append("## Per task (mean ± 95% CI over seeds)\n")
+    if per_task.empty and not_reported:
+        md.append("Nothing to show: " + "; ".join(not_reported) + ".\n")
     group_tags = list(figure_groups(r.method for r in records))
     for m in dict.fromkeys(per_task.metric):
         for s in dict.fromkeys(per_task.setting):
@@ -1929,6 +1960,8 @@ def main_report(argv: list[str]) -> int:
     if len(rep.unreadable) > 5:
         print(f"metricrl report: ... and {len(rep.unreadable) - 5} more unreadable runs (runs.csv lists them)",
               file=sys.stderr)
+    for note in rep.not_reported:
+        print(f"metricrl report: not reported: {note}", file=sys.stderr)
     bad = f", {len(rep.unreadable)} unreadable" if rep.unreadable else ""
     print(f"report: {len(rep.records)} run{'s' * (len(rep.records) != 1)} ({n_unf} unfinished{bad}) -> "
           f"{Path(args.out) / 'report.md'} "
