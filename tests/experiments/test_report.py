@@ -1089,3 +1089,32 @@ def test_a_metric_no_run_logs_is_said_not_left_as_empty_sections(tmp_path, capsy
     rep = rp.build_report([tmp_path / "runs"], out, figures=False, reps=10, poi_reps=0)
     assert rep.not_reported == [] and "- **Metrics not reported**: return_ood: no run logs it (state runs" in (
         out / "report.md").read_text()
+
+
+def test_long_setting_labels_do_not_collide_in_panel_titles(tmp_path, monkeypatch):
+    settings = [f"state/gaussian std={s} dim=32 init_updates=100 num_envs=2" for s in (0.2, 1, 4, 8)]
+    agg = pd.DataFrame([dict(setting=s, method=m, metric="return_id", mean=100.0 + 10 * i, ci_lo=90.0, ci_hi=130.0,
+                             iqm=100.0, iqm_lo=90.0, iqm_hi=120.0)
+                        for s in settings for i, m in enumerate(("sac", "simsr"))])
+    poi = pd.DataFrame([dict(setting=s, metric="return_id", group="", method="simsr", baseline="sac", poi=0.6,
+                             poi_lo=0.4, poi_hi=0.8) for s in settings])
+    plt = rp._plt()
+    figs, close = [], plt.close
+    monkeypatch.setattr(plt, "close", figs.append)  # keep the figures to measure them
+    rp.fig_bars(agg, "return_id", "state-gaussian", settings, tmp_path / "bars.png")
+    rp.fig_intervals(agg, "return_id", "state-gaussian", settings, tmp_path / "intervals.png")
+    rp.fig_poi(poi, "return_id", "state-gaussian", settings, tmp_path / "poi.png")
+    assert len(figs) == 3
+    for fig in figs:
+        renderer = fig.canvas.get_renderer()
+        boxes = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+        assert len(boxes) >= 4
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1:]:
+                assert not a.overlaps(b), (a, b)
+        for ax in fig.axes:  # the whole label is still there, only wrapped
+            if ax.get_title():
+                assert ax.get_title().replace("\n", "").replace(" ", "").endswith("init_updates=100num_envs=2")
+        close(fig)
+    for name in ("bars", "intervals", "poi"):
+        _png_ok(tmp_path / f"{name}.png")

@@ -23,6 +23,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1102,6 +1103,16 @@ METRIC_LABELS = {"return_id": "episodic return (ID)", "return_ood": "episodic re
                  "gap_id_ood": "return gap ID - OOD"}
 
 
+def _set_title(ax, text: str, fontsize: float = 8) -> None:
+    """A panel title wrapped onto lines that fit the panel's width (about 0.6 em a character), so that the long
+    labels of settings with extra keys (``gaussian std=1 dim=32 init_updates=100 num_envs=2``) do not run into
+    their neighbours'."""
+    fig = ax.get_figure()
+    width_in = ax.get_position().width * fig.get_figwidth()
+    chars = max(10, int(width_in * 72 / (0.6 * fontsize)))
+    ax.set_title("\n".join(textwrap.wrap(text, chars, break_on_hyphens=False)) or text, fontsize=fontsize)
+
+
 def _label(metric: str) -> str:
     """An axis label for an eval.csv column."""
     return METRIC_LABELS.get(metric, metric)
@@ -1159,7 +1170,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
                     ax.text(x, 0.03, "no CI", ha="center", va="bottom", fontsize=6, color="dimgray", rotation=90,
                             transform=ax.get_xaxis_transform())
             ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
-            ax.set_title(s.split("/", 1)[-1], fontsize=8)
+            _set_title(ax, s.split("/", 1)[-1])
             ax.grid(axis="y", alpha=0.3)
         axes[i][0].set_ylabel(_label(metric))
     fig.suptitle(f"{family}: {metric}, mean over tasks (95% CI)", fontsize=9)
@@ -1307,7 +1318,7 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
             ax.set_ylim(len(methods) - 0.5, -0.5)
             ax.tick_params(axis="x", labelsize=7)
             ax.grid(axis="x", alpha=0.3)
-            ax.set_title(f"{name}, {s}", fontsize=8)
+            _set_title(ax, f"{name}, {s}")
         axes[-1][0].set_xlabel(_label(metric), fontsize=8)
         axes[-1][1].set_xlabel(_label(metric), fontsize=8)
     fig.suptitle(f"{family}: {metric} over tasks\n(rliable 95% stratified-bootstrap CIs; black: point estimate)",
@@ -1350,7 +1361,7 @@ def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], pa
         ax.tick_params(axis="x", labelsize=7)
         ax.grid(axis="x", alpha=0.3)
         base = ", ".join(sorted(set(ds.baseline)))
-        ax.set_title(f"{s}", fontsize=8)
+        _set_title(ax, s)
         if i >= len(settings) - ncol:    # the last panel of its column: sharex hid its tick labels if a row follows
             ax.set_xlabel(f"P(method > {base})", fontsize=8)
             ax.tick_params(axis="x", labelbottom=True)
