@@ -1,0 +1,145 @@
+"""Background media that loads wrongly without an error: CMYK / palette images, truncated clips, fake images,
+folders whose setting (train / eval) or ignored files the errors should name, single-image held-out folders."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import warnings
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from metricrl.envs import make, media
+
+from clipgen import write_clip
+
+
+# ------------------------------------------------------------------------------------------------ images
+def test_cmyk_jpeg_loads_in_its_colours(tmp_path):
+    p = tmp_path / "red.jpg"
+    Image.new("RGB", (40, 30), (250, 0, 0)).convert("CMYK").save(p, "JPEG")
+    img = media.load_image(str(p), 84, False)
+    assert img.shape == (3, 84, 84)
+    r, g, b = (int(c) for c in img[:, 42, 42])
+    assert r >= 240 and g <= 10 and b <= 10, (r, g, b)        # was cyan [5, 255, 255]
+
+
+@pytest.mark.parametrize("mode", ["YCbCr", "LAB", "P", "PA"])
+def test_tiff_modes_imread_reads_as_raw_channels_load_as_rgb(tmp_path, mode):
+    p = tmp_path / f"x_{mode}.tif"
+    Image.new("RGB", (40, 30), (250, 0, 0)).convert(mode).save(p)
+    r, g, b = (int(c) for c in media.load_image(str(p), 84, False)[:, 10, 10])
+    assert r >= 235 and g <= 15 and b <= 15, (mode, r, g, b)   # YCbCr (74, 85, 253), LAB/P/PA: gray levels
+
+
+@pytest.mark.parametrize("ext", [".bmp", ".tiff", ".webp"])
+def test_common_image_kinds_are_used(tmp_path, ext):
+    Image.new("RGB", (40, 30), (20, 200, 60)).save(tmp_path / f"a{ext}")
+    assert media.list_images(tmp_path) == (tmp_path / f"a{ext}",)
+    env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+    np.testing.assert_allclose(env.background.image[:, 40, 40], [20, 200, 60], atol=3)
+
+
+def test_camera_mpo_jpeg_still_loads_its_first_image(tmp_path):
+    p = tmp_path / "cam.jpg"
+    Image.new("RGB", (40, 30), (0, 0, 250)).save(p, "MPO", save_all=True,
+                                                  append_images=[Image.new("RGB", (20, 15), (250, 0, 0))])
+    np.testing.assert_allclose(media.load_image(str(p), 84, False)[:, 5, 5], [0, 0, 250], atol=4)
+
+
+@pytest.mark.parametrize("content", [b"", b"just some text\n", np.random.default_rng(0).bytes(3000)])
+def test_a_fake_image_says_it_is_not_an_image(tmp_path, content):
+    p = tmp_path / "x.png"
+    p.write_bytes(content)
+    with pytest.raises(media.MediaError, match=r"x\.png.*is not an image file Pillow can read"):
+        media.load_image(str(p), 84, False)
+    Image.new("RGB", (10, 10), (0, 99, 0)).save(tmp_path / "y.png")
+    with pytest.warns(RuntimeWarning, match=r"x\.png.*not an image file Pillow can read"):
+        for s in range(6):   # some media seed tries x.png first
+            env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path), media_seed=s)
+            assert env.background.image[1, 0, 0] == 99
+
+
+# ------------------------------------------------------------------------------------------------- clips
+def _truncate(path, frac):
+    b = path.read_bytes()
+    path.write_bytes(b[: int(len(b) * frac)])
+
+
+@pytest.mark.filterwarnings("ignore:Background clips in")
+def test_truncated_clip_is_skipped_as_corrupt_not_shortened(tmp_path):
+    write_clip(tmp_path / "a_cut.avi", n=60)
+    _truncate(tmp_path / "a_cut.avi", 0.6)
+    with pytest.raises(media.MediaError, match=r"a_cut\.avi.*truncated or corrupt.*declares 60 frames, only \d+ decode"):
+        media.decode_clip(str(tmp_path / "a_cut.avi"), 84, False)
+    write_clip(tmp_path / "b_good.avi", n=10, seed=1)
+    with pytest.warns(RuntimeWarning, match=r"Skipping background clip .*a_cut\.avi.*truncated"):
+        env = make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=40)
+    good = media.decode_clip(str(tmp_path / "b_good.avi"), 84, False, 40)
+    assert {f.tobytes() for f in env.background.bank} == {f.tobytes() for f in good}   # b's 10 frames only
+
+
+def test_clips_shorter_than_asked_or_of_unknown_length_still_load(tmp_path):
+    write_clip(tmp_path / "short.avi", n=7)
+    assert len(media.decode_clip(str(tmp_path / "short.avi"), 84, False, 1000)) == 7
+    write_clip(tmp_path / "long.avi", n=60)
+    _truncate(tmp_path / "long.avi", 0.6)
+    assert len(media.decode_clip(str(tmp_path / "long.avi"), 84, False, 3)) == 3    # the first 3 are intact
+    write_clip(tmp_path / "cut.mkv", n=60)          # mkv declares no frame count: nothing to compare
+    _truncate(tmp_path / "cut.mkv", 0.6)
+    assert 0 < len(media.decode_clip(str(tmp_path / "cut.mkv"), 84, False)) < 60
+
+
+@pytest.mark.filterwarnings("ignore:Background clips in")
+def test_a_decode_error_midway_skips_the_clip_with_a_warning(tmp_path):
+    write_clip(tmp_path / "a_mid.avi", n=60)
+    _truncate(tmp_path / "a_mid.avi", 0.9)          # PyAV raises InvalidDataError after ~54 frames
+    write_clip(tmp_path / "b.avi", n=5, seed=2)
+    with pytest.warns(RuntimeWarning, match=r"a_mid\.avi.*could not be decoded"):
+        env = make("cartpole/balance", obs="pixels", distraction="video", media_dir=str(tmp_path), num_frames=58)
+    good = media.decode_clip(str(tmp_path / "b.avi"), 84, False, 58)
+    assert {f.tobytes() for f in env.background.bank} == {f.tobytes() for f in good}   # b's 5 frames only
+
+
+# ---------------------------------------------------------------------------------------- folder errors
+def test_content_errors_name_the_setting_and_the_ignored_files(tmp_path):
+    (tmp_path / "a.gif").write_bytes(b"GIF89a")
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(media.MediaError, match=r"media_eval_dir='[^']*' \(the held-out OOD eval backgrounds\) holds "
+                                               r"no video clip.*2 file\(s\) of other kinds \(\.gif, \.txt\)"):
+        make("cartpole/balance", obs="pixels", distraction="video", split="eval", media_eval_dir=str(tmp_path))
+    with pytest.raises(media.MediaError, match=r"media_dir='[^']*' \(the training / ID backgrounds\) holds no image.*"
+                                               r"\.webp.*2 file\(s\) of other kinds"):
+        make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+    (tmp_path / "bad.mp4").write_bytes(b"\x00garbage" * 100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(media.MediaError, match=r"None of the 1 background clips could be decoded from media_eval_dir='.*OOD eval"):
+            make("cartpole/balance", obs="pixels", distraction="video", split="eval", media_eval_dir=str(tmp_path))
+        with pytest.raises(media.MediaError, match=r"Nothing in media_dir='.*training / ID backgrounds\) could be"):
+            make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path))
+
+
+# ----------------------------------------------------------------------------------------- single image
+def test_a_single_held_out_image_warns_once_that_the_ood_df_is_trivial(tmp_path):
+    ev, tr = tmp_path / "eval", tmp_path / "train"
+    ev.mkdir(), tr.mkdir()
+    Image.new("RGB", (20, 20), (10, 20, 30)).save(ev / "only.png")
+    Image.new("RGB", (20, 20), (40, 50, 60)).save(tr / "only.png")
+    with pytest.warns(RuntimeWarning) as rec:
+        for _ in range(2):
+            env = make("cartpole/balance", obs="pixels", distraction="images_gray", split="eval",
+                       media_eval_dir=str(ev), media_dir=str(tr))
+    msgs = [str(w.message) for w in rec if "single image" in str(w.message)]
+    assert len(msgs) == 1 and "media_eval_dir=" in msgs[0] and "df_ood is 1" in msgs[0], msgs
+    assert env.background.image.shape == (1, 84, 84)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")        # the ID DF on images is 1 by design: no news for media_dir
+        make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tr))
+        Image.new("RGB", (20, 20), (70, 80, 90)).save(tr / "second.png")
+        ev2 = tmp_path / "eval2"
+        ev2.mkdir()
+        for n in ("a.png", "b.png"):
+            Image.new("RGB", (20, 20), (1, 2, 3)).save(ev2 / n)
+        make("cartpole/balance", obs="pixels", distraction="images", split="eval", media_eval_dir=str(ev2))
