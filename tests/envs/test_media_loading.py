@@ -80,6 +80,28 @@ def test_truncated_clip_is_skipped_as_corrupt_not_shortened(tmp_path):
     assert {f.tobytes() for f in env.background.bank} == {f.tobytes() for f in good}   # b's 10 frames only
 
 
+def test_truncated_faststart_mp4_is_corrupt(tmp_path):
+    import av
+
+    rng = np.random.default_rng(0)
+    p = tmp_path / "web.mp4"           # moov first (web downloads): a cut file still opens
+    with av.open(str(p), "w", options={"movflags": "faststart"}) as c:
+        s = c.add_stream("mpeg4", rate=10)
+        s.width = s.height = 32
+        s.pix_fmt = "yuv420p"
+        for _ in range(60):
+            img = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
+            for pk in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pk)
+        for pk in s.encode():
+            c.mux(pk)
+    assert len(media.decode_clip(str(p), 84, False)) == 60
+    cut = tmp_path / "web_cut.mp4"     # another name: decode_clip caches by path
+    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    with pytest.raises(media.MediaError, match=r"web_cut\.mp4.*truncated or corrupt: its container declares 60 frames"):
+        media.decode_clip(str(cut), 84, False)
+
+
 def test_clips_shorter_than_asked_or_of_unknown_length_still_load(tmp_path):
     write_clip(tmp_path / "short.avi", n=7)
     assert len(media.decode_clip(str(tmp_path / "short.avi"), 84, False, 1000)) == 7

@@ -438,7 +438,7 @@ def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size:
     frame (of the first ``_IMAGE_FROM_CLIP_FRAMES``) of a random clip.
     """
     images = _resolve_images(folder, split)
-    if len(images) == 1 and split == "eval":
+    if len(images) == 1 and split == "eval" and folder is not None:
         _warn_single_image(os.path.realpath(_check_dir(folder)), _where(folder, split))
     if images:
         for j in rng.permutation(len(images)):
