@@ -283,3 +283,37 @@ def test_pixel_runs_on_the_default_background_get_the_offline_media_warning(tmp_
     f.write_text("base: {obs: pixels, task: cheetah/run}\ngrid:\n  agent: [sac]\nseeds: [1, 2]\n")
     runs = load_sweep(str(f)).runs(tmp_path / "runs")       # no distraction: the pixel default, video
     assert offline_media_warning(runs).startswith("2 of 2 runs have image / video backgrounds")
+
+
+def test_media_folders_without_usable_media_of_a_runs_kind_are_refused_before_launch(tmp_path, capsys):
+    # pixel_ood mixes images and video settings: an eval folder of images only let the images runs pass the
+    # pre-check (it only looked for the folder) and failed every video run once launched
+    from PIL import Image
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1] / "envs"))
+    from clipgen import write_clip
+
+    train, imgs, empty, bad = (tmp_path / n for n in ("train", "imgs", "empty", "bad"))
+    for d in (train, imgs, empty, bad):
+        d.mkdir()
+    write_clip(train / "a.mp4", n=4)
+    Image.new("RGB", (40, 30), (200, 10, 10)).save(imgs / "a.png")
+    (bad / "x.mp4").write_bytes(b"not a video" * 50)
+    f = tmp_path / "ood.yaml"
+    f.write_text("base: {obs: pixels, task: cheetah/run, agent: sac}\ngrid:\n  distraction: [images, video]\n"
+                 "seeds: [1, 2]\n")
+    args = [str(f), f"root={tmp_path / 'runs'}", "dry_run=true"]  # the default train command: its pre-check
+    assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={imgs}"]) == 2
+    err = capsys.readouterr().err
+    assert "2 of 4 runs have an invalid config" in err and "distraction=video" in err and str(imgs) in err
+    assert "holds no video clip" in err
+    with pytest.warns(RuntimeWarning, match="could not be decoded"):
+        assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={bad}"]) == 2
+    assert "None of the 1 background clips could be decoded" in capsys.readouterr().err
+    assert main_sweep(args + [f"media_dir={empty}", f"media_eval_dir={imgs}"]) == 2
+    assert "4 of 4 runs have an invalid config" in capsys.readouterr().err
+    # usable media for both kinds: the pre-check passes (a dry run launches nothing)
+    write_clip(imgs / "b.mp4", n=4, seed=1)
+    assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={imgs}"]) == 0
+    assert "would launch 4 with launcher=local" in capsys.readouterr().out
+    assert not any((tmp_path / "runs").rglob("config.yaml"))

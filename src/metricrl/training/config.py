@@ -352,7 +352,30 @@ def validate(cfg: TrainConfig) -> None:
         if cfg.obs == "pixels" and path is not None and not Path(os.path.expanduser(path)).is_dir():
             raise ConfigError(f"{key}={path!r} is not a folder; pass a folder of clips or images "
                               f"(mp4/avi/webm/jpg/png), or leave it unset for the offline default")
+    _check_media_content(cfg)
     resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
+
+
+def _check_media_content(cfg: TrainConfig) -> None:
+    """Pixel image / video backgrounds from media folders: one background of each split is built from them (one
+    image, or one decoded frame), so that a folder without usable media of the run's kind (empty, only images
+    for a video run, every clip corrupt) is refused here, and in a sweep's pre-check, not by every launched run."""
+    import numpy as np
+
+    from metricrl.envs import distractions as D
+    from metricrl.envs.dmc import IMAGE_SIZE
+
+    if cfg.obs != "pixels" or not (cfg.media_dir or cfg.media_eval_dir) or cfg.distraction in ("none", "noise"):
+        return
+    for key, split in (("media_dir", "train"), ("media_eval_dir", "eval")):
+        if getattr(cfg, key) is None:
+            continue  # the bundled offline media
+        try:
+            D.make_background(cfg.distraction, split, np.random.default_rng(0), cfg.media_dir, cfg.media_eval_dir,
+                              num_frames=1, size=IMAGE_SIZE)
+        except ValueError as e:  # MediaError: nothing usable, the two folders overlap, ...
+            raise ConfigError(f"{key}={getattr(cfg, key)!r} cannot give distraction={cfg.distraction} "
+                              f"backgrounds: {e}") from None
 
 
 def _validate_distraction(cfg: TrainConfig) -> None:
