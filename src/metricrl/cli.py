@@ -156,10 +156,10 @@ def cmd_evaluate(args: list[str]) -> int:
     changed = ", ".join(f"{k}={v}" for k, v in row["changed"].items()) or "the run's own settings"
     print(f"{run_dir} at step {row['step']} ({changed}; eval_seed={row['eval_seed']}, {row['eval_seconds']:.1f} s)")
     for tag in ("id", "ood"):
-        if f"return_{tag}" in row:
+        if row.get(f"return_{tag}") is not None:
             df = f"  DF of {row.get('df_encoder', 'phi')} {row[f'df_{tag}']:.3f} (pos {row[f'pos_{tag}']:.3g}, neg {row[f'neg_{tag}']:.3g})" \
-                if f"df_{tag}" in row else ""
-            print(f"  {tag.upper():3s} return {row[f'return_{tag}']:.1f}{df}")
+                if row.get(f"df_{tag}") is not None else ""
+            print(f"  {tag.upper():3s} return {row[f'return_{tag}']:.4g}{df}")
     print(f"written: {path}")
     return 0
 
@@ -199,11 +199,14 @@ def cmd_presets(args: list[str]) -> int:
 def cmd_tasks(args: list[str]) -> int:
     from metricrl.envs import PIXEL_TASKS, STATE_TASKS, get_task
 
-    print(f"{'task':<26} {'action_repeat':>13} {'state':>6} {'pixels':>7}")
+    print(f"{'':<26} {'':>13} {'in the paper (obs)':>18}")
+    print(f"{'task':<26} {'action_repeat':>13} {'state':>8} {'pixels':>9}")
     for name in sorted(set(STATE_TASKS) | set(PIXEL_TASKS)):
         t = get_task(name)
-        print(f"{name:<26} {t.action_repeat:>13} {'yes' if name in STATE_TASKS else '':>6} "
-              f"{'yes' if name in PIXEL_TASKS else '':>7}")
+        print(f"{name:<26} {t.action_repeat:>13} {'yes' if name in STATE_TASKS else '-':>8} "
+              f"{'yes' if name in PIXEL_TASKS else '-':>9}")
+    print(f"Every task trains with obs=state or obs=pixels; 'yes' marks the paper's benchmark sets "
+          f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks), which the sweeps use.")
     return 0
 
 

@@ -153,6 +153,10 @@ def test_cli_prints_and_writes_json(run_dir, tmp_path):
     assert "noise_std=2.0" in p.stdout and "ID  return" in p.stdout and "DF" in p.stdout
     saved = json.loads((run_dir / "evaluations" / "step80-noise_std=2.0.json").read_text())
     assert saved["changed"] == {"noise_std": 2.0} and saved["step"] == 80
+    # every eval.csv metric column is a key, null where a state run has no OOD env (as eval.csv's empty cells)
+    assert all(saved[k] is None for k in ("return_ood", "df_ood", "pos_ood", "neg_ood"))
+    assert all(isinstance(saved[k], float) for k in ("return_id", "df_id", "pos_id", "neg_id"))
+    assert "OOD" not in p.stdout
     out = write_result(run_dir, saved, tmp_path / "x.json")
     assert json.loads(out.read_text()) == saved
     bad = subprocess.run([sys.executable, "-m", "metricrl", "evaluate", str(run_dir), "obs=pixels"],

@@ -230,6 +230,8 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
         for env in (eval_id, eval_ood):
             if env is not None:
                 env.close()
+    for k in ("return_id", "return_ood", "df_id", "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"):
+        row.setdefault(k, None)  # as eval.csv: every column, empty (null) where the setting has no OOD or no DF
     row["changed"] = changed
     row["df_encoder"] = "phi_tilde" if spec.isolated else "phi"   # what the DF scored (agent.eval_encoder)
     row["eval_seed"] = int(eval_seed)
