@@ -37,9 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     for agent in str(opts["agents"]).split(","):
         for seed in str(opts["seeds"]).split(","):
             run_dir = out / "runs" / agent / f"seed_{seed}"
-            args = [f"agent={agent}", f"task={opts['task']}", "obs=state", "distraction=gaussian",
-                    f"seed={seed}", f"steps={opts['steps']}", f"out={run_dir}", "eval_every=2500",
-                    "quiet=true", *extra]
+            given = {a.split("=", 1)[0].strip().lstrip("+") for a in extra}  # the user's keys win, silently
+            defaults = [d for d in ("obs=state", "distraction=gaussian", "eval_every=2500", "quiet=true")
+                        if d.split("=", 1)[0] not in given]
+            args = [f"agent={agent}", f"task={opts['task']}", f"seed={seed}", f"steps={opts['steps']}",
+                    f"out={run_dir}", *defaults, *extra]
             try:
                 cfg = build_config(parse_overrides(args))
             except ConfigError as e:

@@ -58,7 +58,7 @@ def test_overrides_are_typed_and_win_over_presets():
     (["eval_every=abc"], "eval_every must be an integer or null"),
     # a close match regardless of case, and for agent.* fields too
     (["obs=State"], "Did you mean state"),
-    (["agent=SAC"], "Did you mean sac"),
+    (["agent=SAC"], "did you mean sac"),
     (["agent=dbc", "agent.lamda_M=1"], "agent.lamda_M: Did you mean lambda_M"),
 ])
 def test_bad_input_fails_with_a_message_naming_the_key(args, match):
@@ -158,3 +158,17 @@ def test_a_path_with_non_utf8_bytes_stays_text():
 
     from metricrl.training import parse_overrides
     assert parse_overrides([os.fsdecode(b"out=/data/runs/caf\xe9")]) == {"out": os.fsdecode(b"/data/runs/caf\xe9")}
+
+
+def test_a_key_given_twice_warns_and_the_last_value_wins(caplog):
+    with caplog.at_level("WARNING", logger="metricrl"):
+        ov = parse_overrides(["out=A", "seed=1", "agent=sac", "out=B", "seed=1", "agent.lambda_M=0.3"])
+    assert ov["out"] == "B" and ov["seed"] == 1
+    msgs = [r.getMessage() for r in caplog.records]
+    assert msgs == ["out is given twice (out=A, then out=B): the last one is used"]  # seed=1 twice: same value
+
+
+def test_unknown_preset_names_the_close_ones_whatever_the_case():
+    with pytest.raises(ConfigError, match=r"unknown preset 'SAC' \(did you mean sac or sac-ln\?\)") as e:
+        build_config(parse_overrides(["agent=SAC"]))
+    assert "Did you mean" not in str(e.value) and "'dbc-ln'" not in str(e.value)  # said once; no 66-name list

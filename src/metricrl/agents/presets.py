@@ -73,10 +73,12 @@ def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
 def get_preset(name: str) -> MethodSpec:
     load_plugins()
     if name not in _PRESETS:
-        close = difflib.get_close_matches(str(name), list(_PRESETS), n=3)
+        by_lower = {k.lower(): k for k in _PRESETS}  # agent=SAC: a matter of case
+        close = [by_lower[c] for c in difflib.get_close_matches(str(name).lower(), list(by_lower), n=3)]
         hint = f" (did you mean {' or '.join(close)}?)" if close else ""
-        raise ValueError(f"unknown preset {name!r}{hint}; valid presets: {sorted(_PRESETS)} (a method of your own: "
-                         f"register it in a module and list that in {PLUGIN_ENV}=, see docs/agents.md)")
+        raise ValueError(f"unknown preset {name!r}{hint}; valid presets: the {len(_PRESETS)} that `metricrl presets` "
+                         f"(or metricrl.agents.list_presets()) lists (a method of your own: register it in a module "
+                         f"and list that in {PLUGIN_ENV}=, see docs/agents.md)")
     return _PRESETS[name]
 
 

@@ -184,12 +184,19 @@ def _parse_value(text: str) -> Any:
 def parse_overrides(args: list[str]) -> dict[str, Any]:
     """`["agent=dbc", "agent.lambda_M=0.3", "seed=2"]` -> nested dict of overrides."""
     out: dict[str, Any] = {}
+    given: dict[str, str] = {}
     for arg in args:
         if "=" not in arg:
             raise ConfigError(f"expected key=value, got {arg!r} (e.g. task=cheetah/run)")
         key, _, text = arg.partition("=")
         key = key.strip().lstrip("+")
         value = _parse_value(text)
+        if key in given and given[key] != text:  # out=A ... out=B: say which one is used
+            import logging
+
+            logging.getLogger("metricrl").warning("%s is given twice (%s=%s, then %s=%s): the last one is used",
+                                                  key, key, given[key], key, text)
+        given[key] = text
         if key == "agent":
             out.setdefault("agent", {})["name"] = str(value)
         elif key.startswith("agent."):
