@@ -172,3 +172,10 @@ def test_unknown_preset_names_the_close_ones_whatever_the_case():
     with pytest.raises(ConfigError, match=r"unknown preset 'SAC' \(did you mean sac or sac-ln\?\)") as e:
         build_config(parse_overrides(["agent=SAC"]))
     assert "Did you mean" not in str(e.value) and "'dbc-ln'" not in str(e.value)  # said once; no 66-name list
+
+
+def test_log_every_defaults_to_a_tenth_of_the_budget_up_to_5000():
+    assert cfg("agent=sac", "steps=3000").log_every == 300      # the README's quick try: ~10 train.csv rows
+    assert cfg("agent=sac").log_every == 5000                   # the paper's 2.5M: 500 rows, as before
+    assert cfg("agent=sac", "steps=5").log_every == 1
+    assert cfg("agent=sac", "steps=3000", "log_every=700").log_every == 700

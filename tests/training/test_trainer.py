@@ -68,9 +68,12 @@ def test_state_run_writes_documented_files(tmp_path, agent):
 
 
 @pytest.mark.parametrize("agent", BENCHMARKED)
-def test_pixel_run_writes_id_and_ood(tmp_path, agent):
-    run = _run(tmp_path, f"agent={agent}", "task=cartpole/balance", "obs=pixels", "distraction=video",
-               "num_frames=30", "steps=60", "eval_every=60", "batch_size=8", "init_steps=40")
+def test_pixel_run_writes_id_and_ood(tmp_path, agent, caplog):
+    with caplog.at_level("INFO", logger="metricrl"):
+        run = _run(tmp_path, f"agent={agent}", "task=cartpole/balance", "obs=pixels", "distraction=video",
+                   "num_frames=30", "steps=60", "eval_every=60", "batch_size=8", "init_steps=40")
+    # no media folders: the start line says the backgrounds are the bundled clips, not the paper's
+    assert any("(pixels, video on the bundled offline media" in r.getMessage() for r in caplog.records)
     rows = _rows(run / "eval.csv")
     assert len(rows) == 1
     for key in ("return_id", "return_ood", "df_id", "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"):
@@ -1016,3 +1019,24 @@ def test_off_a_terminal_progress_is_one_log_line_per_evaluation_not_bar_redraws(
     steps = [int(r["step"]) for r in _rows(tmp_path / "eval.csv")]
     assert [int(ln.split()[2].split("/")[0]) for ln in lines] == steps == [40, 80, 120]
     assert all("/120 (" in ln and "return_id=" in ln and "steps/s, ETA " in ln for ln in lines)
+
+
+def test_a_terminal_of_zero_columns_gets_log_lines_not_a_bar(monkeypatch):
+    # under `script -qc` the pty reports 0 columns: tqdm drew nothing and, as a terminal, no log lines came either
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    import metricrl.training.trainer as T
+
+    master, slave = pty.openpty()
+    try:
+        with open(slave, "w", closefd=False) as tty:
+            monkeypatch.setattr(sys, "stderr", tty)
+            for cols, expected in ((0, False), (120, True)):
+                fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, cols, 0, 0))
+                assert T._on_terminal() is expected, cols
+    finally:
+        os.close(master)
+        os.close(slave)

@@ -86,7 +86,7 @@ class TrainConfig:
     # false: a finished run deletes its replay buffer's files (~20 GiB for a pixel run): evaluate / load_agent still
     # work, extending the run (a larger `steps`) does not
     keep_replay: bool = True
-    log_every: int = 5000  # transitions between train.csv rows
+    log_every: int | None = None  # transitions between train.csv rows; null: steps / 10, at most 5,000
     quiet: bool = False
     progress: bool = True
     tensorboard: bool = False
@@ -133,7 +133,7 @@ KEY_HELP = {
     "precision": "pixels: fp32 | bf16 (experimental bfloat16 pixel encoder)",
     "checkpoint_minutes": "minutes between checkpoints (0: every episode boundary), plus one at the end",
     "keep_replay": "keep checkpoint/replay/ once the run finished; false: delete it then (the run cannot be extended)",
-    "log_every": "transitions between train.csv rows",
+    "log_every": "transitions between train.csv rows (null: steps / 10, at most 5,000)",
     "quiet": "no progress bar, warnings only",
     "progress": "show the progress bar (quiet=true hides it too)",
     "tensorboard": "also write TensorBoard events to <out>/tb",
@@ -259,6 +259,8 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
         setattr(cfg, key, _coerce(key, value))
     if cfg.distraction is None:
         cfg.distraction = DEFAULT_DISTRACTION.get(cfg.obs)
+    if cfg.log_every is None and _is_number(cfg.steps):  # a quick try gets ~10 train.csv rows, a full run 500
+        cfg.log_every = int(min(5000, max(1, cfg.steps // 10)))
     validate(cfg)
     return cfg
 

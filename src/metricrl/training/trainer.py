@@ -39,11 +39,17 @@ PAPER_WINDOW = (1_950_000, 2_050_000)
 
 
 def _on_terminal() -> bool:
-    """stderr is a terminal (the progress bar) rather than a file or pipe (a log line per evaluation)."""
+    """stderr is a terminal (the progress bar) rather than a file or pipe (a log line per evaluation). A terminal
+    that reports 0 columns (`script -c`, some CI ptys) cannot draw a bar: log lines there too."""
     try:
-        return sys.stderr.isatty()
+        if not sys.stderr.isatty():
+            return False
     except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
         return False
+    try:
+        return os.get_terminal_size(sys.stderr.fileno()).columns > 0
+    except (OSError, ValueError, AttributeError):
+        return True  # a terminal whose size is unknown: tqdm falls back to its default width
 
 
 class DivergenceError(RuntimeError):
@@ -675,8 +681,13 @@ class Trainer:
         # TensorBoard hides the events a killed attempt logged after the step this one continues from
         self.sinks = Sinks(self.run_dir, cfg, self.config_dict, purge_step=self.counters.step + 1 if resumed else 0)
         if not resumed:  # where to look (eval.csv, train.csv, tb/) while it runs, not only at the end
-            log.info("training %s on %s (%s, %s) for %d transitions in %s", cfg.agent["name"], cfg.task, cfg.obs,
-                     cfg.distraction, cfg.steps, self.run_dir)
+            from metricrl.experiments.sweeps import uses_offline_media
+
+            media = (" on the bundled offline media, not the paper's Kinetics clips: media_dir= / media_eval_dir= "
+                     "choose yours" if uses_offline_media(cfg.obs, cfg.distraction, cfg.media_dir, cfg.media_eval_dir)
+                     else "")
+            log.info("training %s on %s (%s, %s%s) for %d transitions in %s", cfg.agent["name"], cfg.task, cfg.obs,
+                     cfg.distraction, media, cfg.steps, self.run_dir)
         self._write_summary("running")
         self._t0 = time.time()
         self._last_ckpt = time.time()
