@@ -383,8 +383,8 @@ def _check_media_content(cfg: TrainConfig) -> None:
             D.make_background(cfg.distraction, split, np.random.default_rng(0), cfg.media_dir, cfg.media_eval_dir,
                               num_frames=1, size=IMAGE_SIZE)
         except ValueError as e:  # MediaError: nothing usable, the two folders overlap, ...
-            raise ConfigError(f"{key}={getattr(cfg, key)!r} cannot give distraction={cfg.distraction} "
-                              f"backgrounds: {e}") from None
+            msg = str(e) if key in str(e) else f"{key}={getattr(cfg, key)!r}: {e}"  # name the setting once
+            raise ConfigError(f"distraction={cfg.distraction} backgrounds: {msg}") from None
 
 
 def _validate_distraction(cfg: TrainConfig) -> None:
