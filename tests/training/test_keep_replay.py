@@ -44,6 +44,8 @@ def test_a_finished_run_drops_its_replay_and_still_evaluates_but_does_not_extend
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
     assert not (run / "checkpoint" / "replay").exists() and _segments(run) == []
     assert ckpt.replay_dropped(run / "checkpoint")["step"] == 80
+    # the previous checkpoint goes too (~100 MB of a pixel run): the finished state.pt is complete
+    assert (run / "checkpoint" / "state.pt").is_file() and not (run / "checkpoint" / "state.prev.pt").exists()
     # agent, optimizers, RNG and counters are all still there: evaluate reproduces the final eval row
     last = _rows(run / "eval.csv")[-1]
     row = evaluate_run(run)
@@ -154,3 +156,13 @@ def test_a_run_folder_from_before_keep_replay_resumes_with_it(tmp_path):
     (run / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     _run(run, "steps=80", "keep_replay=false")  # extended (not refused as another configuration), then dropped
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80"] and _segments(run) == []
+
+
+def test_dropping_never_deletes_the_only_checkpoint_file(tmp_path):
+    (tmp_path / "replay").mkdir()
+    (tmp_path / "replay" / "seg0.npy").write_bytes(b"x" * 10)
+    (tmp_path / ckpt.PREVIOUS).write_bytes(b"y" * 7)          # state.pt unreadable / gone: prev is all there is
+    assert ckpt.drop_replay(tmp_path, 5) == 10
+    assert (tmp_path / ckpt.PREVIOUS).is_file() and not (tmp_path / "replay").exists()
+    (tmp_path / ckpt.STATE).write_bytes(b"z" * 3)
+    assert ckpt.drop_replay(tmp_path, 5) == 7 and not (tmp_path / ckpt.PREVIOUS).exists()

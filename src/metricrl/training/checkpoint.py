@@ -78,15 +78,18 @@ def replay_dropped(folder: Path) -> dict | None:
 
 
 def drop_replay(folder: Path, step: int) -> int:
-    """Delete the replay buffer (``replay/``) of a finished run's checkpoint folder -> bytes freed. The record
+    """Delete the replay buffer (``replay/``) of a finished run's checkpoint folder, and ``state.prev.pt`` (the
+    previous checkpoint: a finished run's ``state.pt`` is complete) -> bytes freed. The record
     ``replay_dropped.json`` is made durable first (temp file, fsync, rename, fsync of the folder), so a kill
     midway leaves a checkpoint that says its replay is gone, never a half-deleted buffer that a resume would
     load; a second call finishes a deletion cut short."""
     folder = Path(folder)
     if not folder.is_dir():
         return 0
-    replay = folder / REPLAY
+    replay, prev = folder / REPLAY, folder / PREVIOUS
     freed = sum(p.stat().st_size for p in replay.iterdir() if p.is_file()) if replay.is_dir() else 0
+    if prev.is_file() and (folder / STATE).is_file():  # never the only checkpoint left
+        freed += prev.stat().st_size
     if replay_dropped(folder) is None:
         tmp = folder / (REPLAY_DROPPED + ".tmp")
         with open(tmp, "w") as f:
@@ -101,6 +104,8 @@ def drop_replay(folder: Path, step: int) -> int:
             os.close(fd)
     if replay.exists():
         shutil.rmtree(replay)
+    if prev.is_file() and (folder / STATE).is_file():
+        prev.unlink()
     return freed
 
 

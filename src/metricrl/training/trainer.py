@@ -848,7 +848,8 @@ class Trainer:
                         "retry", self.ckpt_dir / ckpt.REPLAY, e)
             return
         if freed:
-            log.info("keep_replay=false: deleted the finished run's replay buffer (%.1f MB)", freed / 2**20)
+            log.info("keep_replay=false: deleted the finished run's replay buffer and previous checkpoint (%.1f MB)",
+                     freed / 2**20)
 
     def _log_progress(self, row: dict) -> None:
         """The progress bar's content as one log line (stderr is not a terminal)."""
