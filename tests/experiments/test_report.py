@@ -903,10 +903,11 @@ def test_background_runs_on_the_bundled_offline_media_are_flagged(tmp_path, caps
     assert "28 of 42 runs have image / video backgrounds without media_dir= and media_eval_dir=" in err
     from PIL import Image
 
-    for sub in ("train", "eval"):
-        (tmp_path / "media" / sub).mkdir(parents=True)
+    for sub in ("train", "eval"):  # images for the images settings, a clip (a sequence folder) for the video ones
+        (tmp_path / "media" / sub / "clip").mkdir(parents=True)
         for i in range(3):
             Image.new("RGB", (96, 96), (40 * i, 90, 200)).save(tmp_path / "media" / sub / f"{i}.png")
+            Image.new("RGB", (96, 96), (90, 40 * i, 200)).save(tmp_path / "media" / sub / "clip" / f"{i}.png")
     assert main_sweep(["pixel_id", f"root={tmp_path / 'sw'}", "dry_run=true", "filter=task=cheetah/run,seed=1",
                        f"media_dir={tmp_path / 'media' / 'train'}",
                        f"media_eval_dir={tmp_path / 'media' / 'eval'}"]) == 0, capsys.readouterr().err
