@@ -52,10 +52,10 @@ def test_camera_mpo_jpeg_still_loads_its_first_image(tmp_path):
 def test_a_fake_image_says_it_is_not_an_image(tmp_path, content):
     p = tmp_path / "x.png"
     p.write_bytes(content)
-    with pytest.raises(media.MediaError, match=r"x\.png.*is not an image file Pillow can read"):
+    with pytest.raises(media.MediaError, match=r"x\.png.*is not an image file Pillow or skimage can read"):
         media.load_image(str(p), 84, False)
     Image.new("RGB", (10, 10), (0, 99, 0)).save(tmp_path / "y.png")
-    with pytest.warns(RuntimeWarning, match=r"x\.png.*not an image file Pillow can read"):
+    with pytest.warns(RuntimeWarning, match=r"x\.png.*not an image file Pillow or skimage can read"):
         for s in range(6):   # some media seed tries x.png first
             env = make("cartpole/balance", obs="pixels", distraction="images", media_dir=str(tmp_path), media_seed=s)
             assert env.background.image[1, 0, 0] == 99
@@ -165,3 +165,12 @@ def test_a_single_held_out_image_warns_once_that_the_ood_df_is_trivial(tmp_path)
         for n in ("a.png", "b.png"):
             Image.new("RGB", (20, 20), (1, 2, 3)).save(ev2 / n)
         make("cartpole/balance", obs="pixels", distraction="images", split="eval", media_eval_dir=str(ev2))
+
+
+def test_a_float_tiff_pillow_cannot_open_loads_through_imread(tmp_path):
+    tifffile = pytest.importorskip("tifffile")
+    img = np.zeros((20, 30, 3), np.float32)
+    img[..., 0] = 1.0                                  # pure red in skimage's [0, 1] float convention
+    tifffile.imwrite(tmp_path / "red.tif", img)
+    out = media.load_image(str(tmp_path / "red.tif"))
+    assert out.shape == (3, 84, 84) and out[:, 40, 40].tolist() == [255, 0, 0]

@@ -1031,6 +1031,30 @@ def test_a_baseline_that_names_no_method_is_an_error_listing_the_methods(tmp_pat
         ["state/gaussian std=1 dim=32", "sac", "simsr"]]
 
 
+def test_baseline_of_a_report_of_ln_variants_only(tmp_path):
+    # the -ln group compares against the baseline's -ln: --baseline simsr (or simsr-ln) must pick simsr-ln there
+    pytest.importorskip("rliable")
+    for agent in ("sac-ln", "simsr-ln", "dbc-ln"):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / agent / f"s{seed}", agent=agent, seed=seed, evals=[(2_000_000, seed, 0.1)])
+    for b in ("simsr", "simsr-ln"):
+        out = tmp_path / f"rep-{b}"
+        assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--quiet",
+                               "--baseline", b, "--poi-reps", "0", "--metric", "return_id"]) == 0, b
+        assert set(pd.read_csv(out / "poi.csv").baseline) == {"simsr-ln"}, b
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(tmp_path / "x"), "--no-figures", "--quiet",
+                           "--baseline", "mico"]) == 2                           # still a typo / absent method
+
+
+def test_eval_rows_without_a_step_are_not_repeats(tmp_path):
+    d = make_run(tmp_path / "r" / "s1", seed=1, steps=1000, evals=[(900, 10, 0.5), (1000, 30, 0.3)])
+    with open(d / "eval.csv", "a") as f:  # two damaged rows: no step
+        f.write("," * (len(open(d / "eval.csv").readline().split(",")) - 1) + "\n")
+        f.write("," * (len(open(d / "eval.csv").readline().split(",")) - 1) + "\n")
+    rec, _ = rp.load_run(d, window=(900, 1000))
+    assert not any("repeats" in f for f in rec.flags) and rec.scores["return_id"] == pytest.approx(20)
+
+
 def test_agent_fields_without_effect_do_not_split_a_method(tmp_path):
     def run(name, agent, seed, lam, value):
         d = make_run(tmp_path / "runs" / name, agent=agent, seed=seed, evals=[(2_000_000, value, 0.1)])

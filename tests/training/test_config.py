@@ -179,3 +179,12 @@ def test_log_every_defaults_to_a_tenth_of_the_budget_up_to_5000():
     assert cfg("agent=sac").log_every == 5000                   # the paper's 2.5M: 500 rows, as before
     assert cfg("agent=sac", "steps=5").log_every == 1
     assert cfg("agent=sac", "steps=3000", "log_every=700").log_every == 700
+
+
+def test_a_config_built_without_build_config_resolves_log_every_too(tmp_path):
+    from metricrl.training.config import TrainConfig, resolved_log_every, validate
+
+    c = TrainConfig(agent={"name": "sac"}, task="cartpole/balance", distraction="gaussian", steps=3000,
+                    out=str(tmp_path / "r"))
+    assert c.log_every is None and resolved_log_every(c) == 300
+    validate(c)  # null until resolved: not a TypeError

@@ -73,7 +73,8 @@ def test_pixel_run_writes_id_and_ood(tmp_path, agent, caplog):
         run = _run(tmp_path, f"agent={agent}", "task=cartpole/balance", "obs=pixels", "distraction=video",
                    "num_frames=30", "steps=60", "eval_every=60", "batch_size=8", "init_steps=40")
     # no media folders: the start line says the backgrounds are the bundled clips, not the paper's
-    assert any("(pixels, video on the bundled offline media" in r.getMessage() for r in caplog.records)
+    assert any("(pixels, video; training and OOD backgrounds from the bundled offline media" in r.getMessage()
+               for r in caplog.records)
     rows = _rows(run / "eval.csv")
     assert len(rows) == 1
     for key in ("return_id", "return_ood", "df_id", "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"):
@@ -156,7 +157,13 @@ def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monke
 
     monkeypatch.setattr(T, "pick_device", stop)
     a, b = tmp_path / "train", tmp_path / "eval"
-    a.mkdir(), b.mkdir()
+    from PIL import Image
+
+    for d, c in ((a, 40), (b, 200)):  # usable media for both kinds: a clip (a sequence folder) and an image
+        (d / "clip").mkdir(parents=True)
+        for i in range(2):
+            Image.new("RGB", (32, 32), (c, 10 * i, 90)).save(d / "clip" / f"{i}.png")
+        Image.new("RGB", (32, 32), (c, 90, 10)).save(d / "still.png")
     pix = [*TINY, "obs=pixels", "task=cartpole/balance"]
     for i, (extra, expect) in enumerate([
             (["distraction=video", f"media_dir={a}"], f"media_dir={a} is set but media_eval_dir is not: the OOD "

@@ -273,8 +273,14 @@ def load_image(path, size: int = 84, gray: bool = False) -> np.ndarray:
             convert = im.mode in _PILLOW_TO_RGB and getattr(im, "n_frames", 1) == 1
             arr = np.asarray(im.convert("RGB")) if convert else None
     except UnidentifiedImageError:
-        raise MediaError(f"{str(path)!r} is not an image file Pillow can read (empty, truncated, or not an "
-                         "image despite its extension)") from None
+        arr = None  # e.g. a float32 TIFF: Pillow cannot open it, imread (tifffile) can
+        try:
+            arr = imread(str(path))
+        except Exception:  # noqa: BLE001 - neither reader: say what the file is not
+            pass
+        if arr is None or np.asarray(arr).size == 0:
+            raise MediaError(f"{str(path)!r} is not an image file Pillow or skimage can read (empty, truncated, "
+                             "or not an image despite its extension)") from None
     img = _resize_rgb(imread(str(path)) if arr is None else arr, size)[None]
     if gray:
         img = _to_gray(img)

@@ -452,8 +452,9 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
     ev = read_eval(path / "eval.csv") if (path / "eval.csv").is_file() else pd.DataFrame()
     dups = 0
     if not ev.empty and "step" in ev:  # the trainer writes each step once; concatenated files may not
-        dups = int(ev.duplicated("step", keep="last").sum())
-        ev = ev.drop_duplicates("step", keep="last").reset_index(drop=True)
+        repeat = ev["step"].notna() & ev.duplicated("step", keep="last")  # rows without a step are not repeats
+        dups = int(repeat.sum())
+        ev = ev[~repeat].reset_index(drop=True)
     budget = int(_num(summary.get("budget", cfg.get("steps", paper.DEFAULT_BUDGET)), paper.DEFAULT_BUDGET))
     own = cfg.get("window")  # the run's own `window=` (its summary.json's): used unless --window is given
     if window is None and isinstance(own, (list, tuple)) and len(own) == 2 and all(
@@ -706,7 +707,8 @@ def group_baseline(group: str, members: Sequence[str], baseline: str = "sac") ->
     method the variants vary (DBC-normed with LN, SimSR), the acting agent's own encoder for the isolated rows
     (sac-ln, or sac for -nobaseln and on pixels, whose sac already has LN); the first method in the paper's
     order when that one did not run."""
-    want = {"": baseline, "ln": baseline + "-ln", "dbc-normed-variants": "dbc-normed-ln",
+    stem = baseline.removesuffix("-ln")  # --baseline simsr or simsr-ln: simsr among the 7, simsr-ln among -ln
+    want = {"": stem, "ln": stem + "-ln", "dbc-normed-variants": "dbc-normed-ln",
             "simsr-variants": "simsr"}.get(group)
     if group.startswith("isolated"):
         want = "sac" if group.endswith("-nobaseln") or "sac-ln" not in members else "sac-ln"
@@ -1510,7 +1512,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         left_out, records = len(records) - len(keep), keep
         kept = {Path(r.path).resolve() for r in records}
         curves_src = [(r, ev) for r, ev in curves_src if Path(r.path).resolve() in kept]
-    if baseline is not None and records and baseline not in {r.method for r in records}:  # a typo: sacc
+    stem = None if baseline is None else baseline.removesuffix("-ln")
+    if baseline is not None and records and not {stem, stem + "-ln"} & {r.method for r in records}:  # sacc
         raise ValueError(f"--baseline {baseline} is not a method of this report; the methods found: "
                          + ", ".join(_order_methods({r.method for r in records})))
     baseline = "sac" if baseline is None else baseline

@@ -259,8 +259,7 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
         setattr(cfg, key, _coerce(key, value))
     if cfg.distraction is None:
         cfg.distraction = DEFAULT_DISTRACTION.get(cfg.obs)
-    if cfg.log_every is None and _is_number(cfg.steps):  # a quick try gets ~10 train.csv rows, a full run 500
-        cfg.log_every = int(min(5000, max(1, cfg.steps // 10)))
+    cfg.log_every = resolved_log_every(cfg)
     validate(cfg)
     return cfg
 
@@ -322,7 +321,7 @@ def validate(cfg: TrainConfig) -> None:
     positive = ["steps", "num_envs", "replay_capacity", "batch_size", "eval_episodes", "df_k", "num_frames",
                 "log_every"]
     for key in positive:
-        if getattr(cfg, key) <= 0:
+        if getattr(cfg, key) is not None and getattr(cfg, key) <= 0:  # log_every: null until resolved
             raise ConfigError(f"{key} must be positive, got {getattr(cfg, key)}")
     for key in ("init_steps", "init_updates", "threads", "noise_dim", "seed"):
         if getattr(cfg, key) < 0:
@@ -365,10 +364,20 @@ def validate(cfg: TrainConfig) -> None:
     resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
 
 
+def resolved_log_every(cfg: TrainConfig):
+    """``log_every``, its default (null) resolved: steps / 10, at most 5,000 (a quick try gets ~10 train.csv
+    rows, a full run 500)."""
+    if cfg.log_every is None and _is_number(cfg.steps):
+        return int(min(5000, max(1, cfg.steps // 10)))
+    return cfg.log_every
+
+
 def _check_media_content(cfg: TrainConfig) -> None:
     """Pixel image / video backgrounds from media folders: one background of each split is built from them (one
-    image, or one decoded frame), so that a folder without usable media of the run's kind (empty, only images
-    for a video run, every clip corrupt) is refused here, and in a sweep's pre-check, not by every launched run."""
+    image, or the first frame of a clip), so that a folder without usable media of the run's kind (empty, only
+    images for a video run, no clip whose first frame decodes) is refused here, and in a sweep's pre-check, not
+    by every launched run. Clips that fail later in the file are found (and skipped) when a run builds its frame
+    bank; decoding every clip of a large folder here would cost each sweep minutes."""
     import numpy as np
 
     from metricrl.envs import distractions as D
@@ -383,7 +392,8 @@ def _check_media_content(cfg: TrainConfig) -> None:
             D.make_background(cfg.distraction, split, np.random.default_rng(0), cfg.media_dir, cfg.media_eval_dir,
                               num_frames=1, size=IMAGE_SIZE)
         except ValueError as e:  # MediaError: nothing usable, the two folders overlap, ...
-            msg = str(e) if key in str(e) else f"{key}={getattr(cfg, key)!r}: {e}"  # name the setting once
+            named = f"{key}={getattr(cfg, key)!r}" in str(e)  # the media messages name the folder's setting
+            msg = str(e) if named else f"{key}={getattr(cfg, key)!r}: {e}"
             raise ConfigError(f"distraction={cfg.distraction} backgrounds: {msg}") from None
 
 

@@ -27,7 +27,7 @@ from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
     ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
-    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, save_yaml, to_dict,
+    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -683,9 +683,12 @@ class Trainer:
         if not resumed:  # where to look (eval.csv, train.csv, tb/) while it runs, not only at the end
             from metricrl.experiments.sweeps import uses_offline_media
 
-            media = (" on the bundled offline media, not the paper's Kinetics clips: media_dir= / media_eval_dir= "
-                     "choose yours" if uses_offline_media(cfg.obs, cfg.distraction, cfg.media_dir, cfg.media_eval_dir)
-                     else "")
+            media = ""
+            if uses_offline_media(cfg.obs, cfg.distraction, cfg.media_dir, cfg.media_eval_dir):
+                which = ("training and OOD" if not (cfg.media_dir or cfg.media_eval_dir)
+                         else "OOD" if cfg.media_dir else "training")
+                media = (f"; {which} backgrounds from the bundled offline media, not the paper's Kinetics clips: "
+                         "media_dir= / media_eval_dir= choose yours")
             log.info("training %s on %s (%s, %s%s) for %d transitions in %s", cfg.agent["name"], cfg.task, cfg.obs,
                      cfg.distraction, media, cfg.steps, self.run_dir)
         self._write_summary("running")
@@ -713,7 +716,8 @@ class Trainer:
             obs, info = self.env.reset()
             first = True
             ep_return = np.zeros(cfg.num_envs)
-            next_log = (c.step // cfg.log_every + 1) * cfg.log_every
+            log_every = resolved_log_every(cfg)
+            next_log = (c.step // log_every + 1) * log_every
             t_window, steps_window = time.time(), 0
             while c.step < cfg.steps:
                 if c.step < cfg.init_steps:
@@ -742,7 +746,7 @@ class Trainer:
                 if c.step >= next_log:
                     self._log_or_owe_row(time.time() - t_window, steps_window)
                     t_window, steps_window = time.time(), 0
-                    next_log += cfg.log_every
+                    next_log += log_every
                 if not ended:
                     continue
                 # ---- episode boundary: every env truncates together
@@ -841,6 +845,7 @@ class Trainer:
 
     def _drop_replay(self, step: int) -> None:
         """keep_replay=false: delete the finished run's replay files, its last checkpoint and summary being written."""
+        had_prev = (self.ckpt_dir / ckpt.PREVIOUS).is_file()
         try:
             freed = ckpt.drop_replay(self.ckpt_dir, step)
         except OSError as e:  # the run's results are complete: say so, do not fail it
@@ -848,8 +853,8 @@ class Trainer:
                         "retry", self.ckpt_dir / ckpt.REPLAY, e)
             return
         if freed:
-            log.info("keep_replay=false: deleted the finished run's replay buffer and previous checkpoint (%.1f MB)",
-                     freed / 2**20)
+            log.info("keep_replay=false: deleted the finished run's replay buffer%s (%.1f MB freed)",
+                     " and state.prev.pt" if had_prev else "", freed / 2**20)
 
     def _log_progress(self, row: dict) -> None:
         """The progress bar's content as one log line (stderr is not a terminal)."""
