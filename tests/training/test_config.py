@@ -175,10 +175,13 @@ def test_unknown_preset_names_the_close_ones_whatever_the_case():
 
 
 def test_log_every_defaults_to_a_tenth_of_the_budget_up_to_5000():
-    assert cfg("agent=sac", "steps=3000").log_every == 300      # the README's quick try: ~10 train.csv rows
-    assert cfg("agent=sac").log_every == 5000                   # the paper's 2.5M: 500 rows, as before
-    assert cfg("agent=sac", "steps=5").log_every == 1
-    assert cfg("agent=sac", "steps=3000", "log_every=700").log_every == 700
+    from metricrl.training.config import resolved_log_every
+
+    assert cfg("agent=sac", "steps=3000").log_every is None     # config.yaml keeps what was asked (null)
+    assert resolved_log_every(cfg("agent=sac", "steps=3000")) == 300   # the README's quick try: ~10 rows
+    assert resolved_log_every(cfg("agent=sac")) == 5000         # the paper's 2.5M: 500 rows, as before
+    assert resolved_log_every(cfg("agent=sac", "steps=5")) == 1
+    assert resolved_log_every(cfg("agent=sac", "steps=3000", "log_every=700")) == 700
 
 
 def test_a_config_built_without_build_config_resolves_log_every_too(tmp_path):

@@ -62,6 +62,9 @@ def test_state_run_writes_documented_files(tmp_path, agent):
     # what config.yaml's nulls became: cheetah/run's action repeat 4, state hidden 256, DBC-normed's radius
     resolved = yaml.safe_load((run / "resolved.yaml").read_text())
     assert resolved["action_repeat"] == 4 and resolved["eval_every"] == 40 and resolved["episode_steps"] == 10
+    # log_every: null in config.yaml, steps / 10 = 8 here, one train.csv row per 8 transitions (4 vector steps)
+    assert yaml.safe_load((run / "config.yaml").read_text())["log_every"] is None and resolved["log_every"] == 8
+    assert [int(r["step"]) for r in _rows(run / "train.csv")] == list(range(8, 81, 8))
     assert resolved["agent"]["hidden_dim"] == 256 and resolved["obs_shape"] == [17 + 32]
     assert resolved["agent"].get("max_norm_radius") == (200.0 if agent == "dbc-normed" else None)  # not 199.99999999999983
     assert resolved["agent"]["encoder_post"] == {"simsr": "l2_norm", "dbc-normed": "max_norm"}.get(agent, "none")

@@ -259,7 +259,6 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
         setattr(cfg, key, _coerce(key, value))
     if cfg.distraction is None:
         cfg.distraction = DEFAULT_DISTRACTION.get(cfg.obs)
-    cfg.log_every = resolved_log_every(cfg)
     validate(cfg)
     return cfg
 

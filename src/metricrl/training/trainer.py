@@ -357,7 +357,8 @@ class Trainer:
         # the nulls / auto values became for this task, obs type and machine
         resolved = {"action_repeat": int(self.action_repeat) if float(self.action_repeat).is_integer()
                     else float(self.action_repeat), "episode_steps": self.episode_len,
-                    "eval_every": self.eval_every, "replay_capacity": int(capacity),
+                    "eval_every": self.eval_every, "log_every": resolved_log_every(cfg),
+                    "replay_capacity": int(capacity),
                     "threads": torch.get_num_threads(), "device": str(self.device),
                     "obs_shape": [int(x) for x in self.env.obs_shape], "action_dim": int(self.env.action_dim),
                     "agent": self.agent.resolved(), **media_abspaths(cfg)}
