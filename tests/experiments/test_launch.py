@@ -485,3 +485,46 @@ def test_slurm_mem_gb_below_a_pixel_replay_buffer_is_refused_before_submitting(t
     # a small replay_capacity fits
     small = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none", "replay_capacity": 100000})
     L.launch_slurm(small, train_cmd=TRAIN_CMD, progress=False, options={"mem_gb": 16, "wait": "false"})
+
+
+def test_slurm_time_is_read_as_sbatch_reads_it():
+    from metricrl.experiments.launch import LaunchError, _parse_time
+
+    # minutes, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS (sbatch --time); seconds round up to a minute
+    cases = {90: 90, "90": 90, "1:30": 2, "01:30:00": 90, "2-12": 2 * 1440 + 720, "1-00:30": 1470,
+             "1-00:00:01": 1441, "24:00:00": 1440}
+    assert {k: _parse_time(k) for k in cases} == cases
+    for bad in ("abc", "-5", "0", "0:00:00", "1.5h", ""):
+        with pytest.raises(LaunchError, match="slurm.time"):
+            _parse_time(bad)
+
+
+@pytest.mark.parametrize("arg,msg", [
+    ("slurm.time=abc", "slurm.time='abc': expected minutes"),
+    ("slurm.time=0", "must be positive"),
+    ("slurm.mem_gb=lots", "slurm.mem_gb='lots': expected a number"),
+    ("slurm.max_array_size=0", "slurm.max_array_size=0: expected an integer >= 1"),
+    ("slurm.cluster=foo", "slurm.cluster='foo': choose slurm, local"),
+    ("slurm.gpus=x", "slurm.gpus='x': expected an integer >= 0"),
+    ("slurm.cpus=0", "slurm.cpus=0: expected an integer >= 1"),
+    ("slurm.array_parallelism=0", "expected an integer >= 1"),
+    ("slurm.max_num_timeout=-1", "expected an integer >= 0"),
+    ("slurm.wait=flase", "slurm.wait='flase': expected true or false"),
+])
+def test_a_dry_run_refuses_the_slurm_options_a_launch_would(tiny, tmp_path, capsys, arg, msg):
+    # they were checked only inside launch_slurm: a dry run said "would launch" and exit 0
+    assert main_sweep([str(tmp_path / "tiny.yaml"), f"root={tmp_path / 'runs'}", "launcher=slurm", "dry_run=true",
+                       arg]) == 2
+    assert msg in capsys.readouterr().err
+
+
+def test_ray_options_are_checked_and_other_launchers_keys_are_warned_about(tiny, tmp_path, capsys):
+    base = [str(tmp_path / "tiny.yaml"), f"root={tmp_path / 'runs'}", "dry_run=true"]
+    assert main_sweep(base + ["launcher=ray", "ray.num_cpu_per_run=2"]) == 2
+    assert "unknown ray option(s): ray.num_cpu_per_run (did you mean num_cpus_per_run?)" in capsys.readouterr().err
+    assert main_sweep(base + ["launcher=ray", "ray.num_cpus=abc"]) == 2
+    assert "ray.num_cpus='abc': expected an integer >= 1" in capsys.readouterr().err
+    assert main_sweep(base + ["launcher=ray", "ray.num_cpus=2", "ray.keep=false"]) == 0
+    capsys.readouterr()
+    assert main_sweep(base + ["slurm.time=90"]) == 0                       # launcher=local: said, not refused
+    assert "warning: slurm.time ignored with launcher=local" in capsys.readouterr().err

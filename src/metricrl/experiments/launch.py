@@ -15,6 +15,7 @@ import functools
 import json
 import math
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -324,19 +325,109 @@ class TrainJob(_Checkpointable):
 
 
 def _parse_time(value: Any) -> int:
-    """Minutes from ``90``, ``"90"``, ``"01:30:00"`` or ``"1-00:00:00"``."""
-    text = str(value)
-    if ":" not in text:
-        return int(float(text))
-    days = 0
-    if "-" in text:
-        d, text = text.split("-", 1)
-        days = int(d)
-    parts = [int(p) for p in text.split(":")]
-    while len(parts) < 3:
-        parts.append(0)
-    h, m, s = parts[:3]
-    return days * 1440 + h * 60 + m + (1 if s else 0)
+    """Minutes (rounded up) from a Slurm time: ``90`` (minutes), ``"90:30"`` (minutes:seconds), ``"01:30:00"``,
+    ``"2-12"`` (days-hours), ``"1-00:30"``, ``"1-00:00:00"``; raises LaunchError for anything else or <= 0 (0
+    means no limit to Slurm: pass a real one)."""
+    text = str(value).strip()
+    m = re.fullmatch(r"(?:(\d+)-)?(\d+)(?::(\d+))?(?::(\d+))?", text)
+    if not m:
+        raise LaunchError(f"slurm.time={value!r}: expected minutes (90), MM:SS, HH:MM:SS, D-HH, D-HH:MM or "
+                          "D-HH:MM:SS, as sbatch --time takes")
+    days, a, b, c = (None if g is None else int(g) for g in m.groups())
+    if days is None:
+        seconds = (a * 60 if b is None else a * 60 + b if c is None else a * 3600 + b * 60 + c)
+    else:
+        seconds = days * 86400 + a * 3600 + (b or 0) * 60 + (c or 0)
+    if seconds <= 0:
+        raise LaunchError(f"slurm.time={value!r}: the time limit must be positive (0 is no limit to Slurm)")
+    return -(-seconds // 60)
+
+
+def _strict_bool(key: str, value: Any) -> bool:
+    text = str(value).strip().lower()
+    if text in {"1", "true", "yes", "on"}:
+        return True
+    if text in {"0", "false", "no", "off"}:
+        return False
+    raise LaunchError(f"{key}={value!r}: expected true or false")
+
+
+def _number(key: str, value: Any, kind=int, minimum: float = 0):
+    try:
+        out = kind(str(value).strip())
+    except ValueError:
+        out = None
+    if out is None or not math.isfinite(out) or out < minimum:
+        what = "an integer" if kind is int else "a number"
+        raise LaunchError(f"{key}={value!r}: expected {what} >= {minimum:g}")
+    return out
+
+
+#: slurm.<key> options metricrl reads (any other key goes to sbatch as --key=value)
+SLURM_OPTIONS = ("time", "mem_gb", "gpus", "cpus", "partition", "account", "qos", "constraint", "comment",
+                 "array_parallelism", "max_array_size", "max_num_timeout", "cluster", "folder", "wait", "name")
+RAY_OPTIONS = ("address", "num_cpus", "num_cpus_per_run", "num_gpus_per_run", "keep")
+
+
+def slurm_options(options: dict | None, threads: int = 1) -> dict[str, Any]:
+    """The ``slurm.*`` options checked and typed (LaunchError naming the bad one), without submitting anything:
+    a dry run and the sweep's pre-check refuse what a launch would. Keys: timeout_min, mem ("auto" or GB),
+    gpus, cpus, array_parallelism, max_array_size, max_num_timeout, cluster (None = slurm, needs sbatch),
+    folder, wait, name, slurm (partition/account/... as submitit's slurm_* parameters), extra (other keys:
+    sbatch's own options)."""
+    opts = dict(options or {})
+    out: dict[str, Any] = {"folder": opts.pop("folder", None), "name": str(opts.pop("name", "metricrl"))}
+    cluster = opts.pop("cluster", None)
+    if cluster is not None and str(cluster) not in ("slurm", "local", "debug"):
+        raise LaunchError(f"slurm.cluster={cluster!r}: choose slurm, local (submitit runs the jobs on this machine) "
+                          "or debug (in this process)")
+    out["cluster"] = None if cluster is None else str(cluster)
+    out["timeout_min"] = _parse_time(opts.pop("time", "24:00:00"))
+    mem = str(opts.pop("mem_gb", "auto")).strip().lower()
+    out["mem"] = "auto" if mem == "auto" else _number("slurm.mem_gb", mem, float, 0.001)
+    out["gpus"] = _number("slurm.gpus", opts.pop("gpus", 0), int, 0)
+    out["cpus"] = _number("slurm.cpus", opts.pop("cpus", threads), int, 1)
+    out["array_parallelism"] = _number("slurm.array_parallelism", opts.pop("array_parallelism", 256), int, 1)
+    out["max_array_size"] = _number("slurm.max_array_size", opts.pop("max_array_size", 1000), int, 1)
+    out["max_num_timeout"] = _number("slurm.max_num_timeout", opts.pop("max_num_timeout", 10), int, 0)
+    out["wait"] = _strict_bool("slurm.wait", opts.pop("wait", True))
+    out["slurm"] = {f"slurm_{k}": opts.pop(k) for k in ("partition", "account", "qos", "constraint", "comment")
+                    if k in opts}
+    out["extra"] = opts
+    return out
+
+
+def ray_options(options: dict | None, threads: int = 1) -> dict[str, Any]:
+    """The ``ray.*`` options checked and typed; an unknown key is an error (a typo would be dropped silently)."""
+    opts = dict(options or {})
+    unknown = sorted(set(opts) - set(RAY_OPTIONS))
+    if unknown:
+        import difflib
+
+        hints = [f"{k} (did you mean {close[0]}?)" if (close := difflib.get_close_matches(k, RAY_OPTIONS, 1))
+                 else k for k in unknown]
+        raise LaunchError(f"unknown ray option(s): {', '.join('ray.' + h for h in hints)}; launcher=ray takes "
+                          f"{', '.join('ray.' + k for k in RAY_OPTIONS)}")
+    return {"address": opts.get("address") or None,
+            "num_cpus": _number("ray.num_cpus", opts.get("num_cpus", os.cpu_count() or 1), int, 1),
+            "num_cpus_per_run": _number("ray.num_cpus_per_run", opts.get("num_cpus_per_run", threads), float, 0.01),
+            "num_gpus_per_run": _number("ray.num_gpus_per_run", opts.get("num_gpus_per_run", 0), float, 0),
+            "keep": _strict_bool("ray.keep", opts.get("keep", "false"))}
+
+
+def check_launcher_options(launcher: str, options: dict | None, threads: int = 1,
+                           runs: Sequence[Run] | None = None) -> None:
+    """What a launch of ``launcher`` with these options would refuse, refused now (for dry runs and the sweep's
+    pre-check): bad values, unknown ray keys, local.* keys, a slurm.mem_gb too small for a run's buffer."""
+    if launcher == "slurm":
+        opts = slurm_options(options, threads)
+        if runs and opts["mem"] != "auto":
+            _check_memory(runs, opts["mem"])
+    elif launcher == "ray":
+        ray_options(options, threads)
+    elif options:
+        raise LaunchError(f"launcher={launcher} takes no {launcher}.* options, got "
+                          f"{', '.join(f'{launcher}.{k}' for k in options)}")
 
 
 #: what a trainer needs besides its replay buffer (torch, the envs, evaluation batches, checkpoint writes)
@@ -366,6 +457,20 @@ def _memory_gb(args: tuple[str, ...]) -> tuple[float, float]:
     return replay + TRAINER_OVERHEAD_GB, replay
 
 
+def _check_memory(runs: Sequence[Run], mem: float) -> None:
+    """An explicit slurm.mem_gb is refused only where the buffer alone cannot fit (the trainer's share is an
+    estimate)."""
+    need = {r.run_dir: run_memory_gb(r) for r in runs}
+    short = [r for r in runs if need[r.run_dir][1] + 0.5 > mem]
+    if short:
+        n, replay = need[short[0].run_dir]
+        raise LaunchError(
+            f"slurm.mem_gb={mem:g} is too little for {len(short)} of {len(runs)} runs, e.g. {short[0].run_dir}: "
+            f"its replay buffer holds {replay:.1f} GB once full, and the trainer needs ~{TRAINER_OVERHEAD_GB:g} "
+            f"GB more; pass slurm.mem_gb={math.ceil(n)} or more, slurm.mem_gb=auto (each run asks for what it "
+            "needs), or a smaller replay_capacity=; nothing was submitted")
+
+
 def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
                  progress: bool = True, options: dict | None = None, folder: str | Path | None = None,
                  **_: Any) -> list[Outcome]:
@@ -376,9 +481,9 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     folder (logs; default <root>/<sweep>/.submitit), wait (true: block until done)."""
     import submitit
 
-    opts = dict(options or {})
-    folder = Path(opts.pop("folder", folder or "submitit_logs"))
-    cluster = opts.pop("cluster", None)
+    opts = slurm_options(options, threads)
+    folder = Path(opts["folder"] or folder or "submitit_logs")
+    cluster = opts["cluster"]
     if cluster is None:
         if shutil.which("sbatch") is None:
             # submitit would quietly run every job on this machine instead
@@ -386,54 +491,36 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
                               "from a Slurm login node, pass slurm.cluster=local to run the jobs through "
                               "submitit here, or use launcher=local")
         cluster = "slurm"   # submitit's own detection looks for `srun` and falls back to running jobs here
-    max_array = int(opts.pop("max_array_size", 1000))
-    if max_array < 1:
-        raise LaunchError(f"slurm.max_array_size must be >= 1, got {max_array}")
-    mem_opt = str(opts.pop("mem_gb", "auto")).strip().lower()
+    max_array = opts["max_array_size"]
     need = {r.run_dir: run_memory_gb(r) for r in runs}
-    if mem_opt == "auto":
+    if opts["mem"] == "auto":
         mem_of = {d: float(max(16, math.ceil(n))) for d, (n, _) in need.items()}
     else:
-        try:
-            mem = float(mem_opt)
-        except ValueError:
-            raise LaunchError(f"slurm.mem_gb must be a number of GB or auto, got {mem_opt!r}") from None
-        # refused only where the buffer alone cannot fit (the trainer's own share is an estimate)
-        short = [r for r in runs if need[r.run_dir][1] + 0.5 > mem]
-        if short:
-            n, replay = need[short[0].run_dir]
-            raise LaunchError(
-                f"slurm.mem_gb={mem:g} is too little for {len(short)} of {len(runs)} runs, e.g. {short[0].run_dir}: "
-                f"its replay buffer holds {replay:.1f} GB once full, and the trainer needs ~{TRAINER_OVERHEAD_GB:g} "
-                f"GB more; pass slurm.mem_gb={math.ceil(n)} or more, slurm.mem_gb=auto (each run asks for what it "
-                "needs), or a smaller replay_capacity=; nothing was submitted")
-        mem_of = {r.run_dir: mem for r in runs}
-    wait = str(opts.pop("wait", True)).lower() not in {"false", "0", "no"}
+        _check_memory(runs, opts["mem"])
+        mem_of = {r.run_dir: opts["mem"] for r in runs}
+    wait = opts["wait"]
     if cluster == "debug" and not wait:
         # submitit's debug executor runs a job in this process when its result is asked for: not waiting = never
         print("launcher=slurm: slurm.cluster=debug runs the jobs in this process, one after the other; ignoring "
               "slurm.wait=false", file=sys.stderr)
         wait = True
-    max_timeout = int(opts.pop("max_num_timeout", 10))
-    ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=max_timeout)
+    try:
+        ex = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=opts["max_num_timeout"])
+    except RuntimeError as e:  # e.g. "Could not detect srun": sbatch without the rest of Slurm
+        raise LaunchError(f"launcher=slurm: submitit cannot use this machine's Slurm ({e}); nothing was "
+                          "submitted") from e
     params: dict[str, Any] = {
-        "timeout_min": _parse_time(opts.pop("time", "24:00:00")),
-        "gpus_per_node": int(opts.pop("gpus", 0)),
-        "cpus_per_task": int(opts.pop("cpus", threads)),
+        "timeout_min": opts["timeout_min"],
+        "gpus_per_node": opts["gpus"],
+        "cpus_per_task": opts["cpus"],
         "tasks_per_node": 1,
         "nodes": 1,
-        "name": str(opts.pop("name", "metricrl")),
+        "name": opts["name"],
+        "slurm_array_parallelism": opts["array_parallelism"],
+        **opts["slurm"],
     }
-    slurm_map = {"partition": "slurm_partition", "array_parallelism": "slurm_array_parallelism",
-                 "account": "slurm_account", "qos": "slurm_qos", "constraint": "slurm_constraint",
-                 "comment": "slurm_comment"}
-    params["slurm_array_parallelism"] = int(opts.pop("array_parallelism", 256))
-    for key, val in list(opts.items()):
-        if key in slurm_map:
-            params[slurm_map[key]] = val
-            opts.pop(key)
-    if opts:
-        params["slurm_additional_parameters"] = {k: v for k, v in opts.items()}
+    if opts["extra"]:
+        params["slurm_additional_parameters"] = dict(opts["extra"])
     ex.update_parameters(**params)   # submitit drops slurm_* keys on non-slurm executors
 
     resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
@@ -513,16 +600,16 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
     initialised Ray (``ray.is_initialized()``) is used as is."""
     import ray
 
-    opts = dict(options or {})
+    opts = ray_options(options, threads)
     started = False
     if not ray.is_initialized():
-        address = opts.get("address")
+        address = opts["address"]
         on_term = signal.getsignal(signal.SIGTERM)
         try:
             if address:
                 ray.init(address=str(address), log_to_driver=False)
             else:
-                ray.init(num_cpus=int(opts.get("num_cpus", os.cpu_count() or 1)), include_dashboard=False,
+                ray.init(num_cpus=opts["num_cpus"], include_dashboard=False,
                          log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as e:
             where = (f"connect to the Ray cluster at ray.address={address}" if address
@@ -536,8 +623,7 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
             signal.signal(signal.SIGTERM, on_term)
     try:
         task = ray.remote(_ray_execute).options(
-            num_cpus=float(opts.get("num_cpus_per_run", threads)),
-            num_gpus=float(opts.get("num_gpus_per_run", 0)), max_retries=0)
+            num_cpus=opts["num_cpus_per_run"], num_gpus=opts["num_gpus_per_run"], max_retries=0)
         resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
         # absolute paths: a worker's working directory is its raylet's (where `ray start` ran), not this one's,
         # so a relative root=runs would train into another folder (another node's disk) than the one checked here
@@ -562,7 +648,7 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
         bar.close()
         return out
     finally:
-        if started and str(opts.get("keep", "false")).lower() not in {"true", "1"}:
+        if started and not opts["keep"]:
             ray.shutdown()
 
 
@@ -685,6 +771,6 @@ def _log(run_dir: str | Path, msg: str) -> None:
 
 
 __all__ = [
-    "LAUNCHERS", "LaunchError", "launch", "launch_sweep", "launch_local", "launch_slurm", "launch_ray", "build_command",
+    "LAUNCHERS", "LaunchError", "launch", "launch_sweep", "check_launcher_options", "slurm_options", "ray_options", "launch_local", "launch_slurm", "launch_ray", "build_command",
     "execute", "run_state", "run_status", "is_finished", "is_busy", "pending_runs", "read_summary", "default_train_cmd", "TrainJob",
 ]

@@ -629,6 +629,14 @@ def main_sweep(argv: list[str]) -> int:
         if launcher not in launch_mod.LAUNCHERS:
             raise SweepError(f"launcher={launcher!r}; choose one of {', '.join(launch_mod.LAUNCHERS)}")
         sub = {k.split(".", 1)[1]: canon(v) for k, v in settings.items() if k.startswith(launcher + ".")}
+        other = sorted(k for k in settings if "." in k and k.split(".", 1)[0] in launch_mod.LAUNCHERS
+                       and not k.startswith(launcher + "."))
+        if other:  # slurm.time= with launcher=local: a forgotten launcher=slurm, or a sweep-wide default
+            print(f"metricrl sweep: warning: {', '.join(other)} ignored with launcher={launcher}", file=sys.stderr)
+        try:  # what the launch would refuse (a bad slurm.time, an unknown ray.* key), a dry run refuses too
+            launch_mod.check_launcher_options(launcher, sub, threads, runs)
+        except launch_mod.LaunchError as e:
+            raise SweepError(str(e)) from None
         if train_cmd is None:  # the default `metricrl train`: its config rules are known here
             # device=cuda from a login node without a GPU is fine when the runs train on the cluster's nodes
             here = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
