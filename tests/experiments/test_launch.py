@@ -528,3 +528,22 @@ def test_ray_options_are_checked_and_other_launchers_keys_are_warned_about(tiny,
     capsys.readouterr()
     assert main_sweep(base + ["slurm.time=90"]) == 0                       # launcher=local: said, not refused
     assert "warning: slurm.time ignored with launcher=local" in capsys.readouterr().err
+
+
+def test_an_interrupted_sweep_replaces_the_previous_summary(tiny, monkeypatch):
+    from metricrl.experiments import launch as L
+
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs[:1], "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
+    assert s["done"] == 1
+    path = root / "tiny" / "sweep_summary.json"
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(L, "launch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
+    now = json.loads(path.read_text())   # not the first invocation's "done: 1" of 1 run
+    assert now["interrupted"] is True and now["total"] == 2 and now["launched"] == 1 and now["finished"] == 1

@@ -694,6 +694,13 @@ def launch(runs: Sequence[Run], launcher: str = "local", **kw: Any) -> list[Outc
     raise ValueError(f"launcher={launcher!r}; choose one of {', '.join(LAUNCHERS)}")
 
 
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")  # two sweeps on one root: never a half-written file
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
 def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", launcher: str = "local",
                  train_cmd: Sequence[str] | None = None, threads: int = 1, jobs: int | str = "auto",
                  timeout: float | None = None, max_runs: int | None = None, progress: bool = True,
@@ -713,7 +720,17 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
                               progress=progress, options=options)
     if launcher == "slurm":
         kw["folder"] = root / sweep / ".submitit"
-    outcomes = launch(todo, launcher, **kw) if todo else []
+    path = root / sweep / "sweep_summary.json"
+    try:
+        outcomes = launch(todo, launcher, **kw) if todo else []
+    except KeyboardInterrupt:
+        # the previous invocation's summary must not stand for this one: what is known now, marked interrupted
+        states = [state for _, state, _ in run_status(runs)]
+        _write_json(path, {"sweep": sweep, "launcher": launcher, "root": str(root), "total": len(runs),
+                           "interrupted": True, "launched": len(todo), "finished": states.count("finished"),
+                           "diverged": states.count("diverged"), "wall_time_s": round(time.time() - t0, 2),
+                           "logs": "each run's stdout/stderr: <run_dir>/run.log"})
+        raise
     done = [o for o in outcomes if o.ok]
     submitted = [o for o in outcomes if o.status == "submitted"]
     failed = [o for o in outcomes if not o.ok and o.status != "submitted" and not o.taken]
@@ -731,11 +748,7 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
                          "log": str(Path(o.run_dir) / "run.log")} for o in failed],
         "logs": "each run's stdout/stderr: <run_dir>/run.log",
     }
-    path = root / sweep / "sweep_summary.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")  # two sweeps on one root: never a half-written file
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, path)
+    _write_json(path, summary)
     print(f"sweep {sweep!r} [{launcher}]: {summary['total']} runs: {summary['done']} done, "
           f"{summary['failed']} failed, {summary['resumed']} resumed, {summary['skipped']} skipped "
           f"(already finished)" + (f", {held} not launched (max_runs)" if held else "")
