@@ -14,11 +14,18 @@ from . import media
 __all__ = [
     "STATE_DISTRACTIONS", "PIXEL_DISTRACTIONS", "background_mask", "composite", "random_projection",
     "StateDistraction", "Background", "NoBackground", "ImageBackground", "VideoBackground",
-    "NoiseBackground", "make_background",
+    "NoiseBackground", "make_background", "MEDIA_DISTRACTIONS", "uses_offline_media",
 ]
 
 STATE_DISTRACTIONS = ("none", "gaussian", "random_projection")
 PIXEL_DISTRACTIONS = ("none", "images", "images_gray", "video", "video_gray", "noise")
+#: the pixel settings whose backgrounds come from media folders (and so have held-out media: an OOD evaluation)
+MEDIA_DISTRACTIONS = ("images", "images_gray", "video", "video_gray")
+
+
+def uses_offline_media(obs: str, distraction: str, media_dir, media_eval_dir) -> bool:
+    """A pixel run with image / video backgrounds and without both media folders: the bundled clips."""
+    return obs == "pixels" and distraction in MEDIA_DISTRACTIONS and not (media_dir and media_eval_dir)
 
 
 # ----------------------------------------------------------------------------------------- state

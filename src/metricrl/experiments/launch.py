@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from metricrl.cli import DIE_WITH_PARENT_ENV
-from metricrl.experiments.sweeps import Run
+from metricrl.experiments.sweeps import Run, parse_bool
 
 try:  # optional dependency (extra "cluster"); only the slurm launcher needs it
     from submitit.helpers import Checkpointable as _Checkpointable
@@ -344,12 +344,9 @@ def _parse_time(value: Any) -> int:
 
 
 def _strict_bool(key: str, value: Any) -> bool:
-    text = str(value).strip().lower()
-    if text in {"1", "true", "yes", "on"}:
-        return True
-    if text in {"0", "false", "no", "off"}:
-        return False
-    raise LaunchError(f"{key}={value!r}: expected true or false")
+    if (out := parse_bool(value)) is None:
+        raise LaunchError(f"{key}={value!r}: expected true or false")
+    return out
 
 
 def _number(key: str, value: Any, kind=int, minimum: float = 0):
@@ -492,9 +489,8 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
                               "submitit here, or use launcher=local")
         cluster = "slurm"   # submitit's own detection looks for `srun` and falls back to running jobs here
     max_array = opts["max_array_size"]
-    need = {r.run_dir: run_memory_gb(r) for r in runs}
     if opts["mem"] == "auto":
-        mem_of = {d: float(max(16, math.ceil(n))) for d, (n, _) in need.items()}
+        mem_of = {r.run_dir: float(max(16, math.ceil(run_memory_gb(r)[0]))) for r in runs}
     else:
         _check_memory(runs, opts["mem"])
         mem_of = {r.run_dir: opts["mem"] for r in runs}

@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 from metricrl import yamlio
 from metricrl.experiments import paper_numbers as paper
-from metricrl.experiments.sweeps import uses_offline_media
+from metricrl.envs.distractions import MEDIA_DISTRACTIONS, uses_offline_media
 
 METRICS = ("return_id", "return_ood", "df_id", "df_ood")
 PAPER_WINDOW = paper.REPORT_WINDOW
@@ -1440,9 +1440,6 @@ def _why_missing(path: str | Path) -> str:
     return "expected by the sweep, no run dir"
 
 
-_BACKGROUNDS_WITH_OOD = ("images", "images_gray", "video", "video_gray")
-
-
 def why_not_reported(metric: str, used: Sequence[RunRecord], logged: bool) -> str:
     """Why no used run has a score for ``metric`` (``logged``: some used run's eval.csv has a value of it)."""
     if not used:
@@ -1450,7 +1447,7 @@ def why_not_reported(metric: str, used: Sequence[RunRecord], logged: bool) -> st
     if logged:
         return f"{metric}: no run has a finite value of it in its reporting window (see runs.csv's flags)"
     why = ""
-    if metric.endswith("_ood") and not any(r.obs == "pixels" and r.distraction in _BACKGROUNDS_WITH_OOD
+    if metric.endswith("_ood") and not any(r.obs == "pixels" and r.distraction in MEDIA_DISTRACTIONS
                                            for r in used):
         why = (" (state runs have no OOD evaluation)" if all(r.obs == "state" for r in used) else
                " (only pixel runs with image / video backgrounds have an OOD evaluation, on held-out media)")

@@ -41,6 +41,7 @@ from typing import Any, Iterable
 import yaml
 
 from metricrl import yamlio
+from metricrl.envs.distractions import uses_offline_media
 from metricrl.training.config import DEFAULT_DISTRACTION, TrainConfig
 from metricrl.training.config import RUNTIME_KEYS as _TRAIN_RUNTIME_KEYS
 
@@ -416,14 +417,6 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
                          f"{shown}{more}")
 
 
-MEDIA_DISTRACTIONS = ("images", "images_gray", "video", "video_gray")
-
-
-def uses_offline_media(obs: str, distraction: str, media_dir, media_eval_dir) -> bool:
-    """A pixel run with image / video backgrounds and without both media folders: the bundled clips."""
-    return obs == "pixels" and distraction in MEDIA_DISTRACTIONS and not (media_dir and media_eval_dir)
-
-
 def offline_media_warning(runs: list[Run]) -> str:
     """A warning when pixel runs with image / video backgrounds have no media folders: they train on the bundled
     offline clips, not on the paper's Kinetics-400 driving_car clips ('' when none does)."""
@@ -485,15 +478,18 @@ def _parse_kv(items: list[str]) -> tuple[dict[str, str], dict[str, str]]:
     return settings, overrides
 
 
+def parse_bool(value: Any) -> bool | None:
+    """true/yes/on/1 -> True, false/no/off/0 -> False, anything else None (the caller says it is wrong)."""
+    text = str(value).strip().lower()
+    return True if text in {"1", "true", "yes", "on"} else False if text in {"0", "false", "no", "off"} else None
+
+
 def _bool_setting(settings: dict[str, str], key: str, default: bool) -> bool:
     """A true/false sweep setting; anything else is an error (``dry_run=flase`` must not launch the sweep)."""
     if key not in settings:
         return default
-    text = str(settings[key]).strip().lower()
-    if text in {"1", "true", "yes", "on"}:
-        return True
-    if text in {"0", "false", "no", "off"}:
-        return False
+    if (value := parse_bool(settings[key])) is not None:
+        return value
     raise SweepError(f"{key}={settings[key]!r}: expected true or false")
 
 

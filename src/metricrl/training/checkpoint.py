@@ -87,9 +87,9 @@ def drop_replay(folder: Path, step: int) -> int:
     if not folder.is_dir():
         return 0
     replay, prev = folder / REPLAY, folder / PREVIOUS
+    drop_prev = prev.is_file() and (folder / STATE).is_file()  # never the only checkpoint left
     freed = sum(p.stat().st_size for p in replay.iterdir() if p.is_file()) if replay.is_dir() else 0
-    if prev.is_file() and (folder / STATE).is_file():  # never the only checkpoint left
-        freed += prev.stat().st_size
+    freed += prev.stat().st_size if drop_prev else 0
     if replay_dropped(folder) is None:
         tmp = folder / (REPLAY_DROPPED + ".tmp")
         with open(tmp, "w") as f:
@@ -104,7 +104,7 @@ def drop_replay(folder: Path, step: int) -> int:
             os.close(fd)
     if replay.exists():
         shutil.rmtree(replay)
-    if prev.is_file() and (folder / STATE).is_file():
+    if drop_prev:
         prev.unlink()
     return freed
 

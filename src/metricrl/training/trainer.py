@@ -682,7 +682,7 @@ class Trainer:
         # TensorBoard hides the events a killed attempt logged after the step this one continues from
         self.sinks = Sinks(self.run_dir, cfg, self.config_dict, purge_step=self.counters.step + 1 if resumed else 0)
         if not resumed:  # where to look (eval.csv, train.csv, tb/) while it runs, not only at the end
-            from metricrl.experiments.sweeps import uses_offline_media
+            from metricrl.envs.distractions import uses_offline_media
 
             media = ""
             if uses_offline_media(cfg.obs, cfg.distraction, cfg.media_dir, cfg.media_eval_dir):
