@@ -8,7 +8,8 @@ a deterministic function of the config, so aggregation results are known:
     df_id = 0.5 + 0.01 * seed (empty for distraction=none); df_ood = df_id - 0.1 when OOD exists
 
 Knobs (extra keys the real trainer does not have): fake_fail=true (exit 1 after writing half of the
-eval points, summary status "failed"), fake_sleep=SECONDS, fake_noise=SCALE (realistic-looking runs:
+eval points, summary status "failed"), fake_kill=true (write summary status "running", as the real
+trainer does at each checkpoint, then SIGKILL itself), fake_sleep=SECONDS, fake_noise=SCALE (realistic-looking runs:
 a per-run offset, a saturating curve and per-point noise, all seeded by the config; default 0 = the
 exact formulas above). Re-running on a dir with a partial run
 appends to resumes.txt (the real trainer resumes from its checkpoint).
@@ -19,7 +20,9 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
+import os
 import random
+import signal
 import json
 import sys
 import time
@@ -71,6 +74,9 @@ def main(argv: list[str]) -> int:
     (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     print(f"fake train {name} {cfg['task']} seed={cfg['seed']} -> {out}", flush=True)
     time.sleep(float(cfg.get("fake_sleep") or 0))
+    if cfg.get("fake_kill"):
+        (out / "summary.json").write_text(json.dumps({"status": "running", "step": 0}))
+        os.kill(os.getpid(), signal.SIGKILL)
     seed = int(cfg["seed"])
     base = 10 * seed + AGENT_BASE.get(name.removesuffix("-ln"), 50) + task_base(str(cfg["task"]))
     has_ood = str(cfg["distraction"]).startswith(("images", "video"))

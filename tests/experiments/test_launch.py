@@ -157,6 +157,24 @@ def test_failure_does_not_stop_others(tmp_path):
     assert "fake train dbc" in (runs[2].run_dir / "run.log").read_text()
 
 
+def test_a_trainer_killed_outright_is_reported_killed_with_the_fix_not_running(tmp_path, capsys):
+    # its summary.json still says "running" (written at its last checkpoint) but no trainer holds the run
+    f = tmp_path / "f.yaml"
+    f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_kill: true}\n")
+    runs = load_sweep(str(f)).runs(tmp_path / "runs", TINY)
+    s = launch_sweep(runs, "f", tmp_path / "runs", "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60,
+                     progress=False)
+    assert (s["done"], s["failed"]) == (2, 1)
+    assert s["failed_runs"][0]["status"] == "killed" and s["failed_runs"][0]["rc"] == -9
+    out = capsys.readouterr().out
+    assert "FAILED (killed by signal 9; status killed: the trainer died without writing its status" in out
+    assert "rerun the sweep to resume" in out and "status=running" not in out
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "steps=1000", "dry_run=true",
+                       f"train_cmd={' '.join(TRAIN_CMD)}"]) == 0
+    dry = capsys.readouterr().out
+    assert f"[killed  |launch] {runs[2].run_dir}" in dry and "(2 finished; 1 killed)" in dry, dry
+
+
 def test_dry_run_counts_the_runs_by_state(tmp_path, capsys):
     f = tmp_path / "f.yaml"
     f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n"

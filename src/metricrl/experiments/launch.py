@@ -83,11 +83,13 @@ def is_busy(run_dir: str | Path) -> bool:
 
 
 def run_status(runs: Sequence[Run]) -> list[tuple[Run, str, bool]]:
-    """(run, run_state, busy) in sweep order: one summary read per run, a lock probe only for unfinished ones."""
+    """(run, run_state, busy) in sweep order: one summary read per run, a lock probe only for unfinished ones. A
+    summary that says ``running`` with no trainer holding the run is ``killed`` (it died with no last word)."""
     out = []
     for r in runs:
         state = run_state(r.run_dir)
-        out.append((r, state, state != "finished" and is_busy(r.run_dir)))
+        busy = state != "finished" and is_busy(r.run_dir)
+        out.append((r, "killed" if state == "running" and not busy else state, busy))
     return out
 
 
@@ -211,8 +213,13 @@ def _outcome(run: Run, rc: int | str | None, resumed: bool) -> Outcome:
     if isinstance(rc, str):  # taken() before the start
         return Outcome(str(run.run_dir), None, run_state(run.run_dir), resumed, rc)
     state = run_state(run.run_dir)
+    held = state != "finished" and is_busy(run.run_dir)
     # our trainer has exited: a lock still held is another's, whose lock refused ours (both looked at once)
-    busy = rc is not None and state != "finished" and is_busy(run.run_dir)
+    busy = rc is not None and held
+    if state == "running" and not held:
+        # its summary still says running and no trainer holds the run: it died with no last word (SIGKILL, out of
+        # memory, a lost Ray node or worker)
+        state = "killed"
     return Outcome(str(run.run_dir), rc, state, resumed, "busy" if busy else "")
 
 
@@ -751,7 +758,7 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
           + (f", {len(submitted)} submitted" if submitted else "")
           + (f", {len(busy)} busy (a trainer is running in them; not launched again)" if busy else ""), file=out)
     for f in summary["failed_runs"]:
-        print(f"  FAILED rc={f['rc']} status={f['status']}: {f['log']}", file=out)
+        print(f"  FAILED {_why_failed(f['rc'], f['status'])}: {f['log']}", file=out)
     if diverged:
         print(f"  {len(diverged)} diverged before and not launched again (resumed from its last checkpoint with the "
               "same seed and config it would diverge again; change the config, e.g. a learning rate, or pass "
@@ -762,6 +769,23 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
             print(f"    ... ({len(diverged) - 10} more in {path})", file=out)
     print(f"  logs: <run_dir>/run.log; summary: {path}", file=out)
     return summary
+
+
+def _why_failed(rc: int | None, status: str) -> str:
+    """One line a researcher can act on, for a run that did not finish."""
+    how = ("no exit code: the task or job was lost" if rc is None
+           else f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}")
+    what = {"killed": "the trainer died without writing its status (SIGKILL, out of memory, a lost node); "
+                      "rerun the sweep to resume from its last checkpoint",
+            "running": "still running when the sweep stopped waiting",
+            "partial": "stopped before its first checkpoint summary; rerun the sweep to resume",
+            "new": "nothing ran (see the log)",
+            "failed": "the trainer failed (see the log)",
+            "diverged": "diverged (a NaN or inf in a loss)",
+            "preempted": "stopped by a signal with a checkpoint; rerun the sweep to resume",
+            "interrupted": "stopped at once (a second Ctrl-C); rerun the sweep to resume from its last checkpoint"
+            }.get(status, status)
+    return f"({how}; status {status}: {what})"
 
 
 def _bar(total: int, enabled: bool, unit: str):
