@@ -1143,3 +1143,20 @@ def test_long_setting_labels_do_not_collide_in_panel_titles(tmp_path, monkeypatc
         close(fig)
     for name in ("bars", "intervals", "poi"):
         _png_ok(tmp_path / f"{name}.png")
+
+
+def test_a_narrow_panel_title_shrinks_its_font_rather_than_cut_a_word():
+    plt = rp._plt()
+    fig = plt.figure(figsize=(8, 2))
+    narrow = fig.add_axes([0.1, 0.1, 0.08, 0.7])  # 0.64 in: 9 characters at 8 pt
+    wide = fig.add_axes([0.3, 0.1, 0.6, 0.7])
+    text = "gaussian std=1 dim=32 init_updates=100 num_envs=2"
+    rp._set_title(narrow, text)
+    rp._set_title(wide, text)
+    for ax in (narrow, wide):  # every line holds whole words of the label, in order
+        assert ax.get_title().replace("\n", " ").split() == text.split()
+    assert narrow.title.get_fontsize() < 8 and wide.title.get_fontsize() == 8
+    renderer = fig.canvas.get_renderer()
+    box, panel = narrow.title.get_window_extent(renderer), narrow.get_window_extent(renderer)
+    assert box.width <= panel.width * 1.6  # ~ the panel's width, not a one-line label running over its neighbours
+    plt.close(fig)

@@ -1111,8 +1111,12 @@ def _set_title(ax, text: str, fontsize: float = 8) -> None:
     their neighbours'."""
     fig = ax.get_figure()
     width_in = ax.get_position().width * fig.get_figwidth()
+    longest = max((len(w) for w in text.split()), default=1)
+    # a word is never cut (``init_upd`` / ``ates=100``): a narrow panel gets a smaller font instead, down to 5 pt
+    fontsize = max(5.0, min(fontsize, width_in * 72 / (0.6 * longest)))
     chars = max(10, int(width_in * 72 / (0.6 * fontsize)))
-    ax.set_title("\n".join(textwrap.wrap(text, chars, break_on_hyphens=False)) or text, fontsize=fontsize)
+    ax.set_title("\n".join(textwrap.wrap(text, chars, break_on_hyphens=False, break_long_words=False)) or text,
+                 fontsize=fontsize)
 
 
 def _label(metric: str) -> str:
