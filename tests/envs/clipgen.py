@@ -4,11 +4,11 @@ import av
 import numpy as np
 
 
-def write_clip(path, n=6, size=32, seed=0):
-    """An mpeg4 clip of ``n`` random ``size`` x ``size`` frames at ``path``."""
+def write_clip(path, n=6, size=32, seed=0, codec="mpeg4"):
+    """An mpeg4 (or ``codec``) clip of ``n`` random ``size`` x ``size`` frames at ``path``."""
     rng = np.random.default_rng(seed)
     with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=10)
+        s = c.add_stream(codec, rate=10)
         s.width = s.height = size
         s.pix_fmt = "yuv420p"
         for _ in range(n):

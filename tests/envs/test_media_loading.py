@@ -108,9 +108,18 @@ def test_clips_shorter_than_asked_or_of_unknown_length_still_load(tmp_path):
     write_clip(tmp_path / "long.avi", n=60)
     _truncate(tmp_path / "long.avi", 0.6)
     assert len(media.decode_clip(str(tmp_path / "long.avi"), 84, False, 3)) == 3    # the first 3 are intact
-    write_clip(tmp_path / "cut.mkv", n=60)          # mkv declares no frame count: nothing to compare
-    _truncate(tmp_path / "cut.mkv", 0.6)
-    assert 0 < len(media.decode_clip(str(tmp_path / "cut.mkv"), 84, False)) < 60
+
+
+@pytest.mark.parametrize("name, codec", [("cut.mkv", "mpeg4"), ("cut.webm", "libvpx")])
+def test_truncated_matroska_clip_is_corrupt_by_its_header_duration(tmp_path, name, codec):
+    # webm / mkv store no frame count; the segment duration (6 s at 10 fps) survives a cut-off download
+    write_clip(tmp_path / name, n=60, codec=codec)
+    assert len(media.decode_clip(str(tmp_path / name), 84, False)) == 60
+    media.decode_clip.cache_clear()
+    _truncate(tmp_path / name, 0.6)
+    with pytest.raises(media.MediaError, match=r"truncated or corrupt: its container declares 60 frames, only \d+"):
+        media.decode_clip(str(tmp_path / name), 84, False)
+    assert len(media.decode_clip(str(tmp_path / name), 84, False, 10)) == 10   # the first frames asked for are intact
 
 
 @pytest.mark.filterwarnings("ignore:Background clips in")

@@ -290,14 +290,22 @@ def load_image(path, size: int = 84, gray: bool = False) -> np.ndarray:
 
 
 def _declared_frames(container, stream) -> int:
-    """The frame count a video stream's container declares, 0 if unknown (webm, mkv).
+    """The frame count a video stream's container declares, 0 if unknown.
 
     mp4 / mov: the lower of the frame count and duration x average rate, since an edit list (a clip cut
-    without re-encoding) keeps pre-roll samples in the count that the decoder drops. (Not for avi, whose
-    duration of a truncated file is estimated from its size.)
+    without re-encoding) keeps pre-roll samples in the count that the decoder drops. webm / mkv store no
+    count: the segment's duration (written in the header when muxing ends, so kept by a cut-off download)
+    x average rate; 0 for a stream recorded without one. (Not for avi, whose duration of a truncated file is
+    estimated from its size.)
     """
     frames = int(stream.frames or 0)
-    if frames <= 0 or "mp4" not in container.format.name.split(","):
+    names = container.format.name.split(",")
+    if frames <= 0 and "matroska" in names:
+        try:
+            return max(0, int(round(container.duration / 1e6 * float(stream.average_rate))))
+        except (TypeError, ValueError, ZeroDivisionError):   # no duration or rate
+            return 0
+    if frames <= 0 or "mp4" not in names:
         return max(frames, 0)
     try:
         by_duration = int(round(float(stream.duration * stream.time_base * stream.average_rate)))
