@@ -79,7 +79,10 @@ def test_an_update_whose_latent_losses_all_skip_the_encoder_runs():
           encoder_tau=0.0), "EMA encoder"),
     (dict(metric_loss="mse", d_psi="nope"), "valid psi distances"),
     (dict(metric_loss="mse", transition="none"), "needs a transition model"),
-    (dict(zp=True), "need a transition model"),
+    (dict(zp=True), r"zp=True needs a transition model, but transition='none' \(set agent.transition="),
+    (dict(rp="next_latent"), r"^MethodSpec 'custom': rp='next_latent' needs a transition model"),
+    (dict(iso_encoder_post="l2_norm"), r"iso_encoder_post='l2_norm' describes phi_tilde and needs isolated=True "
+                                       r"\(reset it too, e.g. agent.iso_encoder_post=auto\)"),
     (dict(metric_loss="mse", transition="probabilistic", d_T="psi"), "next_latent"),
     (dict(isolated=True), "no loss trains phi_tilde"),
     (dict(encoder_post="tanh"), "encoder_post"),

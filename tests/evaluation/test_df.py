@@ -340,3 +340,36 @@ def test_a_float_module_on_uint8_pixels_gets_a_hint():
         denoising_factor(net, a, k, k)
     ok = denoising_factor(lambda x: net(x.float() / 255), a, k, k)  # the fix the message gives works
     assert np.isfinite(ok.df)
+
+
+def test_a_conv_module_on_uint8_pixels_gets_the_hint_too():
+    # torch's conv error ("Input type (unsigned char) and bias type (float)") has neither "dtype" nor "Byte"
+    conv = torch.nn.Sequential(torch.nn.Conv2d(3, 2, 3), torch.nn.Flatten())
+    a = np.zeros((2, 3, 5, 5), np.uint8)
+    k = np.ones((2, 2, 3, 5, 5), np.uint8)
+    with pytest.raises(ValueError, match=r"raw torch.uint8 observations .* x.float\(\) / 255"):
+        denoising_factor(conv, a, k, k)
+
+
+def test_a_float64_module_gets_float64_observations_and_a_wrapped_one_a_hint():
+    a, p, n = _triplets(np.random.default_rng(0), b=3, k=2)
+    net = torch.nn.Linear(CLEAN + NOISE, 4).double()
+    seen = []
+    net.register_forward_pre_hook(lambda m, args: seen.append(args[0].dtype))
+    want = denoising_factor(lambda x: net(x.double()), a, p, n)
+    assert denoising_factor(net, a, p, n) == want and set(seen) == {torch.float64}
+    with pytest.raises(ValueError, match=r"float32 observations .* pass the module itself, or convert .* x.double\(\)"):
+        denoising_factor(lambda x: net(x), a, p, n)
+
+
+def test_a_bound_method_of_a_module_is_put_in_eval_mode():
+    net = torch.nn.Sequential(torch.nn.Linear(CLEAN + NOISE, 8), torch.nn.Dropout(0.9), torch.nn.Linear(8, 3))
+    a, p, n = _triplets(np.random.default_rng(0))
+    r1, r2 = denoising_factor(net.forward, a, p, n), denoising_factor(net.forward, a, p, n)
+    assert r1 == r2 == denoising_factor(net, a, p, n) and net.training  # dropout off, flag restored
+
+
+def test_an_encoder_returning_numpy_is_told_to_return_a_tensor():
+    a, p, n = _triplets(np.random.default_rng(0), b=3, k=2)
+    with pytest.raises(ValueError, match=r"got a numpy.ndarray of shape \(3, 8\) \(return torch.as_tensor"):
+        denoising_factor(lambda x: x.numpy(), a, p, n)

@@ -1160,3 +1160,16 @@ def test_a_narrow_panel_title_shrinks_its_font_rather_than_cut_a_word():
     box, panel = narrow.title.get_window_extent(renderer), narrow.get_window_extent(renderer)
     assert box.width <= panel.width * 1.6  # ~ the panel's width, not a one-line label running over its neighbours
     plt.close(fig)
+
+
+def test_runs_linked_into_a_selection_folder_are_found_once_and_a_link_loop_ends(tmp_path):
+    a = make_run(tmp_path / "sweep" / "a", seed=1, evals=[(100, 5, 0)])
+    b = make_run(tmp_path / "sweep" / "b", seed=2, evals=[(100, 6, 0)])
+    sel = tmp_path / "selection"
+    sel.mkdir()
+    (sel / "first").symlink_to(a, target_is_directory=True)
+    (sel / "second").symlink_to(b, target_is_directory=True)
+    (sel / "again").symlink_to(a, target_is_directory=True)   # the same run twice: one run
+    (sel / "loop").symlink_to(sel, target_is_directory=True)  # a link back up: the walk must end
+    found = rp.find_run_dirs([sel])
+    assert sorted(p.resolve() for p in found) == sorted([a.resolve(), b.resolve()])

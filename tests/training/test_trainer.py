@@ -1050,3 +1050,21 @@ def test_a_terminal_of_zero_columns_gets_log_lines_not_a_bar(monkeypatch):
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_encoder_post_without_ln_on_a_preset_that_adds_ln_is_warned_about(tmp_path, caplog):
+    def warned(*args):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="metricrl"):
+            Trainer(build_config(parse_overrides([*TINY, "task=cartpole/balance", *args,
+                                                  f"out={tmp_path / str(len(list(tmp_path.iterdir())))}"])))
+        return caplog.text
+
+    text = warned("agent=dbc-ln", "agent.encoder_post=none")
+    assert "agent.encoder_post=none: agent=dbc-ln sets layer_norm=true, which still adds LayerNorm (layer_norm)" in text
+    assert "agent.layer_norm=false" in text
+    assert "encoder_post" not in warned("agent=dbc-ln", "agent.encoder_post=none", "agent.layer_norm=false")
+    assert "encoder_post" not in warned("agent=dbc", "agent.encoder_post=none")
+    text = warned("agent=isolated-simsr-ln", "agent.iso_encoder_post=none")
+    assert "agent.iso_encoder_post=none: agent=isolated-simsr-ln sets iso_layer_norm=true" in text
+    assert "encoder_post" not in warned("agent=isolated-simsr-ln", "agent.encoder_post=layer_norm")

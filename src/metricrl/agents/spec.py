@@ -244,12 +244,18 @@ class MethodSpec:
             bad("critic_tau and encoder_tau must lie in [0, 1]")
         if self.sigma_min <= 0 or self.sigma_max <= self.sigma_min:
             bad("need 0 < sigma_min < sigma_max")
-        if not self.isolated and (self.iso_layer_norm or self.iso_max_norm or self.iso_encoder_post != "auto"):
-            bad("iso_* fields describe phi_tilde and need isolated=True")
+        iso_set = [f"{n}={getattr(self, n)!r}" for n, off in (("iso_layer_norm", False), ("iso_max_norm", False),
+                                                             ("iso_encoder_post", "auto")) if getattr(self, n) != off]
+        if not self.isolated and iso_set:
+            one = len(iso_set) == 1
+            bad(f"{', '.join(iso_set)} describe{'s' if one else ''} phi_tilde and need{'s' if one else ''} isolated=True "
+                f"(reset {'it' if one else 'them'} too, e.g. agent.{iso_set[0].split('=')[0]}="
+                f"{'auto' if iso_set[0].startswith('iso_encoder_post') else 'false'})")
 
-        needs_model = self.zp or self.rp == "next_latent"
+        needs_model = [w for w, on in (("zp=True", self.zp), ("rp='next_latent'", self.rp == "next_latent")) if on]
         if needs_model and self.transition == "none":
-            bad(f"zp={self.zp} / rp={self.rp!r} need a transition model, but transition='none'")
+            bad(f"{' and '.join(needs_model)} need{'s' if len(needs_model) == 1 else ''} a transition model, but "
+                "transition='none' (set agent.transition=probabilistic, or turn it off)")
         if self.reward_variance and not self.lambda_SR > 0:
             bad("reward_variance=True needs a reward signal for the variance model: lambda_SR must be > 0")
         if self.has_metric:

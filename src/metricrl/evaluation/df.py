@@ -5,8 +5,10 @@
     DF  = (Neg - Pos) / (Neg + Pos), and 0.0 when Neg + Pos == 0 (e.g. a constant encoder); NaN when the
           features hold a NaN (never a plausible-looking 0.0).
 
-Everything is encoded in large batches under ``torch.no_grad`` with the encoder in eval mode (each
-submodule's training flag is restored afterwards); every distinct observation is encoded once.
+Everything is encoded in large batches under ``torch.no_grad`` with the encoder in eval mode (an
+``nn.Module`` or a bound method of one: each submodule's training flag is restored afterwards; a lambda or other
+wrapper cannot be seen into, so call ``.eval()`` on its model yourself); the anchors, positives and negatives
+are each encoded once, as given (an observation given twice is encoded twice).
 """
 
 from __future__ import annotations
@@ -75,7 +77,9 @@ class DFAccumulator:
 
 @contextlib.contextmanager
 def eval_mode(encoder: Any) -> Iterator[None]:
-    """Put every submodule of an ``nn.Module`` in eval mode, restoring each one's flag on exit."""
+    """Put every submodule of an ``nn.Module`` (or of the module a bound method belongs to) in eval mode,
+    restoring each one's flag on exit."""
+    encoder = _module_of(encoder)
     if not isinstance(encoder, torch.nn.Module):
         yield
         return
@@ -88,9 +92,27 @@ def eval_mode(encoder: Any) -> Iterator[None]:
             m.training = f
 
 
+def _module_of(encoder: Any) -> Any:
+    """The ``nn.Module`` behind ``encoder``: itself, or the owner of a bound method (``agent.encoder.forward``)."""
+    owner = getattr(encoder, "__self__", None)
+    return owner if not isinstance(encoder, torch.nn.Module) and isinstance(owner, torch.nn.Module) else encoder
+
+
+def _float_dtype(encoder: Any) -> torch.dtype:
+    """The dtype float observations are given in: the module's floating parameters' (a ``.double()`` model gets
+    float64), else float32."""
+    m = _module_of(encoder)
+    if isinstance(m, torch.nn.Module):
+        for t in m.parameters():
+            if t.is_floating_point():
+                return t.dtype
+    return torch.float32
+
+
 def _resolve_device(encoder: Any, device: Any) -> torch.device:
     if device is not None:
         return torch.device(device)
+    encoder = _module_of(encoder)
     if isinstance(encoder, torch.nn.Module):
         for t in encoder.parameters():
             return t.device
@@ -99,11 +121,16 @@ def _resolve_device(encoder: Any, device: Any) -> torch.device:
     return torch.device("cpu")
 
 
-def _as_tensor(x: Any) -> torch.Tensor:
+def _as_tensor(x: Any, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
-    if t.is_floating_point() and t.dtype != torch.float32:
-        t = t.float()
+    if t.is_floating_point() and t.dtype != dtype:
+        t = t.to(dtype)
     return t
+
+
+# words of torch's dtype-mismatch errors: linear ("mat1 and mat2 must have the same dtype", "Byte"), conv
+# ("Input type (unsigned char) and bias type (float) should be the same"), others ("expected scalar type")
+_DTYPE_ERROR_WORDS = ("dtype", "byte", "unsigned char", "scalar type", "double", "input type")
 
 
 def auto_batch_size(obs_shape, max_bytes: int = 32 << 20, max_batch: int = 2048) -> int:
@@ -125,7 +152,7 @@ def encode(
     ``batch_size`` None: :func:`auto_batch_size`. Call inside :func:`eval_mode` and ``torch.no_grad``
     (``denoising_factor`` does both).
     """
-    t = _as_tensor(x)
+    t = _as_tensor(x, _float_dtype(encoder))
     if batch_size is None:
         batch_size = auto_batch_size(t.shape[1:])
     if batch_size < 1:
@@ -139,14 +166,24 @@ def encode(
             xb = xb.pin_memory()
         try:
             f = encoder(xb.to(dev, non_blocking=pin))
-        except RuntimeError as e:  # e.g. "mat1 and mat2 must have the same dtype" from a float nn.Module on uint8
-            if xb.is_floating_point() or "dtype" not in str(e).lower() and "Byte" not in str(e):
+        except RuntimeError as e:  # a float nn.Module on uint8 pixels, a wrapped float64 model on float32
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            if not any(w in str(e).lower() for w in _DTYPE_ERROR_WORDS):
                 raise
-            raise ValueError(f"the encoder failed on the raw {xb.dtype} observations it is given ({str(e).splitlines()[0]}); "
+            if xb.is_floating_point():
+                raise ValueError(f"the encoder failed on {xb.dtype} observations ({first}): float observations are "
+                                 "given in the dtype of the encoder's parameters, float32 for a callable that is "
+                                 "not an nn.Module (e.g. a lambda around a .double() model): pass the module "
+                                 "itself, or convert inside the callable, e.g. x.double()") from e
+            raise ValueError(f"the encoder failed on the raw {xb.dtype} observations it is given ({first}); "
                              "it gets them as the envs return them (uint8 pixels in 0..255): convert inside it, "
                              "e.g. x.float() / 255") from e
         if not isinstance(f, torch.Tensor) or f.dim() < 1 or f.shape[0] != xb.shape[0]:
-            got = tuple(f.shape) if hasattr(f, "shape") else type(f).__name__
+            if isinstance(f, torch.Tensor):
+                got = f"shape {tuple(f.shape)}"
+            else:
+                got = f"a {type(f).__module__.split('.')[0]}.{type(f).__name__}" + (
+                    f" of shape {tuple(f.shape)} (return torch.as_tensor(...) of it)" if hasattr(f, "shape") else "")
             raise ValueError(f"the encoder must return a torch tensor of features (b, d) for a batch of b = "
                              f"{xb.shape[0]} observations {tuple(xb.shape)}, got {got}")
         out.append(f.reshape(f.shape[0], -1).float())
@@ -160,7 +197,7 @@ def _check_pixel_scale(encoder: Any, xs) -> None:
     would be encoded 255x too bright, silently."""
     from metricrl.nets.encoders import PixelEncoder
 
-    if not isinstance(encoder, PixelEncoder):
+    if not isinstance(_module_of(encoder), PixelEncoder):
         return
     for x in xs:  # the dtype first: uint8 observations (the usual case) are never copied or scanned
         t = isinstance(x, torch.Tensor)
@@ -181,8 +218,10 @@ def denoising_factor(
     """DF of ``encoder`` (paper Def. DF with d = L2).
 
     Args:
-        encoder: ``nn.Module`` or callable mapping a raw obs tensor (float32 state / uint8 pixels, it
-            does its own scaling) of shape ``(b, *obs_shape)`` to features ``(b, d)``.
+        encoder: ``nn.Module`` or callable mapping a raw obs tensor (float state in the dtype of a module's
+            parameters, float32 for other callables / uint8 pixels: it does its own scaling) of shape
+            ``(b, *obs_shape)`` to features ``(b, d)``. Eval mode is set for a module or a bound method of one;
+            a lambda around a model cannot be seen into (``.eval()`` the model yourself).
         anchors: ``(B, *obs_shape)``; positives: ``(B, K, *obs_shape)``; negatives: ``(B, K', *obs_shape)``
             (numpy arrays or tensors). Positive ``[i, j]`` and negative ``[i, j]`` pair with anchor ``i``.
         batch_size: observations per encoder forward (results do not depend on it); None: auto_batch_size.

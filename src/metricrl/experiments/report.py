@@ -268,16 +268,20 @@ def is_run_dir(folder: Path) -> bool:
 
 
 def find_run_dirs(dirs: Iterable[str | Path], not_runs: list[Path] | None = None) -> list[Path]:
-    """Every folder under ``dirs`` (recursively, following no symlinks) holding a metricrl run's config.yaml;
-    folders whose config.yaml is something else are appended to ``not_runs`` and searched further."""
+    """Every folder under ``dirs`` (recursively, following symlinks, e.g. a selection of runs linked into one
+    folder; each real folder visited once, so a link loop ends) holding a metricrl run's config.yaml; folders
+    whose config.yaml is something else are appended to ``not_runs`` and searched further."""
     found: list[Path] = []
+    visited: set[str] = set()
     for d in dirs:
         d = Path(d)
         if (d / "config.yaml").is_file() and is_run_dir(d):
             found.append(d)
             continue
-        for root, subdirs, files in os.walk(d):
-            subdirs[:] = sorted(s for s in subdirs if s not in {"checkpoint", "tb", ".submitit"})
+        for root, subdirs, files in os.walk(d, followlinks=True):
+            visited.add(os.path.realpath(root))
+            subdirs[:] = sorted(s for s in subdirs if s not in {"checkpoint", "tb", ".submitit"}
+                                and os.path.realpath(os.path.join(root, s)) not in visited)
             if "config.yaml" in files:
                 if is_run_dir(Path(root)):
                     found.append(Path(root))

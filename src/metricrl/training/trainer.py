@@ -225,6 +225,13 @@ class Trainer:
         for key in sorted(set(cfg.agent) & set(inert)):  # e.g. agent.lambda_M on SAC: a wrong preset?
             log.warning("agent.%s=%r has no effect with agent=%s: %s", key, cfg.agent[key], cfg.agent["name"],
                         inert[key])
+        for post, ln in (("encoder_post", "layer_norm"), ("iso_encoder_post", "iso_layer_norm")):
+            given = cfg.agent.get(post)  # e.g. encoder_post=none on a -ln preset: LN is still appended
+            if (given is not None and "layer_norm" not in str(given) and getattr(self.spec, ln)
+                    and ln not in cfg.agent and (ln == "layer_norm" or self.spec.isolated)):
+                log.warning("agent.%s=%s: agent=%s sets %s=true, which still adds LayerNorm (%s); pass "
+                            "agent.%s=false too to drop it", post, given, cfg.agent["name"], ln,
+                            self.spec.resolved_post(cfg.obs == "pixels", post.startswith("iso_")), ln)
         self.run_dir = Path(cfg.out or default_out(cfg)).expanduser()  # out=~/runs/x: zsh and quotes keep the ~
         self.config_dict = to_dict(cfg, self.spec)
         try:
