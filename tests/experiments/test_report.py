@@ -22,13 +22,13 @@ pytestmark = pytest.mark.timeout(120)
 
 def make_run(d, task="cheetah/run", agent="sac", seed=1, steps=2_500_000, evals=(), status="finished",
              obs="state", distraction="gaussian", **cfg):
-    """A hand-written run dir: evals = [(step, return_id, df_id), ...]."""
+    """A hand-written run dir: evals = [(step, return_id, df_id[, return_ood]), ...]."""
     d.mkdir(parents=True, exist_ok=True)
     config = {"agent": {"name": agent, "feature_dim": 50}, "task": task, "obs": obs, "distraction": distraction,
               "noise_std": 1.0, "noise_dim": 32, "seed": seed, "steps": steps, **cfg}
     (d / "config.yaml").write_text(yaml.safe_dump(config))
-    rows = [dict(step=s, frames=4 * s, grad_steps=s // 5, wall_time=0.0, return_id=r, return_ood="", df_id=f,
-                 df_ood="", pos_id=1, neg_id=2, pos_ood="", neg_ood="") for s, r, f in evals]
+    rows = [dict(step=s, frames=4 * s, grad_steps=s // 5, wall_time=0.0, return_id=r, return_ood=(e + [""])[0],
+                 df_id=f, df_ood="", pos_id=1, neg_id=2, pos_ood="", neg_ood="") for s, r, f, *e in evals]
     pd.DataFrame(rows, columns=["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id",
                                 "df_ood", "pos_id", "neg_id", "pos_ood", "neg_ood"]).to_csv(d / "eval.csv", index=False)
     if status is not None:
@@ -1173,3 +1173,53 @@ def test_runs_linked_into_a_selection_folder_are_found_once_and_a_link_loop_ends
     (sel / "loop").symlink_to(sel, target_is_directory=True)  # a link back up: the walk must end
     found = rp.find_run_dirs([sel])
     assert sorted(p.resolve() for p in found) == sorted([a.resolve(), b.resolve()])
+
+
+def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_path, monkeypatch):
+    # simsr ran on 5 tasks (the main sweep), its variant on 3 (the ablation sweep): the simsr-variants figures
+    # must compare them on those 3, while aggregate.csv keeps simsr over all 5
+    tasks = ["cartpole/balance", "finger/turn_easy", "walker/run", "quadruped/run", "hopper/hop"]
+    for i, t in enumerate(tasks):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / f"simsr_{i}_{seed}", task=t, agent="simsr", seed=seed,
+                     evals=[(2_000_000, 100.0 * i + seed, 0.1 * i)])
+            if i < 3:
+                make_run(tmp_path / "runs" / f"basic_{i}_{seed}", task=t, agent="simsr-basic", seed=seed,
+                         evals=[(2_000_000, 50.0 + i, 0.5)])
+    # pixels, held-out media: sac on 2 tasks, an isolated agent (sac is its acting agent there) on 1
+    for t, gap in (("cartpole/balance", 30.0), ("finger/spin", 90.0)):
+        for seed in (1, 2):
+            kw = dict(task=t, seed=seed, obs="pixels", distraction="video")
+            make_run(tmp_path / "runs" / f"psac_{t[:4]}_{seed}", agent="sac", evals=[(2_000_000, 500.0, 0.2, 500 - gap)],
+                     **kw)
+            if t == "cartpole/balance":
+                make_run(tmp_path / "runs" / f"piso_{seed}", agent="isolated-simsr", evals=[(2_000_000, 500.0, 0.3, 480)],
+                         **kw)
+    bars, curves = [], []
+    monkeypatch.setattr(rp, "fig_bars", lambda agg, metric, title, settings, path, **kw: bars.append((path.name, agg)))
+    real_curves = rp.fig_curves
+    monkeypatch.setattr(rp, "fig_curves", lambda sub, s, m, path: curves.append((path.name, set(sub))) or
+                        real_curves(sub, s, m, path))
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=200, poi_reps=50)
+
+    agg = pd.read_csv(tmp_path / "rep" / "aggregate.csv")
+    row = agg[(agg.method == "simsr") & (agg.metric == "return_id")].iloc[0]
+    assert row.n_tasks == 5 and row["mean"] == pytest.approx(np.mean([100 * i + 1.5 for i in range(5)]))
+    shown = dict(bars)["bars_state-gaussian_simsr-variants_return_id.png"]
+    s_row = shown[(shown.method == "simsr") & (shown.metric == "return_id")].iloc[0]
+    assert s_row.n_tasks == 3 and s_row["mean"] == pytest.approx(np.mean([100 * i + 1.5 for i in range(3)]))
+    assert "tasks of the simsr-variants group's own methods only (3)" in s_row["flags"]
+    main = dict(bars)["bars_state-gaussian_return_id.png"]   # the 7 methods' figure: simsr over all 5
+    assert main[(main.method == "simsr") & (main.metric == "return_id")].iloc[0].n_tasks == 5
+    panels = dict(curves)["curves_state_gaussian_std_1_dim_32_simsr-variants_return_id.png"]
+    assert {k[1] for k in panels if k[2] == "simsr"} == set(tasks[:3])
+    # the ID - OOD gap: one figure per group, the isolated one with sac on the isolated agent's task only
+    gap_main, gap_iso = dict(bars)["gap_id_ood.png"], dict(bars)["gap_id_ood_isolated.png"]
+    assert set(gap_main.method) == {"sac"} and gap_main.iloc[0]["mean"] == pytest.approx(60.0)
+    assert set(gap_iso.method) == {"sac", "isolated-simsr"}
+    assert gap_iso[gap_iso.method == "sac"].iloc[0]["mean"] == pytest.approx(30.0)
+    assert gap_iso[gap_iso.method == "isolated-simsr"].iloc[0]["mean"] == pytest.approx(20.0)
+    # per-task tables in the paper's task order (easy to hard), not by name
+    pt = pd.read_csv(tmp_path / "rep" / "per_task.csv")
+    st = pt[(pt.method == "simsr") & (pt.metric == "return_id") & (pt.obs == "state")]
+    assert list(st.task) == tasks

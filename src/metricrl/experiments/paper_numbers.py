@@ -93,3 +93,11 @@ def ln_paper(task: str, method: str, with_ln: bool) -> tuple[float, float] | Non
 
 def task_level(task: str, obs: str) -> dict | None:
     return (PIXEL_LEVELS if obs == "pixels" else STATE_LEVELS).get(task)
+
+
+def task_rank(task: str, obs: str) -> tuple:
+    """Sort key of the paper's task order (tab:state_levels / tab:pixel_levels: easy to hard, by the average
+    return), which its per-task tables and figures follow; tasks the paper has no level for come after, by name."""
+    levels = PIXEL_LEVELS if obs == "pixels" else STATE_LEVELS
+    order = {t: i for i, t in enumerate(levels)}
+    return (order.get(task, len(order)), task)

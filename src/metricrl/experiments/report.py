@@ -582,8 +582,8 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
     groups: dict[tuple, list[RunRecord]] = {}
     for r in records:
         groups.setdefault((r.setting, r.task, r.method), []).append(r)
-    for (setting, task, method), rs in sorted(groups.items(), key=lambda kv: (setting_key(kv[0][0], kv[1][0].params),
-                                                                          kv[0][1:])):
+    for (setting, task, method), rs in sorted(groups.items(), key=lambda kv: (
+            setting_key(kv[0][0], kv[1][0].params), paper.task_rank(kv[0][1], kv[1][0].obs), kv[0][2])):
         for m in metrics:
             vals = [r.scores.get(m, math.nan) for r in rs]
             if not any(np.isfinite(v) for v in vals):
@@ -832,8 +832,10 @@ def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
     out = pd.DataFrame(rows, columns=["setting", "task", "method", "R", "R_ci", "R_ln", "R_ln_ci", "diff",
                                       "paper_R", "paper_R_ci", "paper_R_ln", "paper_R_ln_ci", "paper_diff"])
     rank = {m: i for i, m in enumerate(_order_methods(out.method.unique()))}   # the paper's method order
+    obs = dict(zip(pt.index.get_level_values("setting"), pt["obs"]))
     order = sorted(range(len(out)), key=lambda i: (list(dict.fromkeys(out.setting)).index(out.setting.iat[i]),
-                                                   out.task.iat[i], rank[out.method.iat[i]]))
+                                                   paper.task_rank(out.task.iat[i], obs[out.setting.iat[i]]),
+                                                   rank[out.method.iat[i]]))
     return out.iloc[order].reset_index(drop=True)
 
 
@@ -1217,7 +1219,8 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     keys = [k for k in curves if k[0] == setting]
     if not keys:
         return False
-    tasks = list(dict.fromkeys(k[1] for k in keys))
+    obs = "pixels" if setting.startswith("pixels") else "state"
+    tasks = sorted(dict.fromkeys(k[1] for k in keys), key=lambda t: paper.task_rank(t, obs))
     methods = _order_methods({k[2] for k in keys})
     colors = _colors(methods)
     ncol = min(5, len(tasks))
@@ -1420,10 +1423,10 @@ def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
     plt.close(fig)
 
 
-def fig_gap(agg_gap: pd.DataFrame, path: Path) -> None:
+def fig_gap(agg_gap: pd.DataFrame, path: Path, tag: str = "") -> None:
     """Fig. gen_gap: ID - OOD reward gap per method, one panel per setting with held-out media."""
     settings = list(dict.fromkeys(agg_gap.setting))
-    fig_bars(agg_gap, "gap_id_ood", "ID - OOD reward gap", settings, path)
+    fig_bars(agg_gap, "gap_id_ood", "ID - OOD reward gap" + tag, settings, path)
 
 
 # ----------------------------------------------------------------------------- the report
@@ -1597,7 +1600,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         if progress:
             print("writing figures ...", file=sys.stderr, flush=True)
         try:
-            figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress)
+            figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress,
+                            agg_fn=lambda recs, ms: aggregate_table(recs, ms, agg_ci, reps), gaps=gaps)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
             warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             fig_error = f"{type(e).__name__}: {e}"
@@ -1612,8 +1616,33 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     return Report(records, per_task, agg, files, bad, not_reported if (requested or not present) else [])
 
 
-def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False
-             ) -> list[Path]:
+def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.DataFrame, records,
+                       metrics: Sequence[str], agg_fn, own_tasks: dict[str, set]) -> pd.DataFrame:
+    """``base``'s rows of ``members``, where a reference method (one not in ``own``: the method the variants
+    vary, the isolated rows' acting agent) ran on more tasks of a setting than the group's own methods did, its
+    rows aggregated again over those tasks only: the bars compare like with like (simsr on the 6 tasks of its
+    variants, not on all 20 of the main sweep)."""
+    rows = base[base.method.isin(members)]
+    refs = [m for m in members if m not in own]
+    wider = [r for r in records if r.method in refs and r.setting in own_tasks and r.task not in own_tasks[r.setting]]
+    if not refs or not wider or agg_fn is None:
+        return rows
+    narrowed = {(r.setting, r.method) for r in wider}
+    keep = [r for r in records if r.method in refs and (r.setting, r.method) in narrowed
+            and r.task in own_tasks[r.setting]]
+    sub = agg_fn(keep, metrics) if keep else base.iloc[:0]
+    if not sub.empty:
+        note = [f"tasks of the {group} group's own methods only ({len(own_tasks[st])})" for st in sub.setting]
+        sub = sub.assign(flags=[f"{f}; {n}" if f else n for f, n in zip(sub["flags"], note)])
+    drop = pd.Series([(st, m) in narrowed for st, m in zip(rows.setting, rows.method)], index=rows.index,
+                     dtype=bool)
+    return pd.concat([rows[~drop], sub], ignore_index=True)
+
+
+def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False,
+             agg_fn=None, gaps=()) -> list[Path]:
+    """``agg_fn(records, metrics)``: the aggregation of ``agg`` (its CI method and resamples), for the reference
+    methods of a group on the group's own tasks; ``gaps``: the gap records of ``agg_gap``."""
     figs: list[Path] = []
     params = {r.setting: r.params for r in used}
     fams: dict[str, list[str]] = {}
@@ -1627,6 +1656,12 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
         # sac-ln as the isolated rows' acting agent: no "ln" figure of sac-ln alone besides
         own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
     methods = list(dict.fromkeys(r.method for r in used))
+    own_tasks: dict[str, dict[str, set]] = {}   # group -> setting -> the tasks its own methods ran
+    for g, ms in own.items():
+        mine = set(ms)
+        for r in used:
+            if r.method in mine:
+                own_tasks.setdefault(g, {}).setdefault(r.setting, set()).add(r.task)
     # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
     # ID - OOD reward gap over training (Fig. gengap_*)
     curves: dict[tuple, list[pd.DataFrame]] = {}
@@ -1646,7 +1681,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
         for fam, settings in fams.items():
             bar.update(1)
             members = with_pixel_ref(group, members_, fam.split("-")[0], methods)
-            g_agg = agg[agg.method.isin(members)]
+            g_agg = _refs_on_own_tasks(group, members, own[group], agg, used, metrics, agg_fn,
+                                       own_tasks.get(group, {}))
             # a setting where only the group's reference ran (sac-ln of another sweep) is not this group's figure
             settings = [s for s in settings if ((g_agg.setting == s) & g_agg.method.isin(own[group])).any()]
             if not settings:
@@ -1687,16 +1723,25 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
                 bar.update(len(curve_metrics))
                 continue
             members = with_pixel_ref(group, members, params[s]["obs"], methods)
-            sub = {k: v for k, v in curves.items() if k[2] in members}
+            mine = own_tasks.get(group, {}).get(s, set())
+            # a reference method's panels only on the tasks the group's own methods ran
+            sub = {k: v for k, v in curves.items() if k[2] in members and (k[2] in own[group] or k[1] in mine)}
             for m in curve_metrics:
                 bar.update(1)
                 p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
                 if fig_curves(sub, s, m, p):
                     figs.append(p)
-    if agg_gap is not None and not agg_gap.empty:
-        p = fdir / "gap_id_ood.png"
-        fig_gap(agg_gap, p)
-        figs.append(p)
+    if agg_gap is not None and not agg_gap.empty:   # one per method group, as every other figure
+        for group, members_ in groups.items():
+            members = with_pixel_ref(group, members_, "pixels", methods)
+            g_gap = _refs_on_own_tasks(group, members, own[group], agg_gap, gaps, ["gap_id_ood"], agg_fn,
+                                       own_tasks.get(group, {}))
+            if not g_gap.method.isin(own[group]).any():
+                continue
+            p = fdir / f"gap_id_ood{f'_{group}' if group else ''}.png"
+            fig_gap(g_gap[g_gap.setting.isin(g_gap.setting[g_gap.method.isin(own[group])])], p,
+                    f" ({group})" if group else "")
+            figs.append(p)
     if ln is not None and not ln.empty:
         for s in dict.fromkeys(ln.setting):
             p = fdir / f"ln_heatmap_{_slug(s)}.png"
