@@ -1198,8 +1198,8 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     bars, curves = [], []
     monkeypatch.setattr(rp, "fig_bars", lambda agg, metric, title, settings, path, **kw: bars.append((path.name, agg)))
     real_curves = rp.fig_curves
-    monkeypatch.setattr(rp, "fig_curves", lambda sub, s, m, path: curves.append((path.name, set(sub))) or
-                        real_curves(sub, s, m, path))
+    monkeypatch.setattr(rp, "fig_curves", lambda sub, s, m, path, group="": curves.append((path.name, set(sub)))
+                        or real_curves(sub, s, m, path, group))
     rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=200, poi_reps=50)
 
     agg = pd.read_csv(tmp_path / "rep" / "aggregate.csv")

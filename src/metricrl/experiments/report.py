@@ -1213,7 +1213,7 @@ def _align_curves(runs: Sequence[pd.DataFrame], metric: str) -> tuple[np.ndarray
 
 
 def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: str, metric: str,
-               path: Path) -> bool:
+               path: Path, group: str = "") -> bool:
     """Per-task learning curves of ``metric``: mean over seeds with a 95% t-band."""
     plt = _plt()
     keys = [k for k in curves if k[0] == setting]
@@ -1263,7 +1263,7 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
     order = [m for m in methods if m in handles]
-    fig.suptitle(f"{setting}: {metric} (mean over seeds, 95% t-band)", fontsize=9)
+    fig.suptitle(f"{setting}{f' ({group})' if group else ''}: {metric} (mean over seeds, 95% t-band)", fontsize=9)
     fig.tight_layout()
     fig.legend([handles[m] for m in order], order, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7,
                frameon=False)
@@ -1690,7 +1690,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             settings = sorted(settings, key=lambda s: setting_key(s, params[s]))
             note = ""
             if group.startswith("isolated"):   # the paper's name for the acting agent's own encoder
-                refs = [m for m in members if m.split("[")[0] in ("sac", "sac-ln")]
+                refs = [m for m in members if m.split("[")[0] in ("sac", "sac-ln")   # the ones drawn here
+                        and (g_agg.setting.isin(settings) & (g_agg.method == m)).any()]
                 note = f"; {'/'.join(refs) or 'sac-ln'} = phi~ by the Q loss"
             title = fam + (f" ({group}{note})" if group else "")
             name = _slug(fam) + tag
@@ -1729,7 +1730,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             for m in curve_metrics:
                 bar.update(1)
                 p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
-                if fig_curves(sub, s, m, p):
+                if fig_curves(sub, s, m, p, group):
                     figs.append(p)
     if agg_gap is not None and not agg_gap.empty:   # one per method group, as every other figure
         for group, members_ in groups.items():
