@@ -821,6 +821,9 @@ PREEMPT = [*TINY, "agent=sac", "task=cartpole/balance", "steps=100", "init_updat
     ("budget_mid_episode", ["steps=90"], 82, None, False),   # the budget ends inside the episode
     ("again_during_the_resume_last", [], 82, None, True),    # a second signal while the resume pays the debt
     ("again_during_the_resume_mid", [], 62, None, True),
+    # rows due mid-episode after the signal (at 66, 72, 78): each keeps its own step and grad steps
+    ("rows_mid_episode", ["log_every=6"], 62, None, False),
+    ("rows_mid_episode_again", ["log_every=6"], 62, None, True),
 ])
 def test_a_preemption_owes_nothing_after_the_resume(tmp_path, when, extra, sig_step, sig_gs, again):
     """SIGTERM (as Slurm sends it) anywhere: the run stops at the episode's end without finishing the burst or

@@ -17,7 +17,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -214,7 +214,10 @@ class Counters:
     train_rows: int = 0
     deferred_updates: int = 0  # updates a pre-emption put off (paid first on resume)
     last_eval_step: int = -1
-    row_owed: bool = False     # a train.csv row put off with those updates (written after them on resume)
+    row_owed: bool = False     # (checkpoints of older versions) a train.csv row owed at the pre-emption's step
+    # train.csv rows a pre-emption put off, in order: {"step", "before" (owed updates that precede the row),
+    # "episode_return", "steps_per_s"}; the resume writes each after its updates, with its own step
+    rows_owed: list = field(default_factory=list)
 
 
 class Trainer:
@@ -412,7 +415,7 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
         return {
-            "counters": self.counters.__dict__.copy(),
+            "counters": {**self.counters.__dict__, "rows_owed": [dict(r) for r in self.counters.rows_owed]},
             "agent": self.agent.checkpoint_state(),
             "rng": ckpt.generator_state(self.rng),
             "global_rng": ckpt.global_rng_state(),
@@ -579,8 +582,14 @@ class Trainer:
         if c.update_acc >= 1:  # a checkpoint of an older version folded the owed updates into the accumulator
             c.deferred_updates += int(c.update_acc)
             c.update_acc -= int(c.update_acc)
-        owed, t = c.deferred_updates, time.time()
-        c.deferred_updates = owed - self._updates(owed)
+        owed = c.deferred_updates
+        while c.rows_owed:  # each owed row after the updates that preceded it, with the step it was due at
+            self._pay_owed(c.rows_owed[0]["before"])
+            if self._signal is not None:
+                self._preempt()
+            self._log_train(0.0, 0, owed=c.rows_owed.pop(0))
+        t = time.time()
+        self._pay_owed(c.deferred_updates)
         if self._signal is not None:
             self._preempt()
         if c.row_owed:
@@ -592,6 +601,13 @@ class Trainer:
             self.evaluate()
             while c.next_eval <= c.step:
                 c.next_eval += self.eval_every
+
+    def _pay_owed(self, n: int) -> None:
+        """Do ``n`` of the owed updates (fewer if a signal stops them), keeping the owed rows' counts in step."""
+        done = self._updates(n)
+        self.counters.deferred_updates -= done
+        for r in self.counters.rows_owed:
+            r["before"] = max(0, r["before"] - done)
 
     def _preempt(self) -> None:
         """Checkpoint (owing ``deferred_updates``), ``status: preempted``, and stop with :class:`Preempted`."""
@@ -619,23 +635,30 @@ class Trainer:
     def _log_or_owe_row(self, t_window: float, steps_window: int) -> None:
         """The train.csv row now, or, when a pre-emption put off some of its updates, owed: the resume writes it
         after them (``_settle_preemption``)."""
-        if self._signal is not None and self.counters.deferred_updates:
-            self.counters.row_owed = True
+        c = self.counters
+        if self._signal is not None and (c.deferred_updates or c.rows_owed):
+            c.rows_owed.append({"step": c.step, "before": c.deferred_updates, "episode_return": self._episode_return(),
+                                "steps_per_s": steps_window / max(t_window, 1e-9)})
         else:
             self._log_train(t_window, steps_window)
 
-    def _log_train(self, t_window: float, steps_window: int):
+    def _episode_return(self) -> float | None:
+        """The mean of the latest episode of each env (None until the first episode ends)."""
+        return float(np.mean(self.recent_returns[-self.cfg.num_envs:])) if self.recent_returns else None
+
+    def _log_train(self, t_window: float, steps_window: int, owed: dict | None = None):
+        """A train.csv row of the loss terms since the last one; ``owed``: a row a pre-emption put off, written
+        with the step, episode return and speed of when it was due."""
         self._raise_if_diverged()
-        row = {"step": self.counters.step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
-               "steps_per_s": steps_window / max(t_window, 1e-9)}
-        # always a column (empty until the first episode ends), the mean of the latest episode of each env
-        row["episode_return"] = (float(np.mean(self.recent_returns[-self.cfg.num_envs:]))
-                                 if self.recent_returns else None)
+        step = self.counters.step if owed is None else int(owed["step"])
+        row = {"step": step, "grad_steps": self.agent.grad_steps, "wall_time": self._wall(),
+               "steps_per_s": steps_window / max(t_window, 1e-9) if owed is None else owed["steps_per_s"]}
+        # always a column (empty until the first episode ends)
+        row["episode_return"] = self._episode_return() if owed is None else owed["episode_return"]
         row.update(self.window.means())  # one host sync per row
         self.window.clear()
         self.train_log.append(row)
-        self.sinks.log({f"train/{k}": v for k, v in row.items() if k != "step" and v is not None},
-                       self.counters.step)
+        self.sinks.log({f"train/{k}": v for k, v in row.items() if k != "step" and v is not None}, step)
 
     def run(self) -> Path:
         """Train (or resume, or do nothing for a finished run); one process per run directory at a time."""
