@@ -1071,3 +1071,24 @@ def test_encoder_post_without_ln_on_a_preset_that_adds_ln_is_warned_about(tmp_pa
     text = warned("agent=isolated-simsr-ln", "agent.iso_encoder_post=none")
     assert "agent.iso_encoder_post=none: agent=isolated-simsr-ln sets iso_layer_norm=true" in text
     assert "encoder_post" not in warned("agent=isolated-simsr-ln", "agent.encoder_post=layer_norm")
+
+
+def test_a_checkpoint_is_refused_by_another_configuration_even_without_its_config_yaml(tmp_path):
+    from metricrl.training.config import ConfigError
+
+    args = ("agent=sac", "task=cartpole/balance", "obs=state", "distraction=gaussian", "steps=40")
+    run = _run(tmp_path, *args)
+    (run / "config.yaml").unlink()          # what the corrupt-config.yaml message says to do
+    (run / "summary.json").unlink()
+    with pytest.raises(ConfigError, match=r"trained with another configuration \(seed: 1 -> 2\).*config.yaml was "
+                                          r"missing.*original command"):
+        _run(tmp_path, *args, "seed=2")
+    assert not (run / "config.yaml").exists()   # so the original command is not refused by the wrong one
+    with pytest.raises(ConfigError, match=r"noise_std: 1.0 -> 8.0"):
+        _run(tmp_path, *args, "noise_std=8")
+    with pytest.raises(ConfigError, match=r"another configuration \(agent: 'sac' -> 'deepmdp'\)"):
+        _run(tmp_path, *args, "agent=deepmdp")
+    _run(tmp_path, *args, "steps=80")       # the original command (a longer budget is a runtime key) resumes
+    s = json.loads((run / "summary.json").read_text())
+    assert s["status"] == "finished" and s["step"] == 80
+    assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80"]

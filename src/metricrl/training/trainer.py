@@ -202,6 +202,15 @@ def default_threads() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
+def _run_differences(old: dict, new: dict) -> list[str]:
+    """:func:`config_differences`, another preset named by its name, not by its ten differing fields."""
+    diffs = config_differences(old, new)
+    if any(d.startswith("agent.name:") for d in diffs):
+        diffs = [d.replace("agent.name:", "agent:", 1) for d in diffs
+                 if d.startswith("agent.name:") or not d.startswith("agent.")]
+    return diffs
+
+
 @dataclass
 class Counters:
     step: int = 0  # transitions, summed over parallel envs
@@ -245,10 +254,7 @@ class Trainer:
         cfg_path = self.run_dir / "config.yaml"
         self._new_config = not cfg_path.exists()  # removed again if the start-up fails (see _run)
         if cfg_path.exists():
-            diffs = config_differences(load_run_config(cfg_path), self.config_dict)
-            if any(d.startswith("agent.name:") for d in diffs):  # another preset: its name, not its ten fields
-                diffs = [d.replace("agent.name:", "agent:", 1) for d in diffs
-                         if d.startswith("agent.name:") or not d.startswith("agent.")]
+            diffs = _run_differences(load_run_config(cfg_path), self.config_dict)
             if diffs:
                 raise ConfigError(
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
@@ -415,6 +421,7 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
         return {
+            "config": self.config_dict,  # what trained it: checked on resume even if config.yaml is gone
             "counters": {**self.counters.__dict__, "rows_owed": [dict(r) for r in self.counters.rows_owed]},
             "agent": self.agent.checkpoint_state(),
             "rng": ckpt.generator_state(self.rng),
@@ -451,9 +458,22 @@ class Trainer:
             state, _ = ckpt.load_state(self.ckpt_dir)
         except ckpt.CheckpointError as e:
             raise ConfigError(str(e)) from None
+        if "config" in state:  # config.yaml deleted (or replaced) and the command of another seed/setting rerun
+            diffs = _run_differences(state["config"], self.config_dict)
+            if diffs:
+                if self._new_config:  # ours, written just now: the run's original command must find no other
+                    (self.run_dir / "config.yaml").unlink(missing_ok=True)
+                raise ConfigError(
+                    f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
+                    f"than this command's; config.yaml {'was missing' if self._new_config else 'was edited'}. Rerun "
+                    "the run's original command (the values on the left), or pass a new out=<dir>")
         self.counters = Counters(**state["counters"])
         try:
             self.agent.load_checkpoint_state(state["agent"])
+        except ValueError as e:  # another method's or spec's checkpoint (an older one, without its config)
+            raise ConfigError(f"the checkpoint in {self.ckpt_dir} does not fit this command's agent "
+                              f"({str(e).splitlines()[0]}): rerun the run's original command, or pass a new "
+                              "out=<dir>") from e
         except (RuntimeError, KeyError) as e:  # parameter shapes / names of another metricrl version
             raise ConfigError(
                 f"the checkpoint in {self.ckpt_dir} does not fit this version's networks ({str(e).splitlines()[0]}); "
@@ -465,7 +485,7 @@ class Trainer:
 
         try:
             self.buffer.load(self.ckpt_dir / "replay", save_id=state.get("replay_save_id"))
-        except ReplayCheckpointError as e:
+        except (ReplayCheckpointError, ValueError) as e:  # ValueError: a buffer of another task / obs shape
             raise ConfigError(str(e)) from None
         self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
