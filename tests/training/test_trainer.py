@@ -1092,3 +1092,47 @@ def test_a_checkpoint_is_refused_by_another_configuration_even_without_its_confi
     s = json.loads((run / "summary.json").read_text())
     assert s["status"] == "finished" and s["step"] == 80
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80"]
+
+
+def test_an_unwritable_run_folder_is_a_one_line_error_and_a_finished_one_has_nothing_to_do(tmp_path, monkeypatch):
+    import builtins
+    import errno as errno_
+
+    import metricrl.training.trainer as T
+    from metricrl.training.config import ConfigError
+
+    args = ("agent=sac", "task=cartpole/balance", "steps=40")
+    run = _run(tmp_path / "fin", *args)
+    before = (run / "config.yaml").stat().st_mtime_ns
+
+    def refuse(path, *a, **k):
+        if str(path).endswith(".lock"):
+            raise OSError(errno_.EROFS, "Read-only file system", str(path))
+        return builtins.open(path, *a, **k)
+
+    monkeypatch.setattr(T, "open", refuse, raising=False)   # a read-only mount of the run folder
+    assert _run(tmp_path / "fin", *args) == run                 # finished: nothing to write, nothing to do
+    assert (run / "config.yaml").stat().st_mtime_ns == before  # an unchanged config.yaml is not rewritten
+    (run / "summary.json").unlink()
+    with pytest.raises(ConfigError, match=r"cannot write in .*Read-only file system.*not writable here: pass an "
+                                          r"out=<dir> you can write to"):
+        _run(tmp_path / "fin", *args)
+    monkeypatch.undo()
+
+    def full(d, path):
+        raise OSError(errno_.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(T, "save_yaml", full)
+    with pytest.raises(ConfigError, match=r"cannot write .*config.yaml \(No space left on device\); the disk is full"):
+        _run(tmp_path / "new", *args)
+
+
+def test_an_empty_replay_manifest_is_named_not_a_bare_json_error(tmp_path):
+    from metricrl.training.config import ConfigError
+
+    args = ("agent=sac", "task=cartpole/balance", "steps=40", "keep_replay=true")
+    run = _run(tmp_path, *args)
+    (run / "summary.json").unlink()
+    (run / "checkpoint" / "replay" / "manifest.json").write_text("")   # truncate -s 0
+    with pytest.raises(ConfigError, match=r"replay checkpoint's .*manifest.json cannot be read \(JSONDecodeError"):
+        _run(tmp_path, *args)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
@@ -202,6 +203,15 @@ def default_threads() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
+def _write_fix(e: OSError) -> str:
+    """What to do when the run folder cannot be written."""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "the disk is full: free space (or pass out= on a bigger disk) and rerun the same command"
+    if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return "the folder is not writable here: pass an out=<dir> you can write to (a copy of the run resumes there)"
+    return "check the folder, then rerun the same command"
+
+
 def _run_differences(old: dict, new: dict) -> list[str]:
     """:func:`config_differences`, another preset named by its name, not by its ten differing fields."""
     diffs = config_differences(old, new)
@@ -262,7 +272,14 @@ class Trainer:
             self._check_media_folders()
         self.ckpt_dir = self.run_dir / "checkpoint"
         self._check_replay_kept()
-        save_yaml(self.config_dict, cfg_path)
+        # unchanged: not rewritten (a read-only copy of a finished run then says "nothing to do")
+        if self._new_config or cfg_path.read_text(errors="replace") != yaml.safe_dump(self.config_dict, sort_keys=False):
+            try:
+                save_yaml(self.config_dict, cfg_path)
+            except OSError as e:
+                with contextlib.suppress(OSError):
+                    cfg_path.with_suffix(".tmp").unlink(missing_ok=True)
+                raise ConfigError(f"cannot write {cfg_path} ({e.strerror or e}); {_write_fix(e)}") from None
         self._signal = None
 
     def _check_media_folders(self) -> None:
@@ -345,7 +362,11 @@ class Trainer:
         capacity = replay_capacity(cfg)
         manifest = self.ckpt_dir / "replay" / "manifest.json"
         if manifest.exists() and ckpt.has_state(self.ckpt_dir):
-            old = json.loads(manifest.read_text())["config"]["capacity"]
+            try:
+                old = json.loads(manifest.read_text())["config"]["capacity"]
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise ConfigError(f"the replay checkpoint's {manifest} cannot be read ({type(e).__name__}: {e}); "
+                                  "the replay buffer cannot be restored: pass a new out=<dir> to start over") from None
             if old != capacity:
                 log.warning("resuming with the checkpoint's replay capacity %d (this budget would use %d)",
                             old, capacity)
@@ -684,7 +705,15 @@ class Trainer:
         """Train (or resume, or do nothing for a finished run); one process per run directory at a time."""
         import fcntl
 
-        with open(self.run_dir / ".lock", "a+") as lock:  # run_dir exists since __init__
+        try:
+            lock = open(self.run_dir / ".lock", "a+")  # run_dir exists since __init__
+        except OSError as e:
+            finished = self._finished_step()
+            if finished is not None:   # a read-only copy of a finished run: nothing to write, nothing to do
+                log.info("%s already finished at step %d; nothing to do", self.run_dir, finished)
+                return self.run_dir
+            raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {_write_fix(e)}") from None
+        with lock:
             try:  # released by the OS however this process ends (SIGKILL included): never stale
                 fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -695,10 +724,13 @@ class Trainer:
             except OSError as e:  # a file system without flock (some NFS mounts): train, unguarded
                 log.warning("cannot lock %s (%s): nothing stops a second trainer on this run folder",
                             self.run_dir, e)
-            lock.seek(0)
-            lock.truncate()
-            lock.write(str(os.getpid()))
-            lock.flush()
+            try:
+                lock.seek(0)
+                lock.truncate()
+                lock.write(str(os.getpid()))
+                lock.flush()
+            except OSError as e:  # the disk is full before anything ran
+                raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {_write_fix(e)}") from None
             return self._run()
 
     def _run(self) -> Path:
