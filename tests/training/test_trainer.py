@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import os
 import signal
 import subprocess
@@ -1136,3 +1137,15 @@ def test_an_empty_replay_manifest_is_named_not_a_bare_json_error(tmp_path):
     (run / "checkpoint" / "replay" / "manifest.json").write_text("")   # truncate -s 0
     with pytest.raises(ConfigError, match=r"replay checkpoint's .*manifest.json cannot be read \(JSONDecodeError"):
         _run(tmp_path, *args)
+
+
+def test_eval_rows_deleted_by_hand_before_a_resume_are_warned_about(tmp_path, caplog):
+    args = ("agent=sac", "task=cartpole/balance", "steps=80", "checkpoint_minutes=0")
+    run = _run(tmp_path, *args)
+    (run / "summary.json").unlink()
+    lines = (run / "eval.csv").read_text().splitlines(keepends=True)
+    (run / "eval.csv").write_text("".join(lines[:-1]))   # `sed -i '$d' eval.csv`
+    with caplog.at_level("WARNING", logger="metricrl"):
+        _run(tmp_path, *args)
+    assert re.search(r"eval.csv holds 1 rows, the checkpoint at step 80 was taken after 2: 1 row\(s\) were deleted",
+                     caplog.text), caplog.text

@@ -514,6 +514,11 @@ class Trainer:
         # Rows written after the checkpoint are produced again: drop them so none is duplicated.
         self.eval_log.truncate(self.counters.eval_rows)
         self.train_log.truncate(self.counters.train_rows)
+        for csv_log, want in ((self.eval_log, self.counters.eval_rows), (self.train_log, self.counters.train_rows)):
+            if csv_log.rows < want:  # deleted or edited by hand since: those rows are not produced again
+                log.warning("%s holds %d rows, the checkpoint at step %d was taken after %d: %d row(s) were "
+                            "deleted since and will be missing from it (restore the file from a copy to keep them)",
+                            csv_log.path, csv_log.rows, self.counters.step, want, want - csv_log.rows)
         log.info("resumed %s at step %d (%d grad steps, %d transitions in replay)", self.run_dir,
                  self.counters.step, self.agent.grad_steps, len(self.buffer))
         return True
