@@ -162,7 +162,7 @@ class WandbSink:
                         "metricrl[wandb]); the run goes on with its CSV files")
         except Exception as e:  # never fail the run because of W&B
             self.failed = True
-            log.warning("Weights & Biases disabled: %s", e)
+            log.warning("Weights & Biases disabled: %s", str(e).strip() or type(e).__name__)
 
     def log(self, metrics: dict, step: int) -> None:
         if self.failed:
