@@ -693,7 +693,7 @@ def _wrap_after_build(trainer, update=None, step=None):
 
 
 @pytest.mark.parametrize("checkpoint_minutes", [0, 1000])
-def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes):
+def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoint_minutes, caplog):
     cfg = build_config(parse_overrides([*TINY, "agent=sac", "task=cheetah/run", "steps=200", "log_every=20",
                                         f"out={tmp_path}", f"checkpoint_minutes={checkpoint_minutes}"]))
     trainer = Trainer(cfg)
@@ -716,6 +716,10 @@ def test_nan_loss_stops_with_clear_error_and_keeps_checkpoint(tmp_path, checkpoi
     state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
     assert state["agent"] is not None and state["counters"]["step"] < 200
     assert all(np.isfinite(float(v)) for r in _rows(tmp_path / "train.csv") for k, v in r.items() if v)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="metricrl"):   # the same command again: it says what will happen
+        Trainer(cfg)._finished_step()
+    assert "this run diverged before (at step" in caplog.text and "will most likely diverge again" in caplog.text
 
 
 @pytest.mark.parametrize("net", ["critic", "actor"])
@@ -1149,3 +1153,20 @@ def test_eval_rows_deleted_by_hand_before_a_resume_are_warned_about(tmp_path, ca
         _run(tmp_path, *args)
     assert re.search(r"eval.csv holds 1 rows, the checkpoint at step 80 was taken after 2: 1 row\(s\) were deleted",
                      caplog.text), caplog.text
+
+
+def test_a_summary_that_cannot_be_written_leaves_no_temporary_file_and_small_sizes_read_in_mb(tmp_path, monkeypatch):
+    import errno as errno_
+
+    import metricrl.training.trainer as T
+
+    assert T._gb(5 * 2**20) == "5.0 MB" and T._gb(3 * 2**30) == "3.0 GB"   # "0.0 GB is free" told nothing
+    trainer = Trainer(build_config(parse_overrides([*TINY, "agent=sac", "task=cartpole/balance", f"out={tmp_path}"])))
+
+    def full(src, dst):
+        raise OSError(errno_.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(T.os, "replace", full)
+    with pytest.raises(OSError, match="No space left"):
+        trainer._write_summary("running")
+    assert not (tmp_path / "summary.json.tmp").exists()

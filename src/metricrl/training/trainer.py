@@ -195,7 +195,8 @@ def memory_limits() -> tuple[int | None, int | None]:
 
 
 def _gb(n: float) -> str:
-    return f"{n / 2**30:.1f} GB"
+    """A size for a message: GB, or MB below 1 GB (a small disk's "0.0 GB" told nothing)."""
+    return f"{n / 2**30:.1f} GB" if n >= 2**30 else f"{n / 2**20:.1f} MB"
 
 
 def default_threads() -> int:
@@ -917,6 +918,10 @@ class Trainer:
             return None
         if prev.get("status") == "finished" and prev.get("step", 0) >= self.cfg.steps:
             return int(prev["step"])
+        if prev.get("status") == "diverged":
+            log.warning("this run diverged before (at step %s): resumed from its last checkpoint with the same "
+                        "seed and config it will most likely diverge again; change the config (a new out=) "
+                        "unless the code changed", prev.get("step"))
         return None
 
     def _check_replay_kept(self) -> None:
@@ -979,8 +984,13 @@ class Trainer:
         if status == "finished":
             summary["wall_time"] = self._wall() if hasattr(self, "_t0") else None
         tmp = self.run_dir / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2))
-        os.replace(tmp, self.run_dir / "summary.json")
+        try:
+            tmp.write_text(json.dumps(summary, indent=2))
+            os.replace(tmp, self.run_dir / "summary.json")
+        except OSError:
+            with contextlib.suppress(OSError):  # a full disk: leave no partial temporary file
+                tmp.unlink(missing_ok=True)
+            raise
 
 
 @contextlib.contextmanager
