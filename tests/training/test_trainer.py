@@ -1162,6 +1162,7 @@ def test_a_summary_that_cannot_be_written_leaves_no_temporary_file_and_small_siz
 
     assert T._gb(5 * 2**20) == "5.0 MB" and T._gb(3 * 2**30) == "3.0 GB"   # "0.0 GB is free" told nothing
     trainer = Trainer(build_config(parse_overrides([*TINY, "agent=sac", "task=cartpole/balance", f"out={tmp_path}"])))
+    trainer.counters = T.Counters()   # as after the set-up
 
     def full(src, dst):
         raise OSError(errno_.ENOSPC, "No space left on device")
