@@ -1223,3 +1223,14 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     pt = pd.read_csv(tmp_path / "rep" / "per_task.csv")
     st = pt[(pt.method == "simsr") & (pt.metric == "return_id") & (pt.obs == "state")]
     assert list(st.task) == tasks
+    # report.md: one table per method group (a folder of every sweep has 40 methods), rows in the paper's order
+    md = (tmp_path / "rep" / "report.md").read_text()
+    block = md.split("### return_id, state/gaussian std=1 dim=32\n", 1)[1].split("###", 1)[0]
+    main, variants = ([ln for ln in part.splitlines() if ln.startswith("|")]
+                      for part in block.split("Group `simsr-variants`:", 1))
+    assert main[0] == "| task | simsr |" and [ln.split("|")[1].strip() for ln in main[2:]] == tasks
+    assert variants[0] == "| task | simsr | simsr-basic |"
+    assert [ln.split("|")[1].strip() for ln in variants[2:]] == tasks[:3]
+    agg_md = md.split("### return_id\n", 1)[1].split("###", 1)[0]
+    assert "Mean over tasks [95% CI], group `simsr-variants`:" in agg_md
+    assert "Mean over tasks [95% CI], group `isolated`:" in agg_md

@@ -1753,6 +1753,25 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
     return figs
 
 
+def _table_groups(cells: pd.DataFrame, index: str) -> list[tuple[str, pd.DataFrame]]:
+    """``cells`` (index, method, cell) as markdown-ready tables, rows in the order given (the paper's task order),
+    one per method group of :func:`figure_groups` when there are several (a folder of every sweep has 40
+    methods: one table of 40 columns is unreadable), each with the rows its own methods have."""
+    order = list(dict.fromkeys(cells[index]))
+    groups = figure_groups(cells.method.unique())
+    out = []
+    for group, members in (groups.items() if len(groups) > 1 else [("", list(cells.method.unique()))]):
+        own = [m for m in members if m.split("[")[0] not in _group_refs(group)]
+        rows = [i for i in order if ((cells[index] == i) & cells.method.isin(own)).any()]
+        sub = cells[cells.method.isin(members) & cells[index].isin(rows)]
+        if sub.empty:
+            continue
+        table = sub.pivot(index=index, columns="method", values="cell").reindex(
+            index=rows, columns=_order_methods(sub.method.unique())).fillna("").reset_index()
+        out.append((group, table))
+    return out
+
+
 def _n(k: int, word: str) -> str:
     return f"{k} {word}{'' if k == 1 else 's'}"
 
@@ -1868,17 +1887,14 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         dg = 3 if m.startswith("df") else 1
         piv = d.assign(cell=[(f"{a:.{dg}f} [{lo:.{dg}f}, {h:.{dg}f}]" if np.isfinite(lo) else _pm(a, math.nan, dg))
                              for a, lo, h in zip(d["mean"], d.ci_lo, d.ci_hi)])
-        table = piv.pivot(index="setting", columns="method", values="cell").reindex(
-            columns=_order_methods(piv.method.unique())).fillna("").reset_index()
         iqm_cells = [(f"{a:.{dg}f} [{lo:.{dg}f}, {h:.{dg}f}]" if np.isfinite(lo) else _pm(a, math.nan, dg))
                      for a, lo, h in zip(d["iqm"], d.iqm_lo, d.iqm_hi)]
-        itable = d.assign(cell=iqm_cells).pivot(index="setting", columns="method", values="cell").reindex(
-            columns=_order_methods(d.method.unique())).fillna("").reset_index()
         md.append(f"### {m}\n")
-        md.append("Mean over tasks [95% CI]:\n")
-        md.append(markdown_table(table))
-        md.append("\nIQM [95% CI]:\n")
-        md.append(markdown_table(itable))
+        for label, cells in (("Mean over tasks [95% CI]", piv), ("IQM [95% CI]", d.assign(cell=iqm_cells))):
+            for group, cols in _table_groups(cells, "setting"):
+                md.append(f"{label}{f', group `{group}`' if group else ''}:\n")
+                md.append(markdown_table(cols))
+                md.append("\n")
         notes = d[d["flags"].fillna("").astype(str) != ""]
         if not notes.empty:
             md.append("\nNotes: " + "; ".join(f"{meth} on `{st}`: {fl}" for meth, st, fl in
@@ -1940,11 +1956,12 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             if d.empty:
                 continue
             piv = d.assign(cell=[_pm(a, b, 3 if m.startswith("df") else 1) for a, b in zip(d["mean"], d.ci)])
-            table = piv.pivot(index="task", columns="method", values="cell").reindex(
-                columns=_order_methods(piv.method.unique())).fillna("").reset_index()
             md.append(f"### {m}, {s}\n")
-            md.append(markdown_table(table))
-            md.append("\n")
+            for group, table in _table_groups(piv, "task"):
+                if group:
+                    md.append(f"Group `{group}`:\n")
+                md.append(markdown_table(table))
+                md.append("\n")
             # exactly this setting's curves (a prefix would also take pixels/video_gray's under pixels/video)
             stems = {f"curves_{_slug(s)}{f'_{g}' if g else ''}_{m}" for g in group_tags}
             for p in figs:
