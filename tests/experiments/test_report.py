@@ -1232,5 +1232,10 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     assert variants[0] == "| task | simsr | simsr-basic |"
     assert [ln.split("|")[1].strip() for ln in variants[2:]] == tasks[:3]
     agg_md = md.split("### return_id\n", 1)[1].split("###", 1)[0]
-    assert "Mean over tasks [95% CI], group `simsr-variants`:" in agg_md
+    variants_agg = agg_md.split("Mean over tasks [95% CI], group `simsr-variants`:", 1)[1].split(":\n", 1)[0]
+    row = next(ln for ln in variants_agg.splitlines() if ln.startswith("| state/gaussian"))
+    assert row.split("|")[2].strip().startswith(f"{np.mean([100 * i + 1.5 for i in range(3)]):.1f} [")  # as the bars'
+    main_agg = agg_md.split("Mean over tasks [95% CI]:", 1)[1].split(":\n", 1)[0]
+    row = next(ln for ln in main_agg.splitlines() if ln.startswith("| state/gaussian"))
+    assert f"{np.mean([100 * i + 1.5 for i in range(5)]):.1f} [" in row   # the 7 methods' table: all 5 tasks
     assert "Mean over tasks [95% CI], group `isolated`:" in agg_md

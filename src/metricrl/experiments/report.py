@@ -1593,7 +1593,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         tex.append(latex_update_time(ut))
     write("tables.tex", "\n".join(tex))
 
-    # figures
+    # figures (a group's reference methods re-aggregated over the group's own tasks)
+    agg_fn = lambda recs, ms: aggregate_table(recs, ms, agg_ci, reps)  # noqa: E731
     figs: list[Path] = []
     fig_error = ""
     if figures and records:
@@ -1601,19 +1602,58 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
             print("writing figures ...", file=sys.stderr, flush=True)
         try:
             figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress,
-                            agg_fn=lambda recs, ms: aggregate_table(recs, ms, agg_ci, reps), gaps=gaps)
+                            agg_fn=agg_fn, gaps=gaps)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
             warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             fig_error = f"{type(e).__name__}: {e}"
         files += figs
 
-    # markdown
+    # markdown: a method group's tables show what its figures show
+    views = group_views(agg, used, present, agg_fn) if not agg.empty else None
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
                                  (methods, left_out) if methods else None,
                                  {a: f for a, f in inert.items() if any(r.agent == a for r in records)},
-                                 not_reported))
+                                 not_reported, views))
     return Report(records, per_task, agg, files, bad, not_reported if (requested or not present) else [])
+
+
+def _group_layout(used) -> tuple[dict[str, list[str]], dict[str, list[str]], dict[str, dict[str, set]]]:
+    """(groups: :func:`figure_groups`, own: each group's methods less its references, own_tasks: group ->
+    setting -> the tasks its own methods ran)."""
+    groups = figure_groups(r.method for r in used)
+    own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
+    if "ln" in own and any(g.startswith("isolated") for g in groups):
+        # sac-ln as the isolated rows' acting agent: no "ln" figure of sac-ln alone besides
+        own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
+    own_tasks: dict[str, dict[str, set]] = {}
+    for g, ms in own.items():
+        mine = set(ms)
+        for r in used:
+            if r.method in mine:
+                own_tasks.setdefault(g, {}).setdefault(r.setting, set()).add(r.task)
+    return groups, own, own_tasks
+
+
+def group_views(agg: pd.DataFrame, used, metrics: Sequence[str], agg_fn) -> dict[str, pd.DataFrame]:
+    """Per method group, the rows of ``agg`` its figures show: its methods with their references (plain ``sac``
+    on pixels for the isolated rows), a reference aggregated over the group's own tasks (see
+    :func:`_refs_on_own_tasks`); for report.md's tables, so that they agree with the figures."""
+    groups, own, own_tasks = _group_layout(used)
+    methods = list(dict.fromkeys(r.method for r in used))
+    obs = {r.setting: r.obs for r in used}
+    out = {}
+    for g, members in groups.items():
+        parts = []
+        for o in ("state", "pixels"):
+            settings = {st for st, ob in obs.items() if ob == o}
+            ms = with_pixel_ref(g, members, o, methods)
+            view = _refs_on_own_tasks(g, ms, own[g], agg[agg.setting.isin(settings)],
+                                      [r for r in used if r.setting in settings], metrics, agg_fn,
+                                      own_tasks.get(g, {}))
+            parts.append(view)
+        out[g] = pd.concat(parts, ignore_index=True)
+    return out
 
 
 def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.DataFrame, records,
@@ -1650,18 +1690,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
         p = params[s]
         fams.setdefault(f"{p['obs']}-{p['distraction'] if p['distraction'] in ('gaussian', 'random_projection') else 'backgrounds'}",
                         []).append(s)
-    groups = figure_groups(r.method for r in used)
-    own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
-    if "ln" in own and any(g.startswith("isolated") for g in groups):
-        # sac-ln as the isolated rows' acting agent: no "ln" figure of sac-ln alone besides
-        own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
+    groups, own, own_tasks = _group_layout(used)
     methods = list(dict.fromkeys(r.method for r in used))
-    own_tasks: dict[str, dict[str, set]] = {}   # group -> setting -> the tasks its own methods ran
-    for g, ms in own.items():
-        mine = set(ms)
-        for r in used:
-            if r.method in mine:
-                own_tasks.setdefault(g, {}).setdefault(r.setting, set()).add(r.task)
     # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
     # ID - OOD reward gap over training (Fig. gengap_*)
     curves: dict[tuple, list[pd.DataFrame]] = {}
@@ -1753,17 +1783,33 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
     return figs
 
 
-def _table_groups(cells: pd.DataFrame, index: str) -> list[tuple[str, pd.DataFrame]]:
+def _agg_cells(d: pd.DataFrame, m: str, stat: str) -> pd.DataFrame:
+    """Aggregate rows of metric ``m`` with a ``cell``: the mean or IQM with its 95% CI."""
+    dg = 3 if m.startswith("df") else 1
+    lo_c, hi_c = ("ci_lo", "ci_hi") if stat == "mean" else ("iqm_lo", "iqm_hi")
+    return d.assign(cell=[(f"{a:.{dg}f} [{lo:.{dg}f}, {h:.{dg}f}]" if np.isfinite(lo) else _pm(a, math.nan, dg))
+                          for a, lo, h in zip(d[stat], d[lo_c], d[hi_c])])
+
+
+def _table_groups(cells: pd.DataFrame, index: str, views: dict | None = None, metric: str = "",
+                  stat: str = "mean") -> list[tuple[str, pd.DataFrame]]:
     """``cells`` (index, method, cell) as markdown-ready tables, rows in the order given (the paper's task order),
     one per method group of :func:`figure_groups` when there are several (a folder of every sweep has 40
-    methods: one table of 40 columns is unreadable), each with the rows its own methods have."""
+    methods: one table of 40 columns is unreadable), each with the rows its own methods have. ``views``
+    (:func:`group_views`): a group's aggregate cells from its view (its references on its own tasks, as in its
+    figures)."""
     order = list(dict.fromkeys(cells[index]))
     groups = figure_groups(cells.method.unique())
     out = []
     for group, members in (groups.items() if len(groups) > 1 else [("", list(cells.method.unique()))]):
         own = [m for m in members if m.split("[")[0] not in _group_refs(group)]
         rows = [i for i in order if ((cells[index] == i) & cells.method.isin(own)).any()]
-        sub = cells[cells.method.isin(members) & cells[index].isin(rows)]
+        src = cells
+        if views is not None and group in views:
+            v = views[group]
+            src = _agg_cells(v[v.metric == metric], metric, stat)
+            members = list(dict.fromkeys(src.method))
+        sub = src[src.method.isin(members) & src[index].isin(rows)]
         if sub.empty:
             continue
         table = sub.pivot(index=index, columns="method", values="cell").reindex(
@@ -1792,7 +1838,7 @@ def _common_root(paths: Sequence[str]) -> str:
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
               missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None,
-              inert=None, not_reported=()) -> str:
+              inert=None, not_reported=(), views=None) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1891,7 +1937,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                      for a, lo, h in zip(d["iqm"], d.iqm_lo, d.iqm_hi)]
         md.append(f"### {m}\n")
         for label, cells in (("Mean over tasks [95% CI]", piv), ("IQM [95% CI]", d.assign(cell=iqm_cells))):
-            for group, cols in _table_groups(cells, "setting"):
+            for group, cols in _table_groups(cells, "setting", views, m, "iqm" if label.startswith("IQM") else "mean"):
                 md.append(f"{label}{f', group `{group}`' if group else ''}:\n")
                 md.append(markdown_table(cols))
                 md.append("\n")
