@@ -555,16 +555,31 @@ def test_damaged_run_files_get_messages_not_tracebacks(tmp_path, caplog, capsys)
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80", "120", "160"]
 
 
-def test_an_unreadable_replay_segment_stops_the_resume_with_a_clear_error(tmp_path):
+def test_an_unreadable_replay_segment_falls_back_to_the_generation_before_or_stops_with_a_clear_error(
+        tmp_path, caplog):
     from metricrl.training import ConfigError
 
-    run = _run(tmp_path, "task=cartpole/balance")
+    ref = _run(tmp_path / "ref", "task=cartpole/balance", "log_every=8")
+    _run(tmp_path / "ref", "task=cartpole/balance", "log_every=8", "steps=120")    # extended without any damage
+    run = _run(tmp_path / "run", "task=cartpole/balance", "log_every=8")
     replay = run / "checkpoint" / "replay"
-    seg_no, version = next(iter(json.loads((replay / "manifest.json").read_text())["segments"]["frames"].items()))
-    seg = replay / f"frames-{int(seg_no):06d}.v{version}.npz"  # one the latest generation uses
-    seg.write_bytes(b"not a zip")
-    with pytest.raises(ConfigError, match=f"replay segment .*{seg.name} cannot be read"):
-        _run(tmp_path, "task=cartpole/balance", "steps=120")
+    now, before = (json.loads((replay / name).read_text())["segments"]["frames"]
+                   for name in ("manifest.json", "manifest.prev.json"))
+    seg_no, version = next((k, v) for k, v in now.items() if before.get(k) != v)   # new in the latest generation
+    (replay / f"frames-{int(seg_no):06d}.v{version}.npz").write_bytes(b"not a zip")
+    with caplog.at_level("WARNING", logger="metricrl"):
+        _run(tmp_path / "run", "task=cartpole/balance", "log_every=8", "steps=120")
+    assert re.search(r"replay segment .* cannot be read .*resuming from state.prev.pt \(step \d+\)", caplog.text)
+    assert _strip(_rows(run / "eval.csv")) == _strip(_rows(ref / "eval.csv"))   # the steps since, done again
+    assert _strip(_rows(run / "train.csv")) == _strip(_rows(ref / "train.csv"))
+
+    # both generations damaged: nothing to fall back to
+    (run / "summary.json").unlink()
+    for seg in replay.glob("*.npz"):
+        seg.write_bytes(b"not a zip")
+    with pytest.raises(ConfigError, match="replay segment .* cannot be read.*the checkpoint before cannot be "
+                                          "resumed either"):
+        _run(tmp_path / "run", "task=cartpole/balance", "log_every=8", "steps=160")
 
 
 def _assert_same_tensors(a, b):

@@ -477,9 +477,22 @@ class Trainer:
         if not ckpt.has_state(self.ckpt_dir):
             return False
         try:
-            state, _ = ckpt.load_state(self.ckpt_dir)
+            state, path = ckpt.load_state(self.ckpt_dir)
         except ckpt.CheckpointError as e:
             raise ConfigError(str(e)) from None
+        return self._resume_from(state, path)
+
+    def _previous_state(self, path: Path) -> dict | None:
+        """``state.prev.pt`` when ``path`` is the newer state and the previous one loads, else None."""
+        prev = self.ckpt_dir / ckpt.PREVIOUS
+        if Path(path).name == ckpt.PREVIOUS or not prev.is_file():
+            return None
+        try:
+            return ckpt.load(prev)
+        except Exception:  # noqa: BLE001 - unreadable too: the error of the newer one is the one to show
+            return None
+
+    def _resume_from(self, state: dict, path: Path) -> bool:
         if "config" in state:  # config.yaml deleted (or replaced) and the command of another seed/setting rerun
             diffs = _run_differences(state["config"], self.config_dict)
             if diffs:
@@ -507,7 +520,18 @@ class Trainer:
 
         try:
             self.buffer.load(self.ckpt_dir / "replay", save_id=state.get("replay_save_id"))
-        except (ReplayCheckpointError, ValueError) as e:  # ValueError: a buffer of another task / obs shape
+        except ReplayCheckpointError as e:
+            prev = self._previous_state(path)
+            if prev is None or prev.get("replay_save_id") == state.get("replay_save_id"):
+                raise ConfigError(str(e)) from None
+            # a corrupt segment of the newest replay generation: the one before (the state before's) may be whole
+            log.warning("%s; resuming from %s (step %d) and its replay generation instead", str(e).split("; ")[0],
+                        ckpt.PREVIOUS, prev["counters"]["step"])
+            try:
+                return self._resume_from(prev, self.ckpt_dir / ckpt.PREVIOUS)
+            except ConfigError as e2:
+                raise ConfigError(f"{e} (the checkpoint before cannot be resumed either: {e2})") from None
+        except ValueError as e:  # a buffer of another task / obs shape
             raise ConfigError(str(e)) from None
         self._rewind_buffer(state["buffer"])
         self.recent_returns = list(state.get("train_episode_returns", []))
