@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -373,3 +374,18 @@ def test_an_encoder_returning_numpy_is_told_to_return_a_tensor():
     a, p, n = _triplets(np.random.default_rng(0), b=3, k=2)
     with pytest.raises(ValueError, match=r"got a numpy.ndarray of shape \(3, 8\) \(return torch.as_tensor"):
         denoising_factor(lambda x: x.numpy(), a, p, n)
+
+
+def test_float_0_255_images_given_to_a_wrapped_encoder_are_warned_about():
+    from metricrl.nets.encoders import make_encoder
+
+    enc = make_encoder((9, 24, 24), 8, "layer_norm")
+    x = np.random.default_rng(0).integers(0, 256, (2, 3, 9, 24, 24), dtype=np.uint8)
+    a, p = x[:, 0].astype(np.float32), x[:, 1:].astype(np.float32)
+    with pytest.warns(RuntimeWarning, match=r"float images with whole values above 1 \(0..255 pixels\?\)"):
+        denoising_factor(lambda t: enc(t), a, p, p[::-1])   # the check cannot see the pixel encoder inside
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        denoising_factor(lambda t: enc(t), a / 255, p / 255, p[::-1] / 255)   # scaled: no warning
+        s = np.random.default_rng(1).standard_normal((4, 2, 8)).astype(np.float32) * 5   # state: not images
+        denoising_factor(lambda t: t, s[:, 0], s[:, 1:], s[:, 1:])

@@ -14,6 +14,7 @@ are each encoded once, as given (an observation given twice is encoded twice).
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
@@ -197,14 +198,25 @@ def _check_pixel_scale(encoder: Any, xs) -> None:
     would be encoded 255x too bright, silently."""
     from metricrl.nets.encoders import PixelEncoder
 
-    if not isinstance(_module_of(encoder), PixelEncoder):
-        return
+    ours = isinstance(_module_of(encoder), PixelEncoder)
     for x in xs:  # the dtype first: uint8 observations (the usual case) are never copied or scanned
         t = isinstance(x, torch.Tensor)
         floating = x.is_floating_point() if t else np.issubdtype(x.dtype, np.floating)
-        if floating and (x.numel() if t else x.size) and float(abs(x).max()) > 1.0:
-            raise ValueError("float pixels above 1 given to a metricrl pixel encoder, which reads floats as already "
-                             "scaled to [0, 1]: pass the uint8 observations (it divides by 255 itself) or x / 255")
+        if not floating or not (x.numel() if t else x.size):
+            continue
+        if ours:
+            if float(abs(x).max()) > 1.0:
+                raise ValueError("float pixels above 1 given to a metricrl pixel encoder, which reads floats as "
+                                 "already scaled to [0, 1]: pass the uint8 observations (it divides by 255 itself) "
+                                 "or x / 255")
+        elif x.ndim >= 4:  # (B, [K,] C, H, W): images, maybe a wrapped pixel encoder this check cannot see into
+            v = (x if t else torch.from_numpy(np.asarray(x))).reshape(-1, *x.shape[-3:])[:64]  # a sample is enough
+            if float(v.abs().max()) > 1.0 and bool((v == v.round()).all()):
+                warnings.warn("the observations are float images with whole values above 1 (0..255 pixels?): a "
+                              "metricrl pixel encoder, also inside a wrapper, reads floats as already scaled to "
+                              "[0, 1]; pass the uint8 observations or x / 255 (ignore this for an encoder of your "
+                              "own that scales them)", RuntimeWarning, stacklevel=3)
+                return
 
 
 def denoising_factor(
