@@ -386,6 +386,6 @@ def test_float_0_255_images_given_to_a_wrapped_encoder_are_warned_about():
         denoising_factor(lambda t: enc(t), a, p, p[::-1])   # the check cannot see the pixel encoder inside
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        denoising_factor(lambda t: enc(t), a / 255, p / 255, p[::-1] / 255)   # scaled: no warning
+        denoising_factor(lambda t: enc(t), a / 255, p / 255, (p / 255)[::-1])   # scaled (a reversed view): none
         s = np.random.default_rng(1).standard_normal((4, 2, 8)).astype(np.float32) * 5   # state: not images
         denoising_factor(lambda t: t, s[:, 0], s[:, 1:], s[:, 1:])

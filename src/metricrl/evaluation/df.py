@@ -210,8 +210,8 @@ def _check_pixel_scale(encoder: Any, xs) -> None:
                                  "already scaled to [0, 1]: pass the uint8 observations (it divides by 255 itself) "
                                  "or x / 255")
         elif x.ndim >= 4:  # (B, [K,] C, H, W): images, maybe a wrapped pixel encoder this check cannot see into
-            v = (x if t else torch.from_numpy(np.asarray(x))).reshape(-1, *x.shape[-3:])[:64]  # a sample is enough
-            if float(v.abs().max()) > 1.0 and bool((v == v.round()).all()):
+            v = x.reshape(-1, *x.shape[-3:])[:64]  # a sample is enough (numpy or torch alike)
+            if float(abs(v).max()) > 1.0 and bool((v == v.round()).all()):
                 warnings.warn("the observations are float images with whole values above 1 (0..255 pixels?): a "
                               "metricrl pixel encoder, also inside a wrapper, reads floats as already scaled to "
                               "[0, 1]; pass the uint8 observations or x / 255 (ignore this for an encoder of your "
