@@ -389,3 +389,14 @@ def test_float_0_255_images_given_to_a_wrapped_encoder_are_warned_about():
         denoising_factor(lambda t: enc(t), a / 255, p / 255, (p / 255)[::-1])   # scaled (a reversed view): none
         s = np.random.default_rng(1).standard_normal((4, 2, 8)).astype(np.float32) * 5   # state: not images
         denoising_factor(lambda t: t, s[:, 0], s[:, 1:], s[:, 1:])
+
+
+def test_an_out_of_memory_error_is_not_turned_into_a_dtype_hint():
+    def oom(x):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: not enough memory: "
+                           "you tried to allocate 123456789 bytes.")
+
+    a = np.zeros((2, 3, 4, 4), np.uint8)
+    k = np.ones((2, 2, 3, 4, 4), np.uint8)
+    with pytest.raises(RuntimeError, match="not enough memory"):
+        denoising_factor(oom, a, k, k)

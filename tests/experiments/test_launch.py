@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -173,6 +174,20 @@ def test_a_trainer_killed_outright_is_reported_killed_with_the_fix_not_running(t
                        f"train_cmd={' '.join(TRAIN_CMD)}"]) == 0
     dry = capsys.readouterr().out
     assert f"[killed  |launch] {runs[2].run_dir}" in dry and "(2 finished; 1 killed)" in dry, dry
+
+
+def test_a_trainer_that_exits_with_an_error_over_a_stale_running_summary_is_not_called_killed():
+    from metricrl.experiments.launch import _outcome
+    import tempfile
+
+    d = Path(tempfile.mkdtemp())
+    (d / "summary.json").write_text(json.dumps({"status": "running", "step": 10}))   # from a run killed before
+
+    class R:
+        run_dir = d
+
+    assert _outcome(R, None, True).status == "killed" and _outcome(R, -9, True).status == "killed"
+    assert _outcome(R, 2, True).status == "running"   # a ConfigError on resume: rerunning would not help
 
 
 def test_dry_run_counts_the_runs_by_state(tmp_path, capsys):

@@ -1239,3 +1239,15 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     row = next(ln for ln in main_agg.splitlines() if ln.startswith("| state/gaussian"))
     assert f"{np.mean([100 * i + 1.5 for i in range(5)]):.1f} [" in row   # the 7 methods' table: all 5 tasks
     assert "Mean over tasks [95% CI], group `isolated`:" in agg_md
+
+
+def test_a_metric_only_one_non_main_group_has_still_gets_its_tables(tmp_path):
+    # df_id only for the -ln methods (one group, "ln"): report.md's df_id section must still have its tables
+    for seed in (1, 2):
+        make_run(tmp_path / "runs" / f"sac_{seed}", agent="sac", seed=seed, distraction="none",
+                 evals=[(2_000_000, 100.0, "")])
+        for agent in ("sac-ln", "dbc-ln"):
+            make_run(tmp_path / "runs" / f"{agent}_{seed}", agent=agent, seed=seed, evals=[(2_000_000, 50.0, 0.4)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=100, poi_reps=20, figures=False)
+    section = (tmp_path / "rep" / "report.md").read_text().split("### df_id\n", 1)[1].split("###", 1)[0]
+    assert "| state/gaussian std=1 dim=32 |" in section and "dbc-ln" in section, section

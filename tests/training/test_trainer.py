@@ -567,9 +567,21 @@ def test_an_unreadable_replay_segment_falls_back_to_the_generation_before_or_sto
                    for name in ("manifest.json", "manifest.prev.json"))
     seg_no, version = next((k, v) for k, v in now.items() if before.get(k) != v)   # new in the latest generation
     (replay / f"frames-{int(seg_no):06d}.v{version}.npz").write_bytes(b"not a zip")
-    with caplog.at_level("WARNING", logger="metricrl"):
-        _run(tmp_path / "run", "task=cartpole/balance", "log_every=8", "steps=120")
+    class Killed(Exception):
+        pass
+
+    def killed(self):   # the first checkpoint after the fallback never happens (SIGKILL, OOM)
+        raise Killed
+
+    with caplog.at_level("WARNING", logger="metricrl"), pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Trainer, "save_checkpoint", killed)
+        with pytest.raises(Killed):
+            _run(tmp_path / "run", "task=cartpole/balance", "log_every=8", "steps=120")
     assert re.search(r"replay segment .* cannot be read .*resuming from state.prev.pt \(step \d+\)", caplog.text)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="metricrl"):   # resumes the state it fell back to, on its replay
+        _run(tmp_path / "run", "task=cartpole/balance", "log_every=8", "steps=120")
+    assert "ahead of the trainer state" not in caplog.text and "deleted since" not in caplog.text, caplog.text
     assert _strip(_rows(run / "eval.csv")) == _strip(_rows(ref / "eval.csv"))   # the steps since, done again
     assert _strip(_rows(run / "train.csv")) == _strip(_rows(ref / "train.csv"))
 
@@ -1100,14 +1112,23 @@ def test_a_checkpoint_is_refused_by_another_configuration_even_without_its_confi
     run = _run(tmp_path, *args)
     (run / "config.yaml").unlink()          # what the corrupt-config.yaml message says to do
     (run / "summary.json").unlink()
+    resolved = (run / "resolved.yaml").read_text()
     with pytest.raises(ConfigError, match=r"trained with another configuration \(seed: 1 -> 2\).*config.yaml was "
                                           r"missing.*original command"):
         _run(tmp_path, *args, "seed=2")
     assert not (run / "config.yaml").exists()   # so the original command is not refused by the wrong one
+    assert (run / "resolved.yaml").read_text() == resolved   # refused before the set-up rewrote it
     with pytest.raises(ConfigError, match=r"noise_std: 1.0 -> 8.0"):
         _run(tmp_path, *args, "noise_std=8")
     with pytest.raises(ConfigError, match=r"another configuration \(agent: 'sac' -> 'deepmdp'\)"):
         _run(tmp_path, *args, "agent=deepmdp")
+    state_pt = run / "checkpoint" / "state.pt"
+    old = torch.load(state_pt, weights_only=False)
+    torch.save({k: v for k, v in old.items() if k != "config"}, state_pt)   # a checkpoint of an older version
+    with pytest.raises(ConfigError, match="does not fit this command's agent"):
+        _run(tmp_path, *args, "agent=deepmdp")
+    assert not (run / "config.yaml").exists()
+    torch.save(old, state_pt)
     _run(tmp_path, *args, "steps=80")       # the original command (a longer budget is a runtime key) resumes
     s = json.loads((run / "summary.json").read_text())
     assert s["status"] == "finished" and s["step"] == 80

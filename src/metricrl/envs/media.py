@@ -295,12 +295,14 @@ def _declared_frames(container, stream) -> int:
     mp4 / mov: the lower of the frame count and duration x average rate, since an edit list (a clip cut
     without re-encoding) keeps pre-roll samples in the count that the decoder drops. webm / mkv store no
     count: the segment's duration (written in the header when muxing ends, so kept by a cut-off download)
-    x average rate; 0 for a stream recorded without one. (Not for avi, whose duration of a truncated file is
+    x average rate, for a file with the video stream only (an audio track can outlast the video); else 0. (Not for avi, whose duration of a truncated file is
     estimated from its size.)
     """
     frames = int(stream.frames or 0)
     names = container.format.name.split(",")
     if frames <= 0 and "matroska" in names:
+        if len(container.streams) > 1:  # the segment's duration covers an audio track that may run longer
+            return 0
         try:
             return max(0, int(round(container.duration / 1e6 * float(stream.average_rate))))
         except (TypeError, ValueError, ZeroDivisionError):   # no duration or rate

@@ -131,7 +131,14 @@ def _as_tensor(x: Any, dtype: torch.dtype = torch.float32) -> torch.Tensor:
 
 # words of torch's dtype-mismatch errors: linear ("mat1 and mat2 must have the same dtype", "Byte"), conv
 # ("Input type (unsigned char) and bias type (float) should be the same"), others ("expected scalar type")
-_DTYPE_ERROR_WORDS = ("dtype", "byte", "unsigned char", "scalar type", "double", "input type")
+_DTYPE_ERROR_WORDS = ("dtype", "unsigned char", "scalar type", "input type")
+
+
+def _dtype_error(e: Exception) -> bool:
+    """Whether torch's error is a dtype mismatch (not, e.g., "you tried to allocate N bytes")."""
+    text = str(e)
+    return "alloc" not in text.lower() and ("Byte" in text or "Double" in text
+                                            or any(w in text.lower() for w in _DTYPE_ERROR_WORDS))
 
 
 def auto_batch_size(obs_shape, max_bytes: int = 32 << 20, max_batch: int = 2048) -> int:
@@ -169,7 +176,7 @@ def encode(
             f = encoder(xb.to(dev, non_blocking=pin))
         except RuntimeError as e:  # a float nn.Module on uint8 pixels, a wrapped float64 model on float32
             first = str(e).splitlines()[0] if str(e) else type(e).__name__
-            if not any(w in str(e).lower() for w in _DTYPE_ERROR_WORDS):
+            if not _dtype_error(e):
                 raise
             if xb.is_floating_point():
                 raise ValueError(f"the encoder failed on {xb.dtype} observations ({first}): float observations are "

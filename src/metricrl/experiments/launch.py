@@ -216,7 +216,7 @@ def _outcome(run: Run, rc: int | str | None, resumed: bool) -> Outcome:
     held = state != "finished" and is_busy(run.run_dir)
     # our trainer has exited: a lock still held is another's, whose lock refused ours (both looked at once)
     busy = rc is not None and held
-    if state == "running" and not held:
+    if state == "running" and not held and (rc is None or (isinstance(rc, int) and rc < 0)):
         # its summary still says running and no trainer holds the run: it died with no last word (SIGKILL, out of
         # memory, a lost Ray node or worker)
         state = "killed"

@@ -1801,7 +1801,8 @@ def _table_groups(cells: pd.DataFrame, index: str, views: dict | None = None, me
     order = list(dict.fromkeys(cells[index]))
     groups = figure_groups(cells.method.unique())
     out = []
-    for group, members in (groups.items() if len(groups) > 1 else [("", list(cells.method.unique()))]):
+    for group, members in groups.items():
+        label = group if len(groups) > 1 else ""   # one group: one table, no group label
         own = [m for m in members if m.split("[")[0] not in _group_refs(group)]
         rows = [i for i in order if ((cells[index] == i) & cells.method.isin(own)).any()]
         src = cells
@@ -1814,7 +1815,7 @@ def _table_groups(cells: pd.DataFrame, index: str, views: dict | None = None, me
             continue
         table = sub.pivot(index=index, columns="method", values="cell").reindex(
             index=rows, columns=_order_methods(sub.method.unique())).fillna("").reset_index()
-        out.append((group, table))
+        out.append((label, table))
     return out
 
 

@@ -480,7 +480,27 @@ class Trainer:
             state, path = ckpt.load_state(self.ckpt_dir)
         except ckpt.CheckpointError as e:
             raise ConfigError(str(e)) from None
-        return self._resume_from(state, path)
+        try:
+            return self._resume_from(state, path)
+        except ConfigError:
+            if self._new_config:  # ours, written just now: the run's original command must find no other
+                (self.run_dir / "config.yaml").unlink(missing_ok=True)
+            raise
+
+    def _check_checkpoint_config(self) -> None:
+        """config.yaml was missing but a checkpoint is there: the checkpoint's config must be this command's, checked
+        before the set-up writes resolved.yaml (a refused command must leave the run's files as they were)."""
+        try:
+            state, _ = ckpt.load_state(self.ckpt_dir)
+        except ckpt.CheckpointError:
+            return  # the resume says why
+        diffs = _run_differences(state["config"], self.config_dict) if "config" in state else []
+        if diffs:
+            (self.run_dir / "config.yaml").unlink(missing_ok=True)
+            raise ConfigError(
+                f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
+                "than this command's; config.yaml was missing. Rerun the run's original command (the values on the "
+                "left), or pass a new out=<dir>")
 
     def _previous_state(self, path: Path) -> dict | None:
         """``state.prev.pt`` when ``path`` is the newer state and the previous one loads, else None."""
@@ -496,8 +516,6 @@ class Trainer:
         if "config" in state:  # config.yaml deleted (or replaced) and the command of another seed/setting rerun
             diffs = _run_differences(state["config"], self.config_dict)
             if diffs:
-                if self._new_config:  # ours, written just now: the run's original command must find no other
-                    (self.run_dir / "config.yaml").unlink(missing_ok=True)
                 raise ConfigError(
                     f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
                     f"than this command's; config.yaml {'was missing' if self._new_config else 'was edited'}. Rerun "
@@ -528,9 +546,15 @@ class Trainer:
             log.warning("%s; resuming from %s (step %d) and its replay generation instead", str(e).split("; ")[0],
                         ckpt.PREVIOUS, prev["counters"]["step"])
             try:
-                return self._resume_from(prev, self.ckpt_dir / ckpt.PREVIOUS)
+                ok = self._resume_from(prev, self.ckpt_dir / ckpt.PREVIOUS)
             except ConfigError as e2:
                 raise ConfigError(f"{e} (the checkpoint before cannot be resumed either: {e2})") from None
+            # the newer state went with the replay generation the load just dropped: the state resumed becomes the
+            # current one, or a kill before the next checkpoint would resume that state on this replay
+            os.replace(self.ckpt_dir / ckpt.PREVIOUS, self.ckpt_dir / ckpt.STATE)
+            if Path(path).name != ckpt.STATE:
+                Path(path).unlink(missing_ok=True)
+            return ok
         except ValueError as e:  # a buffer of another task / obs shape
             raise ConfigError(str(e)) from None
         self._rewind_buffer(state["buffer"])
@@ -754,11 +778,9 @@ class Trainer:
             except OSError as e:  # a file system without flock (some NFS mounts): train, unguarded
                 log.warning("cannot lock %s (%s): nothing stops a second trainer on this run folder",
                             self.run_dir, e)
-            try:
-                lock.seek(0)
-                lock.truncate()
-                lock.write(str(os.getpid()))
-                lock.flush()
+            try:  # unbuffered: a failed write must not fail again when the file closes
+                os.ftruncate(lock.fileno(), 0)
+                os.pwrite(lock.fileno(), str(os.getpid()).encode(), 0)
             except OSError as e:  # the disk is full before anything ran
                 raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {_write_fix(e)}") from None
             return self._run()
@@ -773,6 +795,8 @@ class Trainer:
             if not cfg.keep_replay or ckpt.replay_dropped(self.ckpt_dir) is not None:  # or finish a cut-short drop
                 self._drop_replay(finished)
             return self.run_dir
+        if self._new_config and ckpt.has_state(self.ckpt_dir):
+            self._check_checkpoint_config()
         try:
             self._build()
         except (ValueError, FileNotFoundError) as e:  # bad media folder, impossible spec, ...: say what
