@@ -1154,6 +1154,13 @@ def test_an_unwritable_run_folder_is_a_one_line_error_and_a_finished_one_has_not
     monkeypatch.setattr(T, "open", refuse, raising=False)   # a read-only mount of the run folder
     assert _run(tmp_path / "fin", *args) == run                 # finished: nothing to write, nothing to do
     assert (run / "config.yaml").stat().st_mtime_ns == before  # an unchanged config.yaml is not rewritten
+
+    def read_only(d, path):
+        raise OSError(errno_.EROFS, "Read-only file system", str(path))
+
+    with pytest.MonkeyPatch.context() as mp:   # a runtime key differs (out= by another path, threads=): the same
+        mp.setattr(T, "save_yaml", read_only)
+        assert _run(tmp_path / "fin", *args, "threads=2") == run
     (run / "summary.json").unlink()
     with pytest.raises(ConfigError, match=r"cannot write in .*Read-only file system.*not writable here: pass an "
                                           r"out=<dir> you can write to"):

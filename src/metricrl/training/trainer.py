@@ -280,7 +280,9 @@ class Trainer:
             except OSError as e:
                 with contextlib.suppress(OSError):
                     cfg_path.with_suffix(".tmp").unlink(missing_ok=True)
-                raise ConfigError(f"cannot write {cfg_path} ({e.strerror or e}); {_write_fix(e)}") from None
+                # only runtime keys differ (out= by another path, threads=): a finished run has nothing to write
+                if self._new_config or self._finished_step() is None:
+                    raise ConfigError(f"cannot write {cfg_path} ({e.strerror or e}); {_write_fix(e)}") from None
         self._signal = None
 
     def _check_media_folders(self) -> None:
