@@ -186,27 +186,6 @@ def test_a_float_tiff_pillow_cannot_open_loads_through_imread(tmp_path):
 
 
 def test_a_whole_webm_whose_audio_outlasts_its_video_is_not_called_truncated(tmp_path):
-    import av
-
-    path = tmp_path / "av.webm"
-    rng = np.random.default_rng(0)
-    with av.open(str(path), "w") as c:   # 4 s of video at 10 fps, 4.5 s of audio: the segment lasts 4.5 s
-        v = c.add_stream("libvpx", rate=10)
-        v.width = v.height = 32
-        v.pix_fmt = "yuv420p"
-        a = c.add_stream("libopus", rate=48000)
-        for _ in range(40):
-            img = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
-            for pk in v.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                c.mux(pk)
-        for pk in v.encode():
-            c.mux(pk)
-        samples = np.zeros((1, 960), np.float32)
-        for i in range(int(4.5 * 48000 / 960)):
-            fr = av.AudioFrame.from_ndarray(samples, format="flt", layout="mono")
-            fr.sample_rate, fr.pts = 48000, i * 960
-            for pk in a.encode(fr):
-                c.mux(pk)
-        for pk in a.encode():
-            c.mux(pk)
+    path = tmp_path / "av.webm"   # 4 s of video at 10 fps, 4.5 s of audio: the segment lasts 4.5 s
+    write_clip(path, n=40, codec="libvpx", audio_s=4.5)
     assert len(media.decode_clip(str(path), 84, False)) == 40

@@ -89,7 +89,7 @@ def run_status(runs: Sequence[Run]) -> list[tuple[Run, str, bool]]:
     for r in runs:
         state = run_state(r.run_dir)
         busy = state != "finished" and is_busy(r.run_dir)
-        out.append((r, "killed" if state == "running" and not busy else state, busy))
+        out.append((r, _unless_killed(state, busy), busy))
     return out
 
 
@@ -216,11 +216,14 @@ def _outcome(run: Run, rc: int | str | None, resumed: bool) -> Outcome:
     held = state != "finished" and is_busy(run.run_dir)
     # our trainer has exited: a lock still held is another's, whose lock refused ours (both looked at once)
     busy = rc is not None and held
-    if state == "running" and not held and (rc is None or (isinstance(rc, int) and rc < 0)):
-        # its summary still says running and no trainer holds the run: it died with no last word (SIGKILL, out of
-        # memory, a lost Ray node or worker)
-        state = "killed"
-    return Outcome(str(run.run_dir), rc, state, resumed, "busy" if busy else "")
+    return Outcome(str(run.run_dir), rc, _unless_killed(state, held, rc), resumed, "busy" if busy else "")
+
+
+def _unless_killed(state: str, held: bool, rc: int | None = None) -> str:
+    """``killed`` for a summary that still says running while no trainer holds the run and no trainer exited with
+    an error code (it died with no last word: SIGKILL, out of memory, a lost Ray node or worker), else ``state``."""
+    died = rc is None or (isinstance(rc, int) and rc < 0)
+    return "killed" if state == "running" and not held and died else state
 
 
 # ----------------------------------------------------------------------------- local

@@ -1595,6 +1595,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
 
     # figures (a group's reference methods re-aggregated over the group's own tasks)
     agg_fn = lambda recs, ms: aggregate_table(recs, ms, agg_ci, reps)  # noqa: E731
+    views = group_views(agg, used, present, agg_fn) if not agg.empty else None  # figures and tables share them
     figs: list[Path] = []
     fig_error = ""
     if figures and records:
@@ -1602,14 +1603,13 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
             print("writing figures ...", file=sys.stderr, flush=True)
         try:
             figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress,
-                            agg_fn=agg_fn, gaps=gaps)
+                            agg_fn=agg_fn, gaps=gaps, views=views)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
             warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             fig_error = f"{type(e).__name__}: {e}"
         files += figs
 
-    # markdown: a method group's tables show what its figures show
-    views = group_views(agg, used, present, agg_fn) if not agg.empty else None
+    # markdown: a method group's tables show what its figures show (views)
     write("report.md", _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out,
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
                                  (methods, left_out) if methods else None,
@@ -1680,9 +1680,10 @@ def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.
 
 
 def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False,
-             agg_fn=None, gaps=()) -> list[Path]:
+             agg_fn=None, gaps=(), views=None) -> list[Path]:
     """``agg_fn(records, metrics)``: the aggregation of ``agg`` (its CI method and resamples), for the reference
-    methods of a group on the group's own tasks; ``gaps``: the gap records of ``agg_gap``."""
+    methods of a group on the group's own tasks; ``gaps``: the gap records of ``agg_gap``; ``views``:
+    :func:`group_views` of ``agg`` (computed here when not given)."""
     figs: list[Path] = []
     params = {r.setting: r.params for r in used}
     fams: dict[str, list[str]] = {}
@@ -1692,6 +1693,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
                         []).append(s)
     groups, own, own_tasks = _group_layout(used)
     methods = list(dict.fromkeys(r.method for r in used))
+    if views is None:
+        views = group_views(agg, used, metrics, agg_fn)
     # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
     # ID - OOD reward gap over training (Fig. gengap_*)
     curves: dict[tuple, list[pd.DataFrame]] = {}
@@ -1711,8 +1714,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
         for fam, settings in fams.items():
             bar.update(1)
             members = with_pixel_ref(group, members_, fam.split("-")[0], methods)
-            g_agg = _refs_on_own_tasks(group, members, own[group], agg, used, metrics, agg_fn,
-                                       own_tasks.get(group, {}))
+            g_agg = views[group]
             # a setting where only the group's reference ran (sac-ln of another sweep) is not this group's figure
             settings = [s for s in settings if ((g_agg.setting == s) & g_agg.method.isin(own[group])).any()]
             if not settings:

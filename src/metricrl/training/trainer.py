@@ -264,6 +264,7 @@ class Trainer:
                               f"({e.strerror or e}); pass an out=<dir> you can write to") from None
         cfg_path = self.run_dir / "config.yaml"
         self._new_config = not cfg_path.exists()  # removed again if the start-up fails (see _run)
+        self._loaded: tuple[dict, Path] | None = None  # the checkpoint state, once loaded before the set-up
         if cfg_path.exists():
             diffs = _run_differences(load_run_config(cfg_path), self.config_dict)
             if diffs:
@@ -478,10 +479,8 @@ class Trainer:
     def _try_resume(self) -> bool:
         if not ckpt.has_state(self.ckpt_dir):
             return False
-        try:
-            state, path = ckpt.load_state(self.ckpt_dir)
-        except ckpt.CheckpointError as e:
-            raise ConfigError(str(e)) from None
+        state, path = self._loaded or self._load_state()
+        self._loaded = None  # its tensors are not kept once resumed
         try:
             return self._resume_from(state, path)
         except ConfigError:
@@ -489,20 +488,35 @@ class Trainer:
                 (self.run_dir / "config.yaml").unlink(missing_ok=True)
             raise
 
+    def _load_state(self) -> tuple[dict, Path]:
+        try:
+            return ckpt.load_state(self.ckpt_dir)
+        except ckpt.CheckpointError as e:
+            raise ConfigError(str(e)) from None
+
     def _check_checkpoint_config(self) -> None:
         """config.yaml was missing but a checkpoint is there: the checkpoint's config must be this command's, checked
-        before the set-up writes resolved.yaml (a refused command must leave the run's files as they were)."""
+        before the set-up writes resolved.yaml (a refused command must leave the run's files as they were). The
+        state loaded here is the one the resume then uses."""
         try:
-            state, _ = ckpt.load_state(self.ckpt_dir)
-        except ckpt.CheckpointError:
+            self._loaded = self._load_state()
+        except ConfigError:
             return  # the resume says why
+        try:
+            self._refuse_other_config(self._loaded[0])
+        except ConfigError:
+            (self.run_dir / "config.yaml").unlink(missing_ok=True)
+            raise
+
+    def _refuse_other_config(self, state: dict) -> None:
+        """A checkpoint trained with another configuration than this command's (config.yaml deleted, or edited, and
+        another seed or setting rerun) is refused, naming the differences."""
         diffs = _run_differences(state["config"], self.config_dict) if "config" in state else []
         if diffs:
-            (self.run_dir / "config.yaml").unlink(missing_ok=True)
             raise ConfigError(
                 f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
-                "than this command's; config.yaml was missing. Rerun the run's original command (the values on the "
-                "left), or pass a new out=<dir>")
+                f"than this command's; config.yaml {'was missing' if self._new_config else 'was edited'}. Rerun "
+                "the run's original command (the values on the left), or pass a new out=<dir>")
 
     def _previous_state(self, path: Path) -> dict | None:
         """``state.prev.pt`` when ``path`` is the newer state and the previous one loads, else None."""
@@ -515,13 +529,7 @@ class Trainer:
             return None
 
     def _resume_from(self, state: dict, path: Path) -> bool:
-        if "config" in state:  # config.yaml deleted (or replaced) and the command of another seed/setting rerun
-            diffs = _run_differences(state["config"], self.config_dict)
-            if diffs:
-                raise ConfigError(
-                    f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
-                    f"than this command's; config.yaml {'was missing' if self._new_config else 'was edited'}. Rerun "
-                    "the run's original command (the values on the left), or pass a new out=<dir>")
+        self._refuse_other_config(state)
         self.counters = Counters(**state["counters"])
         try:
             self.agent.load_checkpoint_state(state["agent"])
