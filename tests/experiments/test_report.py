@@ -1239,6 +1239,40 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     row = next(ln for ln in main_agg.splitlines() if ln.startswith("| state/gaussian"))
     assert f"{np.mean([100 * i + 1.5 for i in range(5)]):.1f} [" in row   # the 7 methods' table: all 5 tasks
     assert "Mean over tasks [95% CI], group `isolated`:" in agg_md
+    # the reference narrowed to the group's own tasks says so in report.md too (it was in the figure's data only)
+    assert ("simsr on `state/gaussian std=1 dim=32`, group `simsr-variants`: tasks of the simsr-variants group's "
+            "own methods only (3)") in agg_md
+    # the gap table is one per group, as its figures: sac beside the isolated agent on that agent's task only
+    gap_md = md.split("## ID - OOD reward gap", 1)[1].split("\n## ", 1)[0]
+    main_gap, iso_gap = ([ln.split("|")[1:5] for ln in part.splitlines() if ln.startswith("| pixels")]
+                         for part in gap_md.split("Group `isolated`:", 1))
+    assert [[c.strip() for c in r] for r in main_gap] == [["pixels/video", "sac", "2", "60.0"]]
+    assert [[c.strip() for c in r] for r in iso_gap] == [["pixels/video", "sac", "1", "30.0"],
+                                                         ["pixels/video", "isolated-simsr", "1", "20.0"]]
+    # per task on pixels: the isolated rows' table has their acting agent, plain sac, beside them
+    block = md.split("### return_id, pixels/video\n", 1)[1].split("###", 1)[0]
+    assert "| task | sac | isolated-simsr |" in block.split("Group `isolated`:", 1)[1]
+
+
+def test_report_md_has_no_ln_table_of_sac_ln_alone_beside_isolated_runs(tmp_path):
+    # sac-ln is the isolated rows' acting agent; on a task where no other -ln method ran, the "ln" group's
+    # per-task table has no row of sac-ln alone (its figures had none already)
+    for seed in (1, 2):
+        for task in ("cartpole/balance", "walker/walk"):
+            make_run(tmp_path / "runs" / f"sacln_{task[:4]}_{seed}", task=task, agent="sac-ln", seed=seed,
+                     evals=[(2_000_000, 100.0, 0.2)])
+            make_run(tmp_path / "runs" / f"iso_{task[:4]}_{seed}", task=task, agent="isolated-dbc", seed=seed,
+                     evals=[(2_000_000, 100.0, 0.3)])
+        make_run(tmp_path / "runs" / f"dbcln_{seed}", task="cartpole/balance", agent="dbc-ln", seed=seed,
+                 evals=[(2_000_000, 70.0, 0.4)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    block = md.split("### return_id, state/gaussian std=1 dim=32\n", 1)[1].split("###", 1)[0]
+    ln_rows = [r for r in block.split("Group `ln`:", 1)[1].split("Group `isolated`:", 1)[0].splitlines()
+               if r.startswith("| ") and "---" not in r]
+    assert ln_rows == ["| task | sac-ln | dbc-ln |", "| cartpole/balance | 100.0 ± 0.0 | 70.0 ± 0.0 |"], ln_rows
+    iso_rows = [r for r in block.split("Group `isolated`:", 1)[1].splitlines() if r.startswith("| ") and "---" not in r]
+    assert len(iso_rows) == 3 and iso_rows[2].startswith("| walker/walk | 100.0")
 
 
 def test_a_metric_only_one_non_main_group_has_still_gets_its_tables(tmp_path):

@@ -1596,6 +1596,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     # figures (a group's reference methods re-aggregated over the group's own tasks)
     agg_fn = lambda recs, ms: aggregate_table(recs, ms, agg_ci, reps)  # noqa: E731
     views = group_views(agg, used, present, agg_fn) if not agg.empty else None  # figures and tables share them
+    gap_view = gap_views(agg_gap, gaps, used, agg_fn)
     figs: list[Path] = []
     fig_error = ""
     if figures and records:
@@ -1603,7 +1604,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
             print("writing figures ...", file=sys.stderr, flush=True)
         try:
             figs = _figures(agg, agg_gap, ln, curves_src, used, present, out / "figures", poi, progress,
-                            agg_fn=agg_fn, gaps=gaps, views=views)
+                            agg_fn=agg_fn, gaps=gaps, views=views, gap_view=gap_view)
         except Exception as e:  # noqa: BLE001 - a figure bug must not lose the tables and report.md
             warnings.warn(f"figures failed: {type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             fig_error = f"{type(e).__name__}: {e}"
@@ -1614,18 +1615,41 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
                                  (methods, left_out) if methods else None,
                                  {a: f for a, f in inert.items() if any(r.agent == a for r in records)},
-                                 not_reported, views))
+                                 not_reported, views, gap_view))
     return Report(records, per_task, agg, files, bad, not_reported if (requested or not present) else [])
+
+
+def _own_methods(groups: dict[str, list[str]]) -> dict[str, list[str]]:
+    """Each group's methods less the references :func:`figure_groups` added to it."""
+    own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
+    if "ln" in own and any(g.startswith("isolated") for g in groups):
+        # sac-ln as the isolated rows' acting agent: no "ln" figure or table of sac-ln alone besides
+        own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
+    return own
+
+
+def gap_views(agg_gap: pd.DataFrame, gaps, used, agg_fn) -> dict[str, pd.DataFrame]:
+    """Per method group with a method of its own in ``agg_gap``: the ID - OOD gap rows its figure and table
+    show (its references on its own tasks, as :func:`group_views`)."""
+    if agg_gap is None or agg_gap.empty:
+        return {}
+    groups, own, own_tasks = _group_layout(used)
+    methods = list(dict.fromkeys(r.method for r in used))
+    out = {}
+    for group, members_ in groups.items():
+        members = with_pixel_ref(group, members_, "pixels", methods)
+        g_gap = _refs_on_own_tasks(group, members, own[group], agg_gap, gaps, ["gap_id_ood"], agg_fn,
+                                   own_tasks.get(group, {}))
+        if g_gap.method.isin(own[group]).any():
+            out[group] = g_gap[g_gap.setting.isin(g_gap.setting[g_gap.method.isin(own[group])])]
+    return out
 
 
 def _group_layout(used) -> tuple[dict[str, list[str]], dict[str, list[str]], dict[str, dict[str, set]]]:
     """(groups: :func:`figure_groups`, own: each group's methods less its references, own_tasks: group ->
     setting -> the tasks its own methods ran)."""
     groups = figure_groups(r.method for r in used)
-    own = {g: [m for m in ms if m.split("[")[0] not in _group_refs(g)] for g, ms in groups.items()}
-    if "ln" in own and any(g.startswith("isolated") for g in groups):
-        # sac-ln as the isolated rows' acting agent: no "ln" figure of sac-ln alone besides
-        own["ln"] = [m for m in own["ln"] if m.split("[")[0] != "sac-ln"]
+    own = _own_methods(groups)
     own_tasks: dict[str, dict[str, set]] = {}
     for g, ms in own.items():
         mine = set(ms)
@@ -1680,10 +1704,11 @@ def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.
 
 
 def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, progress: bool = False,
-             agg_fn=None, gaps=(), views=None) -> list[Path]:
+             agg_fn=None, gaps=(), views=None, gap_view=None) -> list[Path]:
     """``agg_fn(records, metrics)``: the aggregation of ``agg`` (its CI method and resamples), for the reference
-    methods of a group on the group's own tasks; ``gaps``: the gap records of ``agg_gap``; ``views``:
-    :func:`group_views` of ``agg`` (computed here when not given)."""
+    methods of a group on the group's own tasks; ``gaps``: the gap records of ``agg_gap``; ``views`` /
+    ``gap_view``: :func:`group_views` of ``agg`` / :func:`gap_views` of ``agg_gap`` (computed here when not
+    given)."""
     figs: list[Path] = []
     params = {r.setting: r.params for r in used}
     fams: dict[str, list[str]] = {}
@@ -1695,6 +1720,8 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
     methods = list(dict.fromkeys(r.method for r in used))
     if views is None:
         views = group_views(agg, used, metrics, agg_fn)
+    if gap_view is None:
+        gap_view = gap_views(agg_gap, gaps, used, agg_fn)
     # per-task learning curves, one figure per setting and method group; with ID and OOD returns also the
     # ID - OOD reward gap over training (Fig. gengap_*)
     curves: dict[tuple, list[pd.DataFrame]] = {}
@@ -1764,17 +1791,10 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
                 p = fdir / f"curves_{_slug(s)}{f'_{group}' if group else ''}_{m}.png"
                 if fig_curves(sub, s, m, p, group):
                     figs.append(p)
-    if agg_gap is not None and not agg_gap.empty:   # one per method group, as every other figure
-        for group, members_ in groups.items():
-            members = with_pixel_ref(group, members_, "pixels", methods)
-            g_gap = _refs_on_own_tasks(group, members, own[group], agg_gap, gaps, ["gap_id_ood"], agg_fn,
-                                       own_tasks.get(group, {}))
-            if not g_gap.method.isin(own[group]).any():
-                continue
-            p = fdir / f"gap_id_ood{f'_{group}' if group else ''}.png"
-            fig_gap(g_gap[g_gap.setting.isin(g_gap.setting[g_gap.method.isin(own[group])])], p,
-                    f" ({group})" if group else "")
-            figs.append(p)
+    for group, g_gap in gap_view.items():   # one per method group, as every other figure
+        p = fdir / f"gap_id_ood{f'_{group}' if group else ''}.png"
+        fig_gap(g_gap, p, f" ({group})" if group else "")
+        figs.append(p)
     if ln is not None and not ln.empty:
         for s in dict.fromkeys(ln.setting):
             p = fdir / f"ln_heatmap_{_slug(s)}.png"
@@ -1794,18 +1814,21 @@ def _agg_cells(d: pd.DataFrame, m: str, stat: str) -> pd.DataFrame:
 
 
 def _table_groups(cells: pd.DataFrame, index: str, views: dict | None = None, metric: str = "",
-                  stat: str = "mean") -> list[tuple[str, pd.DataFrame]]:
+                  stat: str = "mean", obs: str = "state") -> list[tuple[str, pd.DataFrame]]:
     """``cells`` (index, method, cell) as markdown-ready tables, rows in the order given (the paper's task order),
     one per method group of :func:`figure_groups` when there are several (a folder of every sweep has 40
     methods: one table of 40 columns is unreadable), each with the rows its own methods have. ``views``
     (:func:`group_views`): a group's aggregate cells from its view (its references on its own tasks, as in its
-    figures)."""
+    figures); without them, ``obs`` (the setting's) adds plain sac to the isolated rows on pixels."""
     order = list(dict.fromkeys(cells[index]))
-    groups = figure_groups(cells.method.unique())
+    methods = list(cells.method.unique())
+    groups = figure_groups(methods)
+    owns = _own_methods(groups)
     out = []
     for group, members in groups.items():
         label = group if len(groups) > 1 else ""   # one group: one table, no group label
-        own = [m for m in members if m.split("[")[0] not in _group_refs(group)]
+        own = owns[group]
+        members = with_pixel_ref(group, members, obs, methods)
         rows = [i for i in order if ((cells[index] == i) & cells.method.isin(own)).any()]
         src = cells
         if views is not None and group in views:
@@ -1841,7 +1864,7 @@ def _common_root(paths: Sequence[str]) -> str:
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
               missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None,
-              inert=None, not_reported=(), views=None) -> str:
+              inert=None, not_reported=(), views=None, gap_view=None) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1944,11 +1967,15 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                 md.append(f"{label}{f', group `{group}`' if group else ''}:\n")
                 md.append(markdown_table(cols))
                 md.append("\n")
-        notes = d[d["flags"].fillna("").astype(str) != ""]
-        if not notes.empty:
-            md.append("\nNotes: " + "; ".join(f"{meth} on `{st}`: {fl}" for meth, st, fl in
-                                              zip(notes.method, notes.setting, notes["flags"]))
-                      + ".\n")
+        # a group's reference re-aggregated on the group's own tasks carries its own flags (in the view only)
+        flagged_rows = [(f"{meth} on `{st}`", fl) for meth, st, fl in zip(d.method, d.setting, d["flags"])]
+        for group, v in (views or {}).items():
+            v = v[v.metric == m]
+            flagged_rows += [(f"{meth} on `{st}`, group `{group}`", fl) for meth, st, fl
+                             in zip(v.method, v.setting, v["flags"]) if "own methods only" in str(fl)]
+        notes = [f"{who}: {fl}" for who, fl in dict.fromkeys(flagged_rows) if isinstance(fl, str) and fl]
+        if notes:
+            md.append("\nNotes: " + "; ".join(notes) + ".\n")
         md.append("\n")
         figlinks("bars_", m)
         figlinks("intervals_", m)
@@ -1976,11 +2003,20 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             figlinks("poi_", m)
     if agg_gap is not None and not agg_gap.empty:
         md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
-        md.append(markdown_table(agg_gap[["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi"]]))
+        cols = ["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi", "flags"]
+        for group, g_gap in (gap_view or {"": agg_gap}).items():
+            if group:
+                md.append(f"Group `{group}`:\n")
+            g_gap = g_gap.assign(flags=g_gap["flags"].fillna(""))
+            rows = sorted(range(len(g_gap)), key=lambda i: _order_methods(g_gap.method).index(g_gap.method.iat[i]))
+            md.append(markdown_table(g_gap.iloc[rows][cols]))
+            md.append("\n")
         figlinks("gap_")
         figlinks("curves_", "gap_id_ood")
     if ln is not None and not ln.empty:
         md.append("## LayerNorm table (tab:5.2ln): R, R' and the paper's\n")
+        md.append("The paper does not say which IID-Gaussian setting its table is of: its numbers stand beside "
+                  "every such state setting, as an indication only.\n")
         show = ln.assign(R=[_pm(a, b) for a, b in zip(ln.R, ln.R_ci)],
                          R_ln=[_pm(a, b) for a, b in zip(ln.R_ln, ln.R_ln_ci)],
                          paper_R=[_pm(a, b) for a, b in zip(ln.paper_R, ln.paper_R_ci)],
@@ -2006,7 +2042,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                 continue
             piv = d.assign(cell=[_pm(a, b, 3 if m.startswith("df") else 1) for a, b in zip(d["mean"], d.ci)])
             md.append(f"### {m}, {s}\n")
-            for group, table in _table_groups(piv, "task"):
+            for group, table in _table_groups(piv, "task", obs=d["obs"].iat[0]):
                 if group:
                     md.append(f"Group `{group}`:\n")
                 md.append(markdown_table(table))
