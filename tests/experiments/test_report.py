@@ -1239,6 +1239,7 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     row = next(ln for ln in main_agg.splitlines() if ln.startswith("| state/gaussian"))
     assert f"{np.mean([100 * i + 1.5 for i in range(5)]):.1f} [" in row   # the 7 methods' table: all 5 tasks
     assert "Mean over tasks [95% CI], group `isolated`:" in agg_md
+    assert "; probability of improvement over the baseline with rliable." in md
     # the reference narrowed to the group's own tasks says so in report.md too (it was in the figure's data only)
     assert ("simsr on `state/gaussian std=1 dim=32`, group `simsr-variants`: tasks of the simsr-variants group's "
             "own methods only (3)") in agg_md
@@ -1252,6 +1253,15 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
     # per task on pixels: the isolated rows' table has their acting agent, plain sac, beside them
     block = md.split("### return_id, pixels/video\n", 1)[1].split("###", 1)[0]
     assert "| task | sac | isolated-simsr |" in block.split("Group `isolated`:", 1)[1]
+
+
+def test_the_statistics_line_names_the_probability_of_improvement_only_when_there_is_one(tmp_path):
+    for seed in (1, 2):
+        make_run(tmp_path / "runs" / f"sac_{seed}", agent="sac", seed=seed, evals=[(2_000_000, 100.0 + seed, 0.2)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=20, figures=False)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "- **Statistics**: run score" in md and "probability of improvement" not in md
+    assert not (tmp_path / "rep" / "poi.csv").exists()
 
 
 def test_report_md_has_no_ln_table_of_sac_ln_alone_beside_isolated_runs(tmp_path):

@@ -237,7 +237,7 @@ def test_meta_sweep_must_list_its_parts(tmp_path):
 
 
 @pytest.mark.parametrize("arg, msg", [
-    ("dry_run=flase", "dry_run='flase': expected true or false"),
+    ("dry_run=flase", "dry_run='flase': expected true or false (or yes/no, on/off, 1/0)"),
     ("progress=nah", "expected true or false"),
     ("max_runs=-1", "max_runs=-1: expected an integer >= 0"),
     ("jobs=abc", "jobs='abc': expected an integer >= 1"),

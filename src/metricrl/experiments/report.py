@@ -1921,7 +1921,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
               "95% Student-t CI; across tasks: mean of task means and IQM, 95% CI by "
               + ("rliable's stratified bootstrap (seeds resampled within each task)" if agg_ci == "bootstrap" else
                  "a t-interval over per-seed task averages (IQM CIs: rliable's stratified bootstrap)")
-              + "; probability of improvement over the baseline with rliable.")
+              + ("; probability of improvement over the baseline with rliable" if poi is not None and not poi.empty
+                 else "") + ".")
     if err:
         md.append(f"- **Warning**: rliable does not import (`{err}`): aggregates have point estimates only "
                   "(no bootstrap CIs) and there is no probability of improvement.")

@@ -31,6 +31,7 @@ import itertools
 import json
 import re
 import shlex
+import shutil
 import signal
 import sys
 import threading
@@ -490,7 +491,7 @@ def _bool_setting(settings: dict[str, str], key: str, default: bool) -> bool:
         return default
     if (value := parse_bool(settings[key])) is not None:
         return value
-    raise SweepError(f"{key}={settings[key]!r}: expected true or false")
+    raise SweepError(f"{key}={settings[key]!r}: expected true or false (or yes/no, on/off, 1/0)")
 
 
 def _float(text: str) -> float:
@@ -535,7 +536,7 @@ def list_sweeps(out=None) -> None:
 USAGE = """usage: metricrl sweep <name|file.yaml> [key=value ...] [launcher=local|slurm|ray] [root=DIR]
                       [dry_run=true] [filter=EXPR] [max_runs=N] [seeds=1-12] [jobs=auto|N]
                       [threads=N] [timeout=SECONDS] [train_cmd="..."] [retry_diverged=false]
-                      [slurm.*=...] [ray.*=...]
+                      [progress=false] [slurm.*=...] [ray.*=...]
        metricrl sweep --list
 Any key=value that is not a sweep setting is applied to every run (e.g. steps=500000 device=cuda).
 filter: comma-separated key=glob terms (all must hold), '|' for alternatives, != to exclude,
@@ -660,6 +661,10 @@ def main_sweep(argv: list[str]) -> int:
         others = ", ".join(f"{n} {k}" for k, n in sorted(states.items()) if k != "finished")
         print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished{'; ' + others if others else ''}); "
               f"would launch {len(pending)} with launcher={launcher}")
+        if launcher == "slurm" and sub.get("cluster") is None and shutil.which("sbatch") is None and pending:
+            print("metricrl sweep: warning: this machine has no Slurm (no `sbatch` on PATH): the launch would be "
+                  "refused here; launch from a Slurm login node, or pass slurm.cluster=local to run the jobs "
+                  "through submitit on this machine", file=sys.stderr)
         return 0
     try:
         with _signals_as_ctrl_c():
