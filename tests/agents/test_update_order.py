@@ -87,8 +87,20 @@ def test_default_update_matches_a_naive_reference_order_update(name):
         r = _oracle_update(ref, b)
         for k, v in r.items():
             torch.testing.assert_close(t[k], v, rtol=1e-4, atol=1e-6, msg=f"{name} step {step} {k}")
+    # Parameters to 1% of one Adam step (lr 1e-3): Adam divides by sqrt(v), so float rounding in a near-zero
+    # gradient (another GEMM kernel, another summation order) moves a weight by up to a fraction of lr (seen on
+    # an AMD EPYC: 1 of 65,536 weights off by 1.7e-6 after 3 updates); a wrong order moves many by ~lr
     for (k, v), (_, w) in zip(ours.nets.state_dict().items(), ref.nets.state_dict().items()):
-        torch.testing.assert_close(v, w, rtol=1e-4, atol=1e-6, msg=k)
+        torch.testing.assert_close(v, w, rtol=1e-4, atol=1e-5, msg=k)
+    # ... and that tolerance tells the orders apart: the opt-in fused update is one step stale
+    torch.manual_seed(1)
+    fused = make_agent(get_preset(name).replace(sequential_update=False), (56,), 6, 2)
+    for step in range(4):
+        torch.manual_seed(100 + step)
+        fused.update(b)
+    worst = max(((v - w).abs() - 1e-4 * w.abs()).max().item()
+                for v, w in zip(fused.nets.state_dict().values(), ref.nets.state_dict().values()))
+    assert worst > 1e-4, worst
 
 
 @pytest.mark.parametrize("name", ["dbc", "isolated-dbc", "sac"])
