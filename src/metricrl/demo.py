@@ -2,7 +2,7 @@
 
 SAC and SimSR on a state task with IID Gaussian distraction (m = 32, sigma = 1), three seeds each, a small
 budget; then `metricrl report` writes learning curves of return and DF (PNG) and a markdown table.
-Finishes in a few minutes on a 2-core machine; every run checkpoints, so an interrupted demo resumes.
+Finishes in 5 to 11 minutes on a 2-core machine (two hosts measured); every run checkpoints, so an interrupted demo resumes.
 """
 
 from __future__ import annotations
