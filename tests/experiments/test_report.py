@@ -1295,3 +1295,19 @@ def test_a_metric_only_one_non_main_group_has_still_gets_its_tables(tmp_path):
     rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=100, poi_reps=20, figures=False)
     section = (tmp_path / "rep" / "report.md").read_text().split("### df_id\n", 1)[1].split("###", 1)[0]
     assert "| state/gaussian std=1 dim=32 |" in section and "dbc-ln" in section, section
+
+
+def test_the_gap_table_lists_settings_in_order_then_methods_in_the_papers_order(tmp_path):
+    for dist in ("images", "video"):
+        for agent, ood in (("simsr", 450), ("sac", 480)):
+            for seed in (1, 2):
+                make_run(tmp_path / "runs" / f"{dist}_{agent}_{seed}", agent=agent, seed=seed, obs="pixels",
+                         distraction=dist, evals=[(2_000_000, 500.0, 0.2, ood)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=0, poi_reps=0, figures=False)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    gap = md.split("## ID - OOD reward gap", 1)[1].split("\n## ", 1)[0]
+    rows = [[c.strip() for c in ln.split("|")[1:5]] for ln in gap.splitlines() if ln.startswith("| pixels")]
+    settings = list(dict.fromkeys(r[0] for r in rows))
+    assert len(settings) == 2 and settings[0].startswith("pixels/images"), rows    # the paper's background order
+    assert [r[1] for r in rows] == ["sac", "simsr", "sac", "simsr"], rows
+    assert [r[3] for r in rows] == ["20.0", "50.0", "20.0", "50.0"]                  # ID 500 - OOD 480 / 450

@@ -2009,7 +2009,10 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             if group:
                 md.append(f"Group `{group}`:\n")
             g_gap = g_gap.assign(flags=g_gap["flags"].fillna(""))
-            rows = sorted(range(len(g_gap)), key=lambda i: _order_methods(g_gap.method).index(g_gap.method.iat[i]))
+            s_rank = {st: i for i, st in enumerate(dict.fromkeys(agg_gap.setting))}   # the settings' order
+            m_rank = {m: i for i, m in enumerate(_order_methods(g_gap.method))}          # the paper's methods'
+            rows = sorted(range(len(g_gap)), key=lambda i: (s_rank.get(g_gap.setting.iat[i], len(s_rank)),
+                                                            m_rank[g_gap.method.iat[i]]))
             md.append(markdown_table(g_gap.iloc[rows][cols]))
             md.append("\n")
         figlinks("gap_")
