@@ -553,15 +553,15 @@ def test_a_dry_run_refuses_the_slurm_options_a_launch_would(tiny, tmp_path, caps
 
 def test_a_slurm_dry_run_on_a_machine_without_sbatch_says_the_launch_would_be_refused(tiny, tmp_path, capsys,
                                                                                       monkeypatch):
-    import metricrl.experiments.sweeps as sw
+    from metricrl.experiments import launch as L
 
     base = [str(tmp_path / "tiny.yaml"), f"root={tmp_path / 'runs'}", "launcher=slurm", "dry_run=true"]
-    monkeypatch.setattr(sw.shutil, "which", lambda name: None)
+    monkeypatch.setattr(L.shutil, "which", lambda name: None)
     assert main_sweep(base) == 0
     assert "warning: this machine has no Slurm (no `sbatch` on PATH)" in capsys.readouterr().err
     assert main_sweep(base + ["slurm.cluster=local"]) == 0       # runs here through submitit: nothing to say
     assert "sbatch" not in capsys.readouterr().err
-    monkeypatch.setattr(sw.shutil, "which", lambda name: "/usr/bin/" + name)   # a login node
+    monkeypatch.setattr(L.shutil, "which", lambda name: "/usr/bin/" + name)   # a login node
     assert main_sweep(base) == 0
     assert "sbatch" not in capsys.readouterr().err
 

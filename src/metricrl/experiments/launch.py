@@ -478,6 +478,15 @@ def _check_memory(runs: Sequence[Run], mem: float) -> None:
             "needs), or a smaller replay_capacity=; nothing was submitted")
 
 
+NO_SLURM = "this machine has no Slurm (no `sbatch` on PATH)"
+
+
+def no_slurm_here(cluster: str | None) -> bool:
+    """launcher=slurm with ``slurm.cluster`` ``cluster`` cannot submit from this machine (the default cluster
+    needs ``sbatch``; ``local`` / ``debug`` run the jobs here)."""
+    return cluster is None and shutil.which("sbatch") is None
+
+
 def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
                  progress: bool = True, options: dict | None = None, folder: str | Path | None = None,
                  **_: Any) -> list[Outcome]:
@@ -492,11 +501,10 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     folder = Path(opts["folder"] or folder or "submitit_logs")
     cluster = opts["cluster"]
     if cluster is None:
-        if shutil.which("sbatch") is None:
+        if no_slurm_here(cluster):
             # submitit would quietly run every job on this machine instead
-            raise LaunchError("launcher=slurm, but this machine has no Slurm (no `sbatch` on PATH): run the sweep "
-                              "from a Slurm login node, pass slurm.cluster=local to run the jobs through "
-                              "submitit here, or use launcher=local")
+            raise LaunchError(f"launcher=slurm, but {NO_SLURM}: run the sweep from a Slurm login node, pass "
+                              "slurm.cluster=local to run the jobs through submitit here, or use launcher=local")
         cluster = "slurm"   # submitit's own detection looks for `srun` and falls back to running jobs here
     max_array = opts["max_array_size"]
     if opts["mem"] == "auto":

@@ -1680,6 +1680,10 @@ def group_views(agg: pd.DataFrame, used, metrics: Sequence[str], agg_fn) -> dict
     return out
 
 
+#: the flag of a group's reference aggregated again over the group's own tasks (report.md lists it in the Notes)
+OWN_TASKS_ONLY = "group's own methods only"
+
+
 def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.DataFrame, records,
                        metrics: Sequence[str], agg_fn, own_tasks: dict[str, set]) -> pd.DataFrame:
     """``base``'s rows of ``members``, where a reference method (one not in ``own``: the method the variants
@@ -1696,7 +1700,7 @@ def _refs_on_own_tasks(group: str, members: list[str], own: list[str], base: pd.
             and r.task in own_tasks[r.setting]]
     sub = agg_fn(keep, metrics) if keep else base.iloc[:0]
     if not sub.empty:
-        note = [f"tasks of the {group} group's own methods only ({len(own_tasks[st])})" for st in sub.setting]
+        note = [f"tasks of the {group} {OWN_TASKS_ONLY} ({len(own_tasks[st])})" for st in sub.setting]
         sub = sub.assign(flags=[f"{f}; {n}" if f else n for f, n in zip(sub["flags"], note)])
     drop = pd.Series([(st, m) in narrowed for st, m in zip(rows.setting, rows.method)], index=rows.index,
                      dtype=bool)
@@ -1973,7 +1977,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         for group, v in (views or {}).items():
             v = v[v.metric == m]
             flagged_rows += [(f"{meth} on `{st}`, group `{group}`", fl) for meth, st, fl
-                             in zip(v.method, v.setting, v["flags"]) if "own methods only" in str(fl)]
+                             in zip(v.method, v.setting, v["flags"]) if OWN_TASKS_ONLY in str(fl)]
         notes = [f"{who}: {fl}" for who, fl in dict.fromkeys(flagged_rows) if isinstance(fl, str) and fl]
         if notes:
             md.append("\nNotes: " + "; ".join(notes) + ".\n")
@@ -2005,13 +2009,13 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     if agg_gap is not None and not agg_gap.empty:
         md.append("## ID - OOD reward gap (Fig. gen_gap)\n")
         cols = ["setting", "method", "n_tasks", "mean", "ci_lo", "ci_hi", "flags"]
+        s_rank = {st: i for i, st in enumerate(dict.fromkeys(agg_gap.setting))}   # the settings' order
         for group, g_gap in (gap_view or {"": agg_gap}).items():
             if group:
                 md.append(f"Group `{group}`:\n")
             g_gap = g_gap.assign(flags=g_gap["flags"].fillna(""))
-            s_rank = {st: i for i, st in enumerate(dict.fromkeys(agg_gap.setting))}   # the settings' order
             m_rank = {m: i for i, m in enumerate(_order_methods(g_gap.method))}          # the paper's methods'
-            rows = sorted(range(len(g_gap)), key=lambda i: (s_rank.get(g_gap.setting.iat[i], len(s_rank)),
+            rows = sorted(range(len(g_gap)), key=lambda i: (s_rank[g_gap.setting.iat[i]],
                                                             m_rank[g_gap.method.iat[i]]))
             md.append(markdown_table(g_gap.iloc[rows][cols]))
             md.append("\n")

@@ -31,7 +31,6 @@ import itertools
 import json
 import re
 import shlex
-import shutil
 import signal
 import sys
 import threading
@@ -661,10 +660,10 @@ def main_sweep(argv: list[str]) -> int:
         others = ", ".join(f"{n} {k}" for k, n in sorted(states.items()) if k != "finished")
         print(f"{len(runs)} runs in sweep {sweep.name!r} ({n_fin} finished{'; ' + others if others else ''}); "
               f"would launch {len(pending)} with launcher={launcher}")
-        if launcher == "slurm" and sub.get("cluster") is None and shutil.which("sbatch") is None and pending:
-            print("metricrl sweep: warning: this machine has no Slurm (no `sbatch` on PATH): the launch would be "
-                  "refused here; launch from a Slurm login node, or pass slurm.cluster=local to run the jobs "
-                  "through submitit on this machine", file=sys.stderr)
+        if launcher == "slurm" and pending and launch_mod.no_slurm_here(sub.get("cluster")):
+            print(f"metricrl sweep: warning: {launch_mod.NO_SLURM}: the launch would be refused here; launch "
+                  "from a Slurm login node, or pass slurm.cluster=local to run the jobs through submitit on this "
+                  "machine", file=sys.stderr)
         return 0
     try:
         with _signals_as_ctrl_c():
