@@ -214,8 +214,10 @@ DEMO_USAGE = """usage: metricrl demo [key=value ...]
 
 The README's main job: SAC and SimSR on cartpole/balance (state, 32 Gaussian noise dims, sigma 1), three seeds
 each, 20,000 transitions, then `metricrl report` into <out>/report (learning curves of return and DF, a markdown
-table). Rerun to resume. Keys: task, steps, seeds (1,2,3), agents (sac,simsr), out (demo_out); any other
-key=value goes to every run (see `metricrl train --help`), except agent= and seed= (use agents= / seeds=)."""
+table). Rerun to resume. Keys: task, steps, seeds (1,2,3), agents (sac,simsr), out (demo_out), jobs (auto: the
+runs go cores/threads at a time, each a `metricrl train` subprocess logging to <run dir>/run.log; 1: one by one
+in this process); any other key=value goes to every run (see `metricrl train --help`), except agent= and seed=
+(use agents= / seeds=)."""
 
 ENVDEMO_USAGE = """usage: metricrl envdemo [out_dir] [task=<domain/task>] [seed=<n>] [<env setting>=<value> ...]
 

@@ -11,7 +11,8 @@ Knobs (extra keys the real trainer does not have): fake_fail=true (exit 1 after 
 eval points, summary status "failed"), fake_kill=true (write summary status "running", as the real
 trainer does at each checkpoint, then SIGKILL itself), fake_sleep=SECONDS, fake_noise=SCALE (realistic-looking runs:
 a per-run offset, a saturating curve and per-point noise, all seeded by the config; default 0 = the
-exact formulas above). Re-running on a dir with a partial run
+exact formulas above). The same knobs as environment variables, for callers that check every key (the demo):
+FAKE_TRAIN_SLEEP=SECONDS, FAKE_TRAIN_FAIL=<agent> (that agent's runs fail). Re-running on a dir with a partial run
 appends to resumes.txt (the real trainer resumes from its checkpoint).
 """
 
@@ -73,7 +74,7 @@ def main(argv: list[str]) -> int:
             f.write("resumed\n")
     (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     print(f"fake train {name} {cfg['task']} seed={cfg['seed']} -> {out}", flush=True)
-    time.sleep(float(cfg.get("fake_sleep") or 0))
+    time.sleep(float(cfg.get("fake_sleep") or os.environ.get("FAKE_TRAIN_SLEEP") or 0))
     if cfg.get("fake_kill"):
         (out / "summary.json").write_text(json.dumps({"status": "running", "step": 0}))
         os.kill(os.getpid(), signal.SIGKILL)
@@ -82,7 +83,7 @@ def main(argv: list[str]) -> int:
     has_ood = str(cfg["distraction"]).startswith(("images", "video"))
     has_df = cfg["distraction"] != "none"
     steps = list(range(every, budget + 1, every))
-    fail = bool(cfg.get("fake_fail"))
+    fail = bool(cfg.get("fake_fail")) or os.environ.get("FAKE_TRAIN_FAIL") == name
     if fail:
         steps = steps[: len(steps) // 2]
     noise = float(cfg.get("fake_noise") or 0)

@@ -4,7 +4,9 @@ trainer); switching it to the real `python -m metricrl train` needs no other cha
 import dataclasses
 import json
 import math
+import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -230,8 +232,9 @@ def test_submitit_checkpoint_resubmits_same_command(tmp_path):
     from metricrl.experiments.launch import TrainJob
 
     job = TrainJob(["echo", "hi"], str(tmp_path / "r"), 1, 10)
-    assert isinstance(job, submitit.helpers.Checkpointable)
-    delayed = job.checkpoint()
+    # how submitit's job environment decides to requeue on time-out / pre-emption, and what it requeues
+    assert hasattr(job, "checkpoint")
+    delayed = submitit.helpers.DelayedSubmission(job)._checkpoint_function()
     assert isinstance(delayed, submitit.helpers.DelayedSubmission)
     assert delayed.function.cmd == ["echo", "hi"] and delayed.function.run_dir == str(tmp_path / "r")
 
@@ -595,3 +598,23 @@ def test_an_interrupted_sweep_replaces_the_previous_summary(tiny, monkeypatch):
         launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
     now = json.loads(path.read_text())   # not the first invocation's "done: 1" of 1 run
     assert now["interrupted"] is True and now["total"] == 2 and now["launched"] == 1 and now["finished"] == 1
+
+
+def test_importing_the_launcher_leaves_logging_handlers_and_their_streams_open():
+    # `from submitit.helpers import ...` at import ran submitit's logging.config.dictConfig, which closes every
+    # logging handler; absl's (set up by dm_control) then closed the stream it was made with: after a swap of
+    # sys.stderr (pytest's capsys, a notebook), the demo's local runs lost the process's stderr
+    code = textwrap.dedent("""
+        import io, logging, sys
+        from absl import logging as absl_logging
+        stream = io.StringIO()
+        handler = absl_logging.get_absl_handler()
+        handler.python_handler.stream = stream
+        logging.root.addHandler(handler)
+        sys.stderr = io.StringIO()  # swapped after the handler was made
+        import metricrl.experiments.launch, metricrl.demo
+        print(stream.closed, "submitit" in sys.modules)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False"]

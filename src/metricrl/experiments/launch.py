@@ -31,11 +31,6 @@ from typing import Any, Sequence
 from metricrl.cli import DIE_WITH_PARENT_ENV
 from metricrl.experiments.sweeps import Run, parse_bool
 
-try:  # optional dependency (extra "cluster"); only the slurm launcher needs it
-    from submitit.helpers import Checkpointable as _Checkpointable
-except ImportError:  # pragma: no cover
-    _Checkpointable = object
-
 LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
 
@@ -299,10 +294,12 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
 
 
 # ----------------------------------------------------------------------------- slurm (submitit)
-class TrainJob(_Checkpointable):
+class TrainJob:
     """A submitit-checkpointable train command: on time-out / pre-emption submitit calls
     ``checkpoint()``, which SIGTERMs the trainer (it checkpoints) and resubmits the same command, which
-    then resumes from the run's checkpoint."""
+    then resumes from the run's checkpoint. (submitit looks for the method, not a base class: importing submitit
+    runs its logging.config.dictConfig, which closes every logging handler already set up, so only the slurm
+    launcher imports it.)"""
 
     def __init__(self, cmd: Sequence[str], run_dir: str, threads: int = 1, timeout: float | None = None):
         self.cmd, self.run_dir, self.threads, self.timeout = list(cmd), str(run_dir), threads, timeout
