@@ -11,6 +11,17 @@ TRAIN_CMD = [sys.executable, str(FAKE)]
 TINY = {"steps": 1000}
 
 
+def need_submitit():
+    """submitit as the slurm launcher imports it (``pytest.importorskip`` would run its logging set-up, which closes
+    the handlers dm_control's absl made, and their streams: pytest's capture), or a skip."""
+    from metricrl.experiments.launch import import_submitit
+
+    try:
+        return import_submitit()
+    except ImportError:
+        pytest.skip("submitit is not installed (extra 'cluster')")
+
+
 @pytest.fixture
 def train_cmd():
     return list(TRAIN_CMD)

@@ -14,7 +14,7 @@ import pytest
 from metricrl.experiments.launch import (build_command, launch_sweep, pending_runs, run_state)
 from metricrl.experiments.sweeps import load_sweep, main_sweep
 
-from .conftest import TINY, TRAIN_CMD
+from .conftest import TINY, TRAIN_CMD, need_submitit
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -107,7 +107,7 @@ def test_a_run_whose_trainer_holds_its_lock_is_not_launched_again(tiny, capsys):
 
 
 def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypatch, capsys):
-    pytest.importorskip("submitit")
+    need_submitit()
     from metricrl.experiments import launch as L
 
     def interrupted(*a, **k):
@@ -216,7 +216,7 @@ def test_cli_local(tiny, capsys):
 
 
 def test_slurm_through_submitit_local(tiny):
-    pytest.importorskip("submitit")
+    need_submitit()
     sweep, root = tiny
     runs = sweep.runs(root, TINY)
     s = launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, timeout=60, progress=False,
@@ -228,7 +228,7 @@ def test_slurm_through_submitit_local(tiny):
 
 
 def test_submitit_checkpoint_resubmits_same_command(tmp_path):
-    submitit = pytest.importorskip("submitit")
+    submitit = need_submitit()
     from metricrl.experiments.launch import TrainJob
 
     job = TrainJob(["echo", "hi"], str(tmp_path / "r"), 1, 10)
@@ -411,7 +411,7 @@ def test_a_sigterm_stops_a_local_sweep_like_ctrl_c(tmp_path):
 
 
 def test_slurm_debug_cluster_runs_the_jobs_even_with_wait_false(tiny, capsys):
-    pytest.importorskip("submitit")
+    need_submitit()
     sweep, root = tiny
     runs = sweep.runs(root, TINY)
     s = launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, progress=False,
@@ -481,7 +481,7 @@ class _FakeExecutor:
 
 
 def test_slurm_arrays_are_cut_to_max_array_size_and_sized_per_run_memory(tmp_path, monkeypatch):
-    submitit = pytest.importorskip("submitit")
+    submitit = need_submitit()
     from metricrl.experiments import launch as L
 
     f = tmp_path / "mixed.yaml"
@@ -505,7 +505,7 @@ def test_slurm_arrays_are_cut_to_max_array_size_and_sized_per_run_memory(tmp_pat
 
 
 def test_slurm_mem_gb_below_a_pixel_replay_buffer_is_refused_before_submitting(tmp_path, monkeypatch):
-    submitit = pytest.importorskip("submitit")
+    submitit = need_submitit()
     from metricrl.experiments import launch as L
 
     f = tmp_path / "px.yaml"
@@ -614,7 +614,13 @@ def test_importing_the_launcher_leaves_logging_handlers_and_their_streams_open()
         sys.stderr = io.StringIO()  # swapped after the handler was made
         import metricrl.experiments.launch, metricrl.demo
         print(stream.closed, "submitit" in sys.modules)
+        metricrl.experiments.launch.import_submitit()  # what the slurm launcher imports it with
+        logger = logging.getLogger("submitit")
+        print(stream.closed, "submitit" in sys.modules, len(logger.handlers), logger.level)
+        logger.warning("seen once")
+        print(sys.stderr.getvalue().count("submitit WARNING"))  # its own handler; absl copies warnings too
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["False", "False"]
+    # 20: INFO, submitit's default level; its warnings on stderr only
+    assert out.stdout.split() == ["False", "False", "False", "True", "2", "20", "1"]

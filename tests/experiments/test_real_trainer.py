@@ -9,6 +9,8 @@ from metricrl.experiments.launch import launch_sweep, run_state
 from metricrl.experiments.report import main_report
 from metricrl.experiments.sweeps import load_sweep
 
+from .conftest import need_submitit
+
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 
 SWEEP = """
@@ -128,7 +130,7 @@ def test_a_slurm_time_out_signal_reaches_the_trainer_and_it_still_checkpoints(tm
     """At a time-out Slurm sends submitit's SIGUSR2 to every process of the job step, the trainer included. It
     killed the trainer on the spot (its default action), before TrainJob.checkpoint() could SIGTERM it: the work
     since its last checkpoint was lost and the requeued job resumed from there."""
-    pytest.importorskip("submitit")
+    need_submitit()
     import json
     import os
     import signal

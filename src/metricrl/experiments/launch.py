@@ -294,6 +294,38 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
 
 
 # ----------------------------------------------------------------------------- slurm (submitit)
+def import_submitit():
+    """``import submitit`` without its import-time ``logging.config.dictConfig``, which closes every logging handler
+    the process already has (absl's, set up by dm_control, then closes the stream it writes to: a notebook's or a
+    test's stderr). Its logger gets the console handlers that config would give it; ``SUBMITIT_LOG_LEVEL`` is
+    honoured (``NOCONFIG``: none)."""
+    if "submitit" in sys.modules:
+        return sys.modules["submitit"]
+    asked = os.environ.get("SUBMITIT_LOG_LEVEL")
+    os.environ["SUBMITIT_LOG_LEVEL"] = "NOCONFIG"
+    try:
+        import submitit
+    finally:
+        if asked is None:
+            os.environ.pop("SUBMITIT_LOG_LEVEL", None)
+        else:
+            os.environ["SUBMITIT_LOG_LEVEL"] = asked
+    level = (asked or "INFO").upper()
+    if level != "NOCONFIG":
+        import logging
+
+        logger = logging.getLogger("submitit")
+        fmt = logging.Formatter("%(name)s %(levelname)s (%(asctime)s) - %(message)s")
+        out, err = logging.StreamHandler(sys.stdout), logging.StreamHandler(sys.stderr)
+        out.addFilter(lambda record: record.levelno < logging.WARNING)  # warnings once, on stderr
+        err.setLevel(logging.WARNING)
+        for h in (err, out):
+            h.setFormatter(fmt)
+            logger.addHandler(h)
+        logger.setLevel(int(level) if level.isdigit() else level)
+    return submitit
+
+
 class TrainJob:
     """A submitit-checkpointable train command: on time-out / pre-emption submitit calls
     ``checkpoint()``, which SIGTERMs the trainer (it checkpoints) and resubmits the same command, which
@@ -318,7 +350,7 @@ class TrainJob:
                        blocked=(usr,))
 
     def checkpoint(self, *args: Any, **kwargs: Any):
-        import submitit
+        submitit = import_submitit()
 
         if self._proc is not None:
             terminate(self._proc)
@@ -492,7 +524,7 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     qos, constraint, array_parallelism (256), max_array_size (1000: larger sweeps go as several arrays),
     max_num_timeout (requeues, 10), cluster (slurm | local | debug; default slurm, refused without `sbatch`),
     folder (logs; default <root>/<sweep>/.submitit), wait (true: block until done)."""
-    import submitit
+    submitit = import_submitit()
 
     opts = slurm_options(options, threads)
     folder = Path(opts["folder"] or folder or "submitit_logs")
