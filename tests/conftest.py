@@ -14,6 +14,8 @@ def pytest_collection_modifyitems(config, items):
     are built once; the launcher files share one group, so two Ray clusters or Slurm emulations never overlap."""
     import pytest
 
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
     together = {"test_launch.py", "test_real_trainer.py"}
     for item in items:
         name = item.path.name

@@ -10,6 +10,7 @@ one in this process. Every run checkpoints, so an interrupted demo resumes.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -130,12 +131,15 @@ def _in_parallel(runs, jobs: int) -> int:
     # SIGTERM (a batch system stopping the demo) as Ctrl-C: the trainers checkpoint, and are waited for
     main_thread = threading.current_thread() is threading.main_thread()  # only it may set a handler
     old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    watch = _Progress([(r[1], r[3].steps) for r in runs])
     try:
-        outcomes = launch_local(todo, threads=threads, jobs=jobs, progress=True)
+        outcomes = launch_local(todo, threads=threads, jobs=jobs, progress=False)
     except KeyboardInterrupt:
+        watch.close()
         print(INTERRUPTED, file=sys.stderr)
         return 130
     finally:
+        watch.close()
         if main_thread:
             signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
     labels = {str(r[1]): r[0] for r in runs}
@@ -149,6 +153,66 @@ def _in_parallel(runs, jobs: int) -> int:
         return 130 if all(o.status == "preempted" for o in bad) else 1
     print(f"[demo]   {len(runs)} runs done in {time.time() - t:.0f}s", flush=True)
     return 0
+
+
+class _Progress:
+    """One bar over every run's transitions (a run-count bar would sit at 0/6 for minutes): a thread reads each
+    run's progress every 2 s from its files, train.csv's last row (written every steps/10) or a finished
+    summary.json."""
+
+    def __init__(self, runs: list[tuple[Path, int]], every: float = 2.0):
+        from tqdm import tqdm
+
+        self.runs, self.every = runs, every
+        self.bar = tqdm(total=sum(b for _, b in runs), initial=self._done()[0], unit="step", unit_scale=True,
+                        dynamic_ncols=True, file=sys.stderr, desc="[demo] transitions")
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _done(self) -> tuple[int, int]:
+        steps = finished = 0
+        for run_dir, budget in self.runs:
+            n = run_progress(run_dir, budget)
+            steps += n
+            finished += n >= budget
+        return steps, finished
+
+    def _loop(self) -> None:
+        while not self.stop.wait(self.every):
+            self._refresh()
+
+    def _refresh(self) -> None:
+        steps, finished = self._done()
+        if steps > self.bar.n:
+            self.bar.update(steps - self.bar.n)
+        self.bar.set_postfix_str(f"{finished}/{len(self.runs)} runs finished", refresh=True)
+
+    def close(self) -> None:
+        if not self.stop.is_set():
+            self.stop.set()
+            self.thread.join()
+            self._refresh()
+            self.bar.close()
+
+
+def run_progress(run_dir: Path, budget: int) -> int:
+    """Transitions a run has done, as far as its files tell: ``budget`` once summary.json says finished, else the
+    step of train.csv's last row (0 before the first)."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if summary.get("status") == "finished":
+            return budget
+    except (OSError, ValueError):
+        pass
+    try:
+        with open(run_dir / "train.csv", "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 8192))
+            last = f.read().decode(errors="replace").strip().splitlines()[-1]
+        return min(budget, int(float(last.split(",", 1)[0])))
+    except (OSError, ValueError, IndexError):  # no file yet, only its header, a row being written
+        return 0
 
 
 def _raise_interrupt(signum, frame):

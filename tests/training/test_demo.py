@@ -89,7 +89,9 @@ def test_demo_runs_its_runs_at_once_as_train_subprocesses_with_one_thread_each(t
     ends = [(r / "summary.json").stat().st_mtime for r in runs]
     assert max(starts) < min(ends)
     assert reported and reported[0][:2] == [str(r) for r in runs]
-    assert "2 runs, 2 at a time (1 torch thread each" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "2 runs, 2 at a time (1 torch thread each" in out
+    assert "[demo] transitions" in err and "2/2 runs finished" in err  # the bar over both runs' steps
 
 
 def test_demo_names_the_run_that_failed_and_its_log_and_writes_no_report(tmp_path, monkeypatch, capsys):
@@ -126,3 +128,19 @@ def test_demo_in_process_ctrl_c_says_how_to_resume(tmp_path, monkeypatch, capsys
     monkeypatch.setattr(trainer, "train", interrupted)
     assert main([f"out={tmp_path}", "agents=sac,simsr", "jobs=1"]) == 130
     assert "[demo] interrupted; rerun the same command" in capsys.readouterr().err
+
+
+def test_run_progress_reads_train_csv_last_row_or_a_finished_summary(tmp_path):
+    from metricrl.demo import run_progress
+
+    run = tmp_path / "r"
+    assert run_progress(run, 5000) == 0                       # nothing written yet
+    run.mkdir()
+    (run / "train.csv").write_text("step,grad_steps\n")
+    assert run_progress(run, 5000) == 0                       # header only
+    (run / "train.csv").write_text("step,grad_steps\n500,100\n1500,300\n")
+    assert run_progress(run, 5000) == 1500
+    (run / "summary.json").write_text(json.dumps({"status": "preempted", "step": 1700}))
+    assert run_progress(run, 5000) == 1500                    # stopped: its rows tell how far it got
+    (run / "summary.json").write_text(json.dumps({"status": "finished", "step": 5000}))
+    assert run_progress(run, 5000) == 5000
