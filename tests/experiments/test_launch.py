@@ -64,6 +64,19 @@ def test_sweep_runs_drop_their_replay_unless_the_sweep_keeps_it(tiny, tmp_path):
     assert in_file.run_dir == r.run_dir and "keep_replay=false" not in build_command(in_file)
 
 
+def test_local_says_when_its_runs_ask_for_more_threads_than_cores(tiny, monkeypatch, capsys):
+    from metricrl.experiments import launch as L
+
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)  # 2 runs
+    monkeypatch.setattr(L.os, "cpu_count", lambda: 2)
+    L.launch_local(runs, train_cmd=TRAIN_CMD, threads=2, jobs=2, progress=False)
+    assert "2 runs at a time x threads=2 is more threads than this machine's 2 cores" in capsys.readouterr().err
+    for threads, jobs in ((1, 2), (2, 1), (1, 5), (1, "auto")):  # 5 jobs, but only 2 runs
+        L.launch_local(runs, train_cmd=TRAIN_CMD, threads=threads, jobs=jobs, progress=False)
+        assert "more threads" not in capsys.readouterr().err
+
+
 def test_local_idempotent_and_resume(tiny, capsys):
     sweep, root = tiny
     runs = sweep.runs(root, TINY)

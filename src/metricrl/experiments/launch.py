@@ -230,6 +230,11 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
                  timeout: float | None = None, progress: bool = True, **_: Any) -> list[Outcome]:
     """A pool of ``jobs`` workers, each running one train subprocess at a time."""
     n = auto_jobs(threads) if str(jobs) == "auto" else max(1, int(jobs))
+    cores = os.cpu_count() or 1
+    if min(n, len(runs)) * threads > cores:
+        print(f"launcher=local: {min(n, len(runs))} runs at a time x threads={threads} is more threads than this "
+              f"machine's {cores} cores: the runs contend and each one slows down (jobs=auto runs "
+              f"{auto_jobs(threads)} at a time)", file=sys.stderr)
     resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
     out: list[Outcome] = []
     bar = _bar(len(runs), progress, "runs")
