@@ -76,7 +76,7 @@ def _fake_trainer(monkeypatch, **env):
 def test_demo_runs_its_runs_at_once_as_train_subprocesses_with_one_thread_each(tmp_path, monkeypatch, capsys):
     from metricrl.demo import main
 
-    reported = _fake_trainer(monkeypatch, FAKE_TRAIN_SLEEP="2")
+    reported = _fake_trainer(monkeypatch, FAKE_TRAIN_SLEEP="3")
     assert main([f"out={tmp_path}", "agents=sac,simsr", "seeds=1", "jobs=2", "steps=1000", "noise_std=8"]) == 0
     runs = [tmp_path / "runs" / a / "seed_1" for a in ("sac", "simsr")]
     for agent, run in zip(("sac", "simsr"), runs):
@@ -84,7 +84,7 @@ def test_demo_runs_its_runs_at_once_as_train_subprocesses_with_one_thread_each(t
         assert (cfg["agent"]["name"], cfg["seed"], cfg["steps"], cfg["noise_std"], cfg["threads"]) == \
             (agent, 1, 1000, 8, 1)
         assert json.loads((run / "summary.json").read_text())["status"] == "finished"
-    # the fake trainer writes config.yaml, sleeps 2 s, then summary.json: both started before either ended
+    # the fake trainer writes config.yaml, sleeps 3 s, then summary.json: both started before either ended
     starts = [(r / "config.yaml").stat().st_mtime for r in runs]
     ends = [(r / "summary.json").stat().st_mtime for r in runs]
     assert max(starts) < min(ends)
