@@ -64,7 +64,49 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+class EarlySignal:
+    """Stands in for the trainer's handlers while ``metricrl train`` starts up (imports, envs, replay: seconds): a
+    pre-emption signal (SIGTERM; SIGUSR1/2, what sbatch --signal sends) is remembered instead of killing the
+    process, and the trainer acts on it as on one that came just after its start (checkpoint at the end of the
+    first episode, exit 143)."""
+
+    SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2")
+
+    def __init__(self):
+        self.received: int | None = None
+
+    def __call__(self, signum, frame):
+        if self.received is None:
+            self.received = signum
+
+
+def _catch_early_signals() -> dict:
+    """Installs one EarlySignal for the signals whose handler is the default; returns what to restore."""
+    import signal
+
+    handler, old = EarlySignal(), {}
+    for name in EarlySignal.SIGNALS:
+        sig = getattr(signal, name)
+        try:
+            if signal.getsignal(sig) == signal.SIG_DFL:
+                old[sig] = signal.signal(sig, handler)
+        except ValueError:  # not the main thread
+            pass
+    return old
+
+
 def cmd_train(args: list[str]) -> int:
+    import signal
+
+    old = _catch_early_signals()
+    try:
+        return _cmd_train(args)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _cmd_train(args: list[str]) -> int:
     from metricrl.training.config import ConfigError, build_config, parse_overrides
 
     if any(a in ("-h", "--help") for a in args):

@@ -629,6 +629,34 @@ def test_sigterm_checkpoints_and_resumes(tmp_path, sig):
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["100", "200", "300", "400"]
 
 
+def _catches(pid: int, sig: int) -> bool:
+    """The process has a handler for ``sig`` (the SigCgt mask of /proc/<pid>/status)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    except OSError:
+        pass
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc/<pid>/status")
+def test_a_sigterm_during_start_up_is_kept_and_the_run_checkpoints_at_its_first_episode_end(tmp_path):
+    # before the trainer's handlers were in place (imports, envs: the first ~3 s) SIGTERM killed the process
+    out = tmp_path / "run"
+    args = [*RESUME, "checkpoint_minutes=100", f"out={out}"]
+    proc = _cli(args)
+    _wait_for(lambda: _catches(proc.pid, signal.SIGTERM), proc, timeout=60)  # `metricrl train` has started
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 143
+    assert "SIGTERM during start-up: checkpointing at the end of the first episode" in proc.stdout.read().decode()
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["status"], s["step"]) == ("preempted", 20) and (out / "checkpoint" / "state.pt").exists()
+    assert _cli(args).wait(300) == 0
+    assert json.loads((out / "summary.json").read_text())["step"] == 400
+
+
 def test_under_nohup_sighup_is_still_ignored(tmp_path):
     out = tmp_path / "run"
     proc = _cli([*RESUME, "checkpoint_minutes=100", "steps=4000", f"out={out}"],

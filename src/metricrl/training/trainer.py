@@ -623,9 +623,13 @@ class Trainer:
             if sig == signal.SIGHUP and signal.getsignal(sig) == signal.SIG_IGN:
                 continue
             try:
-                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+                self._old_handlers[sig] = old = signal.signal(sig, self._on_signal)
             except ValueError:  # not the main thread
-                pass
+                continue
+            early = getattr(old, "received", None)  # metricrl.cli.EarlySignal: one came during start-up
+            if early is not None and self._signal is None:
+                log.warning("%s during start-up: checkpointing at the end of the first episode", _signal_name(early))
+                self._signal = early
 
     def _restore_signals(self):
         for sig, h in getattr(self, "_old_handlers", {}).items():
