@@ -133,7 +133,7 @@ def _in_parallel(runs, jobs: int) -> int:
     old = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     watch = _Progress([(r[1], r[3].steps) for r in runs])
     try:
-        outcomes = launch_local(todo, threads=threads, jobs=jobs, progress=False)
+        outcomes = launch_local(todo, threads=threads, jobs=jobs, progress=False, command="demo")
     except KeyboardInterrupt:
         watch.close()
         print(INTERRUPTED, file=sys.stderr)

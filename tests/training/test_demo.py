@@ -26,7 +26,9 @@ def test_demo_ctrl_c_stops_its_parallel_runs_with_a_checkpoint_and_a_rerun_finis
         time.sleep(0.1)
     p.send_signal(signal.SIGINT)
     assert p.wait(180) == 130
-    assert b"[demo] interrupted; rerun the same command" in p.stdout.read()
+    said = p.stdout.read()
+    assert b"[demo] interrupted; rerun the same command" in said
+    assert b"stopping 2 running run(s)" in said and b"rerun the same demo command" in said
     for run in runs:
         assert json.loads((run / "summary.json").read_text())["status"] == "preempted"
     done = subprocess.run(args, capture_output=True, text=True, timeout=600)

@@ -227,8 +227,10 @@ def auto_jobs(threads: int = 1) -> int:
 
 
 def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: int | str = "auto",
-                 timeout: float | None = None, progress: bool = True, **_: Any) -> list[Outcome]:
-    """A pool of ``jobs`` workers, each running one train subprocess at a time."""
+                 timeout: float | None = None, progress: bool = True, command: str = "sweep",
+                 **_: Any) -> list[Outcome]:
+    """A pool of ``jobs`` workers, each running one train subprocess at a time. ``command``: what the Ctrl-C
+    message tells the user to rerun."""
     n = auto_jobs(threads) if str(jobs) == "auto" else max(1, int(jobs))
     cores = os.cpu_count() or 1
     if min(n, len(runs)) * threads > cores:
@@ -281,7 +283,7 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
         try:
             bar.close()
             print(f"\nCtrl-C: stopping {len(live)} running run(s) at the end of their episode with a checkpoint "
-                  "(Ctrl-C again to kill them); rerun the same sweep command to resume", file=sys.stderr)
+                  f"(Ctrl-C again to kill them); rerun the same {command} command to resume", file=sys.stderr)
         except OSError:
             pass
         try:
