@@ -164,8 +164,11 @@ class _Progress:
         from tqdm import tqdm
 
         self.runs, self.every = runs, every
+        # not on a terminal (nohup, a CI log): a redraw every 30 s, not a carriage-return line every 2 s
+        self.tty = sys.stderr.isatty()
         self.bar = tqdm(total=sum(b for _, b in runs), initial=self._done()[0], unit="step", unit_scale=True,
-                        dynamic_ncols=True, file=sys.stderr, desc="[demo] transitions")
+                        dynamic_ncols=True, file=sys.stderr, desc="[demo] transitions",
+                        mininterval=0.1 if self.tty else 30.0)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
         self.thread.start()
@@ -186,7 +189,7 @@ class _Progress:
         steps, finished = self._done()
         if steps > self.bar.n:
             self.bar.update(steps - self.bar.n)
-        self.bar.set_postfix_str(f"{finished}/{len(self.runs)} runs finished", refresh=True)
+        self.bar.set_postfix_str(f"{finished}/{len(self.runs)} runs finished", refresh=self.tty)
 
     def close(self) -> None:
         if not self.stop.is_set():

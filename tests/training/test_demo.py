@@ -94,6 +94,7 @@ def test_demo_runs_its_runs_at_once_as_train_subprocesses_with_one_thread_each(t
     out, err = capsys.readouterr()
     assert "2 runs, 2 at a time (1 torch thread each" in out
     assert "[demo] transitions" in err and "2/2 runs finished" in err  # the bar over both runs' steps
+    assert err.count("[demo] transitions") == 2  # not a terminal: drawn at the start and the end (runs < 30 s)
 
 
 def test_demo_names_the_run_that_failed_and_its_log_and_writes_no_report(tmp_path, monkeypatch, capsys):
