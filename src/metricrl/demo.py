@@ -25,9 +25,12 @@ RUN_DEFAULTS = ("obs=state", "distraction=gaussian", "eval_every=2500", "quiet=t
 
 
 def _jobs(text: str, threads: int, n_runs: int) -> int:
-    """``jobs=auto``: cores // threads-per-run (threads=0, auto, counts as 1), at most one per run."""
+    """``jobs=auto``: the local launcher's (cores // threads-per-run; threads=0, auto, counts as 1), at most one
+    per run."""
     if str(text) == "auto":
-        jobs = max(1, (os.cpu_count() or 1) // max(1, threads))
+        from metricrl.experiments.launch import auto_jobs
+
+        jobs = auto_jobs(max(1, threads))
     else:
         try:
             jobs = int(text)

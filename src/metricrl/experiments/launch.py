@@ -232,9 +232,9 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
     """A pool of ``jobs`` workers, each running one train subprocess at a time. ``command``: what the Ctrl-C
     message tells the user to rerun."""
     n = auto_jobs(threads) if str(jobs) == "auto" else max(1, int(jobs))
-    cores = os.cpu_count() or 1
-    if min(n, len(runs)) * threads > cores:
-        print(f"launcher=local: {min(n, len(runs))} runs at a time x threads={threads} is more threads than this "
+    cores, at_once = os.cpu_count() or 1, min(n, len(runs))
+    if at_once * threads > cores:
+        print(f"launcher=local: {at_once} runs at a time x threads={threads} is more threads than this "
               f"machine's {cores} cores: the runs contend and each one slows down (jobs=auto runs "
               f"{auto_jobs(threads)} at a time)", file=sys.stderr)
     resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}
