@@ -144,6 +144,38 @@ def test_wrong_observation_shapes_fail_naming_the_agents_obs_shape():
                        np.zeros((4, 6), np.float32)))
 
 
+def test_pixel_agents_take_one_uint8_observation_and_name_a_misfit():
+    """The uint8 -> float conversion (channels_last needs rank 4) ran before act added the batch dimension."""
+    import numpy as np
+    import torch
+
+    from metricrl.agents import Batch
+
+    torch.manual_seed(0)
+    a = make_agent(get_preset("dbc").replace(hidden_dim=32), (9, 20, 20), 2, action_repeat=4)
+    obs = np.random.default_rng(0).integers(0, 256, (9, 20, 20), dtype=np.uint8)
+    one = a.act(obs, sample=False)
+    assert one.shape == (2,)
+    assert np.allclose(one, a.act(obs[None], sample=False)[0], atol=1e-6)   # same as a batch of one
+    assert a.act(torch.from_numpy(obs), sample=False).shape == (2,)
+    for bad in (obs[0], obs[None, None], obs[:, :10]):
+        with pytest.raises(ValueError, match=r"obs_shape \(9, 20, 20\)"):
+            a.act(bad)
+    wrong = np.zeros((4, 20, 20), np.uint8)
+    with pytest.raises(ValueError, match=r"update: batch obs \(4, 20, 20\).*obs_shape \(9, 20, 20\)"):
+        a.update(Batch(wrong, np.zeros((4, 2), np.float32), np.zeros(4, np.float32), wrong))
+
+
+def test_obs_shape_as_an_int_and_cuda_without_a_gpu_are_named():
+    import torch
+
+    with pytest.raises(ValueError, match=r"obs_shape must be a tuple.*\(10,\)"):
+        make_agent("sac", 10, 2, 2)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device='cuda'.*no CUDA"):
+            make_agent("sac", (10,), 2, 2, device="cuda")
+
+
 def test_preset_typos_are_answered_and_register_preset_wants_a_spec():
     from metricrl.agents import register_preset
 

@@ -12,7 +12,7 @@ from PIL import Image
 
 from metricrl.envs import make, media
 
-from clipgen import write_clip
+from clipgen import write_avi_with_drop_frames, write_clip, write_vfr_clip
 
 
 # ------------------------------------------------------------------------------------------------ images
@@ -122,6 +122,35 @@ def test_truncated_matroska_clip_is_corrupt_by_its_header_duration(tmp_path, nam
     assert len(media.decode_clip(str(tmp_path / name), 84, False, 10)) == 10   # the first frames asked for are intact
 
 
+# 30 frames at 33 ms, a 5 s pause, 30 more; and 10 fps for 1 s, then 30 fps
+VFR_PAUSE = [i * 33 for i in range(30)] + [5000 + i * 33 for i in range(30)]
+VFR_SLOW_START = [i * 100 for i in range(10)] + [1000 + i * 33 for i in range(60)]
+
+
+@pytest.mark.parametrize("name, codec, times", [("pause.webm", "libvpx", VFR_PAUSE), ("pause.mkv", "libvpx", VFR_PAUSE),
+                                                ("pause.mp4", "mpeg4", VFR_PAUSE),
+                                                ("slow_start.webm", "libvpx", VFR_SLOW_START)])
+def test_a_whole_variable_frame_rate_clip_loads_and_a_cut_one_is_still_corrupt(tmp_path, name, codec, times):
+    """Its frames are fewer than duration x average rate (the matroska count), but reach the declared end."""
+    write_vfr_clip(tmp_path / name, times, codec=codec)
+    assert len(media.decode_clip(str(tmp_path / name), 84, False)) == len(times)
+    if name.endswith(".mp4"):   # cut, a plain mp4 loses its index (at the end): no longer opens (tested above)
+        return
+    media.decode_clip.cache_clear()
+    _truncate(tmp_path / name, 0.6)
+    with pytest.raises(media.MediaError, match=r"truncated or corrupt"):
+        media.decode_clip(str(tmp_path / name), 84, False)
+
+
+def test_an_avi_with_null_drop_frames_loads_and_a_cut_one_is_still_corrupt(tmp_path):
+    write_avi_with_drop_frames(tmp_path / "drops.avi", n=30)
+    assert len(media.decode_clip(str(tmp_path / "drops.avi"), 84, False)) == 30     # the header counts 60
+    media.decode_clip.cache_clear()
+    _truncate(tmp_path / "drops.avi", 0.5)
+    with pytest.raises(media.MediaError, match=r"truncated or corrupt: its container declares 60 frames"):
+        media.decode_clip(str(tmp_path / "drops.avi"), 84, False)
+
+
 @pytest.mark.filterwarnings("ignore:Background clips in")
 def test_a_decode_error_midway_skips_the_clip_with_a_warning(tmp_path):
     write_clip(tmp_path / "a_mid.avi", n=60)
@@ -189,3 +218,25 @@ def test_a_whole_webm_whose_audio_outlasts_its_video_is_not_called_truncated(tmp
     path = tmp_path / "av.webm"   # 4 s of video at 10 fps, 4.5 s of audio: the segment lasts 4.5 s
     write_clip(path, n=40, codec="libvpx", audio_s=4.5)
     assert len(media.decode_clip(str(path), 84, False)) == 40
+
+
+def test_a_truncated_jpeg_is_named_as_such(tmp_path):
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(tmp_path / "whole.jpg", quality=95)
+    data = (tmp_path / "whole.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) * 6 // 10])
+    assert media.load_image(str(tmp_path / "whole.jpg")).shape == (3, 84, 84)
+    with pytest.raises(media.MediaError, match=r"cut\.jpg.*not an image file Pillow or skimage can read.*truncated"):
+        media.load_image(str(tmp_path / "cut.jpg"))
+
+
+@pytest.mark.parametrize("ext", ["png", "tiff"])
+def test_an_animated_png_or_multipage_tiff_gives_its_first_frame(tmp_path, ext):
+    colours = [(200, 10, 10), (10, 200, 10), (10, 10, 200)]
+    frames = [Image.new("RGB", (20, 20), c) for c in colours]
+    frames[0].save(tmp_path / f"anim.{ext}", save_all=True, append_images=frames[1:])
+    with Image.open(tmp_path / f"anim.{ext}") as im:
+        assert im.n_frames == 3
+    img = media.load_image(str(tmp_path / f"anim.{ext}"), 84)
+    assert img.shape == (3, 84, 84)
+    assert (img.reshape(3, -1) == np.array(colours[0], np.uint8)[:, None]).all()   # a flat first frame stays flat

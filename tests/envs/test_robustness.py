@@ -244,6 +244,19 @@ def test_a_closed_pixel_env_says_so(vector):
             env.envs[1].reset()
 
 
+@pytest.mark.parametrize("vector", [False, True])
+def test_a_closed_state_env_says_so(vector):
+    """A state env has no renderer to fail on: close() itself must mark it closed (docs/envs.md)."""
+    env = make_vector("cheetah/run", obs="state", num_envs=2) if vector else make("cheetah/run", obs="state",
+                                                                                  distraction="gaussian")
+    env.reset()
+    env.close()
+    with pytest.raises(RuntimeError, match="env was closed"):
+        env.step(np.zeros((2, 6)) if vector else np.zeros(6))
+    with pytest.raises(RuntimeError, match="env was closed"):
+        env.reset(seed=1)
+
+
 def test_a_dropped_pixel_env_frees_its_renderer_at_once():
     """An env dropped without close() frees its GL renderer when its last reference goes (no reference cycle that
     keeps GL contexts alive until a garbage collection; a notebook making env after env piles them up)."""

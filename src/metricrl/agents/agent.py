@@ -113,6 +113,9 @@ class Agent:
                  device: str | torch.device = "cpu", precision: str = "fp32"):
         spec.validate()
         self.spec = spec
+        if isinstance(obs_shape, (int, np.integer)) or not hasattr(obs_shape, "__iter__"):
+            raise ValueError(f"obs_shape must be a tuple, (n,) (state) or (C, H, W) (pixels), got {obs_shape!r}"
+                             + (f": for a state vector write ({obs_shape},)" if isinstance(obs_shape, int) else ""))
         self.obs_shape = tuple(int(s) for s in obs_shape)
         if len(self.obs_shape) not in (1, 3):
             raise ValueError(f"obs_shape must be (n,) (state) or (C, H, W) (pixels), got {obs_shape}")
@@ -130,6 +133,9 @@ class Agent:
             raise ValueError(f"action_repeat must be > 0, got {action_repeat!r}")
         self.action_repeat = float(action_repeat)
         self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device={str(device)!r}, but this torch build sees no CUDA GPU "
+                             f"(torch.cuda.is_available() is False): use device='cpu'")
         self.grad_steps = 0
         self.permutation_fn: Callable[[int], torch.Tensor] | None = None   # tests inject fixed permutations
 
@@ -277,7 +283,8 @@ class Agent:
     def _obs(self, x) -> torch.Tensor:
         t = torch.as_tensor(x, device=self.device)
         if self.pixel:  # scaled once here, not in each of the update's 4-6 encoder passes
-            return pixels_to_float(t, self._pixel_dtype) if t.dtype == torch.uint8 else t
+            # a batch of another rank stays as it is, for the caller's shape check to name it
+            return pixels_to_float(t, self._pixel_dtype) if t.dtype == torch.uint8 and t.dim() == 4 else t
         return t if t.dtype == torch.float32 else t.float()
 
     def _actor_features(self, h: torch.Tensor) -> torch.Tensor:
@@ -288,10 +295,11 @@ class Agent:
     @torch.no_grad()
     def act(self, obs, sample: bool = True) -> np.ndarray:
         """obs (B, *obs_shape) numpy or tensor -> actions np.ndarray (B, |A|) in [-1, 1]."""
-        x = self._obs(obs)
+        x = torch.as_tensor(obs, device=self.device)
         single = x.dim() == len(self.obs_shape)
         if single:
             x = x.unsqueeze(0)
+        x = self._obs(x)
         if tuple(x.shape[1:]) != self.obs_shape or x.dim() != len(self.obs_shape) + 1:
             raise ValueError(f"act: obs of shape {tuple(np.shape(obs))} does not fit this agent's obs_shape "
                              f"{self.obs_shape}: pass one observation {self.obs_shape} or a batch (B, *obs_shape)")

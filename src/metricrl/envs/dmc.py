@@ -285,6 +285,7 @@ class DistractingDMCEnv(gym.Env):
         self.projection = None if self.state_distraction is None else self.state_distraction.projection
         self._t = 0
         self._needs_reset = True      # step() before the first reset() is an error
+        self._closed = False
         self._stack = self._clean_stack = None
 
     # ------------------------------------------------------------------------------- internals
@@ -323,7 +324,12 @@ class DistractingDMCEnv(gym.Env):
         return info
 
     # --------------------------------------------------------------------------------- gym API
+    def _check_open(self):
+        if self._closed:   # a pixel env would fail at its first render; a state env must not run on silently
+            raise RuntimeError("The env was closed; build a new env with make() / make_vector().")
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._check_open()
         super().reset(seed=seed)
         if seed is not None:
             self.reseed(seed)
@@ -345,6 +351,7 @@ class DistractingDMCEnv(gym.Env):
 
     def _physics_step(self, action):
         """Action repeat with the reward summed; returns (reward, truncated, extra_info or None)."""
+        self._check_open()
         if self._needs_reset:
             raise RuntimeError("step() called before reset(); call reset() first.")
         if self._t >= self.max_steps:
@@ -409,6 +416,7 @@ class DistractingDMCEnv(gym.Env):
     def close(self):
         if self._renderer is not None:
             self._renderer.close()
+        self._closed = True
         super().close()
 
     # ------------------------------------------------------------------------------ extensions

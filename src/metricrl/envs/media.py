@@ -267,10 +267,12 @@ def load_image(path, size: int = 84, gray: bool = False) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
     from skimage.io import imread
 
+    n_frames = 1
     try:
         with Image.open(str(path)) as im:      # lazy: reads the header only
             # several frames (an animation, a camera's MPO JPEG): imread decides, as for any other mode
-            convert = im.mode in _PILLOW_TO_RGB and getattr(im, "n_frames", 1) == 1
+            n_frames = int(getattr(im, "n_frames", 1))
+            convert = im.mode in _PILLOW_TO_RGB and n_frames == 1
             arr = np.asarray(im.convert("RGB")) if convert else None
     except UnidentifiedImageError:
         arr = None  # e.g. a float32 TIFF: Pillow cannot open it, imread (tifffile) can
@@ -281,7 +283,15 @@ def load_image(path, size: int = 84, gray: bool = False) -> np.ndarray:
         if arr is None or np.asarray(arr).size == 0:
             raise MediaError(f"{str(path)!r} is not an image file Pillow or skimage can read (empty, truncated, "
                              "or not an image despite its extension)") from None
-    img = _resize_rgb(imread(str(path)) if arr is None else arr, size)[None]
+    if arr is None:
+        try:
+            arr = imread(str(path))
+        except OSError as e:   # Pillow: "image file is truncated (N bytes not processed)"
+            raise MediaError(f"{str(path)!r} is not an image file Pillow or skimage can read: {e} (a truncated "
+                             "download? fetch it again)") from None
+        if n_frames > 1 and arr.ndim in (3, 4) and arr.shape[0] == n_frames:
+            arr = arr[0]       # an animated PNG / multi-page TIFF: its first frame, as an MPO JPEG's first image
+    img = _resize_rgb(arr, size)[None]
     if gray:
         img = _to_gray(img)
     out = img[0]
@@ -316,6 +326,39 @@ def _declared_frames(container, stream) -> int:
     return min(frames, by_duration) if by_duration > 0 else frames
 
 
+def _declared_seconds(container, stream) -> float:
+    """The video stream's length in seconds as its container declares it, 0 if unknown.
+
+    A variable-frame-rate clip (a phone or screen recording; AVI's null "drop" frames) decodes fewer frames
+    than its count or duration x average rate suggests, but its frames still reach its declared end; a cut-off
+    file's frames stop short of it. avi: declared frames / rate (its stream duration of a cut-off file is
+    estimated from the file's size); mp4 / mov: the stream's duration; webm / mkv with one stream: the
+    segment's duration."""
+    names = container.format.name.split(",")
+    try:
+        rate = float(stream.average_rate or 0)
+        if "avi" in names:
+            return int(stream.frames or 0) / rate if rate > 0 else 0.0
+        if "mp4" in names and stream.duration and stream.time_base:
+            return float(stream.duration * stream.time_base)
+        if "matroska" in names and len(container.streams) == 1 and container.duration:
+            return container.duration / 1e6
+    except (TypeError, ValueError, ZeroDivisionError):
+        pass
+    return 0.0
+
+
+def _decoded_seconds(first_time, last_time, stream) -> float:
+    """Seconds the decoded frames span (first frame's start to last frame's end), 0 if the times are unknown."""
+    try:
+        rate = float(stream.average_rate or 0)
+        if first_time is None or last_time is None or rate <= 0:
+            return 0.0
+        return float(last_time) - float(first_time) + 1.0 / rate
+    except (TypeError, ValueError, ZeroDivisionError):
+        return 0.0
+
+
 @functools.lru_cache(maxsize=32)
 def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None = None) -> np.ndarray:
     """Decode one clip to (T, C, size, size) uint8, read-only (cached). Raises on failure."""
@@ -341,17 +384,26 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
             if not container.streams.video:   # e.g. an audio-only download (decode(video=0) says 'tuple index')
                 raise MediaError(f"{str(path)!r} has no video stream (streams: "
                                  f"{', '.join(st.type for st in container.streams) or 'none'})")
-            declared = _declared_frames(container, container.streams.video[0])
+            stream = container.streams.video[0]
+            declared = _declared_frames(container, stream)
+            first_time = last_time = None
             for frame in container.decode(video=0):
                 out.append(frame.reformat(width=size, height=size, format="rgb24",
                                           interpolation="BILINEAR").to_ndarray())
+                first_time = frame.time if first_time is None else first_time
+                last_time = frame.time
                 if max_frames is not None and len(out) >= max_frames:
                     break
+            declared_s = _declared_seconds(container, stream)
+            decoded_s = _decoded_seconds(first_time, last_time, stream)
+            frame_s = 1.0 / float(stream.average_rate) if stream.average_rate else 0.0
         frames = np.stack(out).transpose(0, 3, 1, 2) if out else np.zeros((0, 3, size, size), np.uint8)
         expected = declared if max_frames is None else min(declared, max_frames)
         # a truncated file (interrupted download) ends early without an error; 2 frames of slack for containers
-        # whose declared count is approximate
-        if out and declared > 0 and len(out) < expected - _FRAME_COUNT_SLACK:
+        # whose declared count is approximate. Fewer frames that still reach the declared end are a variable
+        # frame rate, not a cut.
+        reaches_end = declared_s > 0 and decoded_s >= declared_s - (_FRAME_COUNT_SLACK + 1) * frame_s
+        if out and declared > 0 and len(out) < expected - _FRAME_COUNT_SLACK and not reaches_end:
             raise MediaError(f"{str(path)!r} is truncated or corrupt: its container declares {declared} frames, "
                              f"only {len(out)} decode")
     if len(frames) == 0:

@@ -51,6 +51,7 @@ class DistractingVectorEnv:
         infos = [None] * n
         for i, e in enumerate(self.envs):
             if first:
+                e._check_open()
                 e._dm.reset()
                 e._t = 0
                 e._needs_reset = False
