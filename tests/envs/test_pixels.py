@@ -164,6 +164,8 @@ def test_gallery_routes_settings_by_obs_type_and_checks_out_dir_first(tmp_path, 
         demo.write_gallery("cartpole/balance", out_dir=tmp_path, noise_dims=3)
     with pytest.raises(ValueError, match="num_frames"):
         demo.write_gallery("cartpole/balance", out_dir=tmp_path, num_frames=0)
+    with pytest.raises(ValueError, match=r"steps=-1.*integer >= 0"):
+        demo.write_gallery("cartpole/balance", out_dir=tmp_path, steps=-1)
     assert calls == []
     kw = dict(noise_dim=3, num_frames=10, media_dir=str(tmp_path), time_limit=8)
     for obs in ("pixels", "state"):   # the first env of each obs type
@@ -241,3 +243,13 @@ def test_a_dropped_standard_env_does_not_break_the_next_fast_one():
     assert len({f.tobytes() for f in frames}) > 50
     assert abs(100 * _mask(frames[0]).mean() - NOISE_RATIOS["cheetah/run"]) <= 1.5
     env.close()
+
+
+def test_gallery_of_an_episode_shorter_than_its_steps(tmp_path):
+    """time_limit=8 at action repeat 4: 2 agent steps, fewer than the default 5 (stepping on raised)."""
+    from metricrl.envs.demo import write_gallery
+
+    paths = write_gallery("cheetah/run", out_dir=tmp_path, distraction="none", time_limit=8)
+    assert [p.name for p in paths] == ["cheetah-run_pixels_none_train.png", "cheetah-run_pixels_none_eval.png",
+                                       "cheetah-run_state_none.png"]
+    assert all(p.stat().st_size > 0 for p in paths)

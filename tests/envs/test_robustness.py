@@ -357,3 +357,20 @@ def test_large_images_are_shrunk_anti_aliased(tmp_path):
     Image.fromarray(np.repeat(np.repeat(blocks, 30, 0), 30, 1)).save(tmp_path / "blocks.png")
     out = media.load_image(str(tmp_path / "blocks.png"), 84, False)
     assert np.abs(out[:, 1::3, 1::3].astype(int) - blocks.transpose(2, 0, 1)).max() <= 1
+
+
+def test_make_seeds_the_action_space_so_random_actions_repeat():
+    """The README's DF snippet steps with env.action_space.sample(): a fixed seed must give the same actions."""
+    a, b, c = (make("cheetah/run", obs="state", seed=s) for s in (3, 3, 4))
+    xa, xb, xc = ([e.action_space.sample() for _ in range(5)] for e in (a, b, c))
+    assert all(np.array_equal(u, v) for u, v in zip(xa, xb))
+    assert not all(np.array_equal(u, v) for u, v in zip(xa, xc))
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_reset_with_a_bad_seed_names_it(vector):
+    env = make_vector("cheetah/run", obs="state", num_envs=2) if vector else make("cheetah/run", obs="state")
+    for bad in (-1, 1.5, "3"):
+        with pytest.raises(ValueError, match=r"reset\(seed=...\) must be a non-negative integer"):
+            env.reset(seed=bad)
+    env.reset(seed=np.int64(2))

@@ -30,3 +30,9 @@ def test_unknown_task_lists_valid_and_suggests():
 
 def test_dash_alias():
     assert get_task("cheetah-run").name == "cheetah/run"
+
+
+def test_an_unknown_obs_type_is_refused():
+    with pytest.raises(ValueError, match=r"obs='pix': choose 'state' or 'pixels'"):
+        get_task("cheetah/run", obs="pix")
+    assert get_task("cheetah/run", obs="pixels").name == "cheetah/run"

@@ -64,6 +64,8 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
     built (its media loaded) before the first PNG is drawn, so a bad folder writes nothing.
     """
     t = get_task(task)
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"steps={steps!r}: the random steps before each picture must be an integer >= 0")
     valid = (PIXEL_DISTRACTIONS if t.pixels else ()) + (STATE_GALLERY if t.state else ())
     wanted = valid if distraction is None else (
         [d.strip() for d in distraction.split(",")] if isinstance(distraction, str) else list(distraction))
@@ -109,7 +111,7 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
         rng = np.random.default_rng(seed)
         for p, title, env in envs:
             obs, info = env.reset()
-            for _ in range(steps):
+            for _ in range(min(int(steps), env.max_steps)):   # a short time_limit ends the episode first
                 obs, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim))
             (_frames_png if env.obs_type == "pixels" else _state_png)(p, obs, info["clean_obs"], title)
             paths.append(p)

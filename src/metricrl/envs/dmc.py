@@ -265,6 +265,7 @@ class DistractingDMCEnv(gym.Env):
         self._a_low = aspec.minimum.astype(np.float64)
         self._a_scale = (aspec.maximum - aspec.minimum).astype(np.float64) / 2.0
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=aspec.shape, dtype=np.float32)
+        self.action_space.seed(int(seed))    # action_space.sample() repeats with make(seed=...) too
         self.action_dim = int(aspec.shape[0])
         self.state_dim = int(sum(int(np.prod(v.shape)) for v in self._dm.observation_spec().values()))
 
@@ -330,6 +331,9 @@ class DistractingDMCEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._check_open()
+        if seed is not None and not is_int(seed, 0):
+            raise ValueError(f"reset(seed=...) must be a non-negative integer (or None), got {seed!r}")
+        seed = None if seed is None else int(seed)   # gymnasium refuses numpy integers
         super().reset(seed=seed)
         if seed is not None:
             self.reseed(seed)

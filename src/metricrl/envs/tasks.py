@@ -119,6 +119,8 @@ def get_task(name: str | Task, obs: str | None = None) -> Task:
     With ``obs`` ("state" or "pixels") the task must belong to that benchmark. Unknown names raise a
     ``ValueError`` listing the valid names and the closest match.
     """
+    if obs not in (None, "state", "pixels"):
+        raise ValueError(f"obs={obs!r}: choose 'state' or 'pixels' (or None for any task)")
     if isinstance(name, Task):
         task = name
     else:

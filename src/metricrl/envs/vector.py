@@ -68,6 +68,8 @@ class DistractingVectorEnv:
 
     # --------------------------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None and not is_int(seed, 0):
+            raise ValueError(f"reset(seed=...) must be a non-negative integer (or None), got {seed!r}")
         if seed is not None:
             for i, e in enumerate(self.envs):
                 e.reseed(seed + i)
