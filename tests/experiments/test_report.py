@@ -127,6 +127,19 @@ def oracle_bootstrap(tasks, reps=4000, seed=123):
     return dict(lo=lo, hi=hi, iqm_lo=ilo, iqm_hi=ihi)
 
 
+def test_ragged_mean_ci_against_an_independent_bootstrap():
+    """Tasks with 5, 3 and 2 runs: the CI of the mean of task means, each task resampled on its own."""
+    rng = np.random.default_rng(1)
+    tasks = [rng.normal(10, 3, 5), rng.normal(0, 1, 3), rng.normal(-4, 2, 2)]
+    lo, hi = rp.ragged_mean_ci(tasks, reps=4000)
+    o = oracle_bootstrap(tasks, reps=4000)
+    width = o["hi"] - o["lo"]
+    assert lo == pytest.approx(o["lo"], abs=0.1 * width) and hi == pytest.approx(o["hi"], abs=0.1 * width)
+    assert lo < np.mean([t.mean() for t in tasks]) < hi
+    assert all(np.isnan(rp.ragged_mean_ci([[1.0], [2.0]], reps=100)))     # one run per task: no CI
+    assert all(np.isnan(rp.ragged_mean_ci(tasks, reps=0)))
+
+
 def oracle_poi(x, y):
     """P(X > Y) + P(X = Y) / 2 per task (columns), averaged over tasks."""
     return float(np.mean([(np.greater.outer(x[:, j], y[:, j]) + 0.5 * np.equal.outer(x[:, j], y[:, j])).mean()
@@ -147,6 +160,15 @@ def test_poi_and_unequal_seeds():
             for sd, v in d.items()]
     agg = rp.aggregate_table(recs, ["return_id"], reps=200).set_index("method")
     assert agg.loc["sac", "mean"] == pytest.approx((2.0 + 5.5) / 2) and "unequal seeds" in agg.loc["sac", "flags"]
+    # the mean's CI is over the same runs as the mean: each task resampled from its own runs, so task a's mean
+    # takes values in [1, 3] and b's in [5, 6], the mean of the two in [3, 4.5]; the matrix (a's seeds 1, 2 only)
+    # kept every resample at <= 4 (sd ~0.29 around 3.75 now: the upper end ~4.3)
+    assert agg.loc["sac", "ci_lo"] <= agg.loc["sac", "mean"] <= agg.loc["sac", "ci_hi"]
+    assert 3.0 <= agg.loc["sac", "ci_lo"] and 4.0 < agg.loc["sac", "ci_hi"] <= 4.5
+    st = rp.aggregate_table(recs, ["return_id"], method="seed-t").set_index("method")
+    # seed-t over the seeds in both tasks (1, 2): per-seed averages 3 and 4 -> mean 3.5, t-interval around it
+    assert st.loc["sac", "mean"] == pytest.approx(3.5)
+    assert st.loc["sac", "ci_lo"] < 3.5 < st.loc["sac", "ci_hi"] and "seed-t CI over the 2 seed(s)" in st.loc["sac", "flags"]
     poi = rp.poi_table(recs, ["return_id"], reps=100)
     assert len(poi) == 1 and poi.baseline.iloc[0] == "sac" and poi.poi.iloc[0] == pytest.approx(1.0)
 

@@ -164,6 +164,24 @@ def rliable_aggregate(mat: np.ndarray, reps: int = 2000, level: float = CI_LEVEL
     return out
 
 
+def ragged_mean_ci(per_task: Sequence[Sequence[float]], reps: int = 2000, level: float = CI_LEVEL, seed: int = 0
+                   ) -> tuple[float, float]:
+    """Stratified-bootstrap percentile CI of the mean of task means when tasks have unequal run counts: each
+    resample draws, per task, as many of its own runs (with replacement) as it has. With equal counts this is
+    the same estimator as :func:`rliable_aggregate`'s (another random stream). (NaN, NaN) without a task of
+    two or more runs, or for reps <= 0."""
+    xs = [np.asarray(x, float) for x in per_task if len(x)]
+    if not xs or max(len(x) for x in xs) < 2 or reps <= 0:
+        return math.nan, math.nan
+    rs = np.random.RandomState(seed)
+    total = np.zeros(reps)
+    for x in xs:
+        total += x[rs.randint(len(x), size=(reps, len(x)))].mean(axis=1)
+    alpha = (1.0 - level) / 2
+    lo, hi = np.percentile(total / len(xs), [100 * alpha, 100 * (1.0 - alpha)])
+    return float(lo), float(hi)
+
+
 _POI_CHUNK = 2 ** 20  # rliable_poi: bootstrap draws per chunk of resamples (~25 MB of intermediates)
 
 
@@ -656,20 +674,31 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
             mat, _, dropped = score_matrix(per_task)
             boot = rliable_aggregate(mat, reps=reps)
             n_runs = int(sum(len(d) for d in per_task.values()))
-            if dropped:  # the exact mean of task means over every run; CIs and IQM from the matrix
+            if dropped and rliable_modules() is not None:
+                # the mean of task means over every run, and its CI by resampling each task's own runs (the
+                # matrix's CI would describe another subset: a mean outside its own interval); IQM from the matrix
                 boot["mean"] = float(np.mean([np.mean(list(d.values())) for d in per_task.values()]))
-            if method == "seed-t":
+                boot["lo"], boot["hi"] = ragged_mean_ci([list(d.values()) for d in per_task.values()], reps)
+            elif dropped:
+                boot["mean"] = float(np.mean([np.mean(list(d.values())) for d in per_task.values()]))
+            mean = boot["mean"]
+            if method == "seed-t":  # mean and interval over the seeds present in every task
                 st = seed_t_aggregate(list(per_task.values()))
-                lo, hi = st["lo"], st["hi"]
+                mean, lo, hi = (st["mean"], st["lo"], st["hi"]) if dropped else (mean, st["lo"], st["hi"])
             else:
                 lo, hi = boot["lo"], boot["hi"]
             missing = sorted(all_tasks[setting] - set(per_task))
             flags = []
             if missing:
                 flags.append("missing tasks: " + ",".join(missing))
-            if dropped:
-                flags.append(f"unequal seeds across tasks: IQM and bootstrap CIs use {mat.shape[0]} seed(s) per "
-                             f"task ({dropped} run(s) left out)")
+            if dropped and method == "seed-t":
+                flags.append(f"unequal seeds across tasks: mean and seed-t CI over the {st['n_seeds']} seed(s) "
+                             f"present in every task, IQM over {mat.shape[0]} seed(s) per task ({dropped} run(s) "
+                             "left out of the IQM)")
+            elif dropped:
+                flags.append(f"unequal seeds across tasks: mean and its CI over every run (each task resampled "
+                             f"on its own); IQM and its CI over {mat.shape[0]} seed(s) per task ({dropped} run(s) "
+                             "left out of the IQM)")
             if mat.shape[0] < 2:
                 flags.append("a task with one seed: no CI" if n_runs > len(per_task) else "one seed per task: no CI")
             scored = [r for rs in by_task.values() for r in rs if np.isfinite(r.scores.get(m, math.nan))]
@@ -683,7 +712,7 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
             if _trivial_df(m, next(iter(by_task.values()))[0].distraction):
                 flags.append(_TRIVIAL_DF)
             rows.append(dict(setting=setting, method=meth, metric=m, n_tasks=len(per_task),
-                             n_runs=n_runs, mean=boot["mean"], ci_lo=lo, ci_hi=hi,
+                             n_runs=n_runs, mean=mean, ci_lo=lo, ci_hi=hi,
                              ci_method=method, iqm=boot["iqm"], iqm_lo=boot["iqm_lo"], iqm_hi=boot["iqm_hi"],
                              flags="; ".join(flags)))
     bar.close()
@@ -1169,6 +1198,8 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
             lo = [ds.loc[m, "mean"] - ds.loc[m, "ci_lo"] if m in ds.index else np.nan for m in methods]
             hi = [ds.loc[m, "ci_hi"] - ds.loc[m, "mean"] if m in ds.index else np.nan for m in methods]
             err = np.array([lo, hi], float)
+            # matplotlib refuses a negative whisker; a bootstrap interval can (rarely) miss its point estimate
+            err = np.where(np.isfinite(err), np.maximum(err, 0.0), err)
             ax.bar(xs, np.nan_to_num(means), color=[colors[m] for m in methods])
             has_ci = np.isfinite(err).all(axis=0)  # one seed: no CI, so no (zero-length) error bar either
             if has_ci.any():
