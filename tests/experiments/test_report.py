@@ -1333,3 +1333,72 @@ def test_the_gap_table_lists_settings_in_order_then_methods_in_the_papers_order(
     assert len(settings) == 2 and settings[0].startswith("pixels/images"), rows    # the paper's background order
     assert [r[1] for r in rows] == ["sac", "simsr", "sac", "simsr"], rows
     assert [r[3] for r in rows] == ["20.0", "50.0", "20.0", "50.0"]                  # ID 500 - OOD 480 / 450
+
+
+def test_a_report_into_the_same_folder_removes_what_the_earlier_one_wrote_and_this_one_did_not(tmp_path):
+    for agent, v in (("sac", 100), ("dbc", 200)):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / f"{agent}{seed}", agent=agent, seed=seed, steps=1000,
+                     evals=[(1000, v + seed, 0.5)])
+    out = tmp_path / "rep"
+    rp.build_report([tmp_path / "runs"], out, metrics=["return_id"], reps=20, poi_reps=0, figures=True)
+    assert (out / "poi.csv").exists() and list((out / "figures").glob("*.png"))
+    (out / "my_notes.txt").write_text("mine")              # not the report's: stays
+    rep = rp.build_report([tmp_path / "runs"], out, metrics=["return_id"], reps=20, poi_reps=0, figures=False,
+                          methods=["sac"])
+    assert not (out / "poi.csv").exists() and not list((out / "figures").glob("*.png"))   # one method: no PoI
+    assert (out / "my_notes.txt").read_text() == "mine"
+    assert {p.name for p in out.iterdir() if p.is_file() and not p.name.startswith(".")} == (
+        {Path(f).name for f in rep.files} | {"my_notes.txt"})
+
+
+def test_methods_takes_a_split_methods_exact_name(tmp_path):
+    """'dbc[lambda_M=0.3]' is a method name the report prints; as a glob its brackets are a character class."""
+    for seed, lam in ((1, 0.3), (2, 0.5)):
+        d = make_run(tmp_path / "runs" / f"dbc{seed}", agent="dbc", seed=seed, steps=1000, evals=[(1000, seed, 0.5)])
+        cfg = yaml.safe_load((d / "config.yaml").read_text())
+        cfg["agent"]["lambda_M"] = lam
+        (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=0,
+                          figures=False)
+    names = sorted({r.method for r in rep.records})
+    assert len(names) == 2 and all(n.startswith("dbc[") for n in names)
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep2", metrics=["return_id"], reps=20, poi_reps=0,
+                          figures=False, methods=[names[0]])
+    assert {r.method for r in rep.records} == {names[0]}
+
+
+def test_bad_resample_counts_and_a_bad_update_times_csv_are_refused_before_any_file(tmp_path):
+    make_run(tmp_path / "runs" / "s1", steps=1000, evals=[(1000, 1, 0.5)])
+    for kw in (dict(reps=-5), dict(poi_reps=-1), dict(reps=2.5)):
+        with pytest.raises(ValueError, match="resamples must be an integer >= 0"):
+            rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], **kw)
+    (tmp_path / "t.csv").write_text("method,ms\nsac,5\n")
+    with pytest.raises(ValueError, match="obs"):
+        rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], update_times=tmp_path / "t.csv")
+    assert not [p for p in (tmp_path / "rep").rglob("*") if p.is_file()]
+
+
+def test_poi_of_one_run_against_several_has_a_ci_and_says_what_it_resamples(tmp_path):
+    make_run(tmp_path / "runs" / "a", agent="sac", steps=1000, evals=[(1000, 1, 0.5)])
+    for seed, v in ((1, 0.0), (2, 2.0), (3, 3.0)):
+        make_run(tmp_path / "runs" / f"b{seed}", agent="simsr", seed=seed, steps=1000, evals=[(1000, v, 0.5)])
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=50, poi_reps=200,
+                    figures=False)
+    row = pd.read_csv(tmp_path / "rep" / "poi.csv").set_index("method").loc["simsr"]
+    assert row.poi == pytest.approx(2 / 3)           # 2 of simsr's 3 runs beat sac's one
+    assert 0 <= row.poi_lo < row.poi_hi <= 1 and "no CI" not in row["flags"]
+    assert "one run per task of sac: the CI resamples simsr's runs only" in row["flags"]
+
+
+def test_a_copy_with_a_score_is_kept_over_a_finished_copy_without_one_and_a_bad_seed_is_unreadable(tmp_path):
+    make_run(tmp_path / "runs" / "a_empty", seed=1, steps=1000, evals=[])            # finished, no eval row
+    (tmp_path / "runs" / "a_empty" / "summary.json").write_text(json.dumps({"status": "finished", "step": 1000,
+                                                                             "budget": 1000}))
+    make_run(tmp_path / "runs" / "b_scored", seed=1, steps=1000, evals=[(900, 40, 0.5), (1000, 60, 0.5)],
+             status="running")
+    make_run(tmp_path / "runs" / "c_badseed", seed="abc", steps=1000, evals=[(1000, 7, 0.5)])
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=0,
+                          figures=False)
+    assert rep.per_task.iloc[0]["mean"] == pytest.approx(60.0) and rep.per_task.iloc[0].seeds == "1"  # window: step 1000
+    assert [p for p, why in rep.unreadable if "c_badseed" in p and "seed 'abc' is not an integer" in why]

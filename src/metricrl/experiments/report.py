@@ -507,8 +507,12 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
                 flags.append(f"{m}: no finite value in the window (NaN/inf), not scored")
             elif bad:
                 flags.append(f"{m}: {bad} of {len(rows)} window points NaN/inf, left out")
+    seed = _num(cfg.get("seed", 0))
+    if not (math.isfinite(seed) and seed == int(seed) and seed >= 0) or isinstance(cfg.get("seed"), bool):
+        # seed 0 in its place would merge it with another run's seed 0
+        raise ValueError(f"its config.yaml's seed {cfg.get('seed')!r} is not an integer >= 0")
     rec = RunRecord(str(path), str(cfg.get("task", "?")), params["obs"], params["distraction"], setting,
-                    params, str(agent), fields, int(_num(cfg.get("seed", 0), 0)), status, budget, last,
+                    params, str(agent), fields, int(seed), status, budget, last,
                     win, source, npts, fallback, scores, flags=flags, config_keys=_config_keys(cfg, path))
     return rec, ev
 
@@ -516,7 +520,8 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
 def _mark_duplicates(records: list[RunRecord]) -> None:
     """Runs with the same setting, task, method and seed (a run folder copied elsewhere, two roots that overlap,
     a short pilot next to the full run): one is used (the largest budget, then finished, then the longest, then
-    the first path), the others are flagged and not scored, so that a seed is never counted twice."""
+    the first path; a copy with a score before one without), the others are flagged and not scored, so that a
+    seed is never counted twice."""
     groups: dict[tuple, list[RunRecord]] = {}
     for r in records:
         groups.setdefault((r.setting, r.task, r.method, r.seed), []).append(r)
@@ -524,7 +529,9 @@ def _mark_duplicates(records: list[RunRecord]) -> None:
         if len(rs) < 2:
             continue
         last = lambda r: r.last_step if np.isfinite(r.last_step) else -1.0  # noqa: E731
-        keep = sorted(rs, key=lambda r: (-r.budget, r.status != "finished", -last(r), -r.n_points, r.path))[0]
+        unscored = lambda r: not any(np.isfinite(v) for v in r.scores.values())  # noqa: E731 - empty eval.csv
+        keep = sorted(rs, key=lambda r: (-r.budget, unscored(r), r.status != "finished", -last(r), -r.n_points,
+                                         r.path))[0]
         for r in rs:
             if r is not keep:
                 r.duplicate_of = keep.path
@@ -791,8 +798,11 @@ def poi_table(records: list[RunRecord], metrics: Sequence[str], baseline: str = 
             flags.append(f"tasks in common only ({len(tasks)})")
         if dx or dy:
             flags.append(f"unequal seeds across tasks: {dx + dy} run(s) left out")
-        if mx.shape[0] == 1 or my.shape[0] == 1:  # Mann-Whitney of one run against one: P is 0, 0.5 or 1
+        if mx.shape[0] == 1 and my.shape[0] == 1:  # Mann-Whitney of one run against one: P is 0, 0.5 or 1
             flags.append("one run per task: P is 0, 0.5 or 1 per task, no CI")
+        elif mx.shape[0] == 1 or my.shape[0] == 1:   # the CI resamples the other side only
+            flags.append(f"one run per task of {meth if mx.shape[0] == 1 else base}: the CI resamples "
+                         f"{base if mx.shape[0] == 1 else meth}'s runs only")
         rows.append(dict(setting=setting, metric=m, group=group, method=meth, baseline=base, n_tasks=len(tasks),
                          n_runs=mx.size, n_runs_baseline=my.size, poi=p, poi_lo=lo, poi_hi=hi,
                          flags="; ".join(flags)))
@@ -1516,6 +1526,12 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         raise ValueError(f"unknown metric(s) {sorted(unknown)}; choose from {', '.join(METRICS)}")
     if agg_ci not in ("bootstrap", "seed-t"):
         raise ValueError(f"agg_ci={agg_ci!r}; choose bootstrap or seed-t")
+    for name, v in (("reps", reps), ("poi_reps", poi_reps)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"--{name.replace('_', '-')} {v}: the number of bootstrap resamples must be an "
+                             "integer >= 0 (0: no CI)")
+    # checked before any file is written: a bad CSV would otherwise leave a report without report.md
+    ut = update_time_table(update_times) if update_times else pd.DataFrame()
     records: list[RunRecord] = []
     curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
     bad: list[tuple[str, str]] = []
@@ -1542,9 +1558,11 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     if methods:
         from fnmatch import fnmatchcase
 
-        keep = [r for r in records if any(fnmatchcase(r.method, p) or fnmatchcase(r.agent, p) for p in methods)]
-        unmatched = [p for p in methods if not any(fnmatchcase(r.method, p) or fnmatchcase(r.agent, p)
-                                                   for r in records)]
+        def hit(r: RunRecord, p: str) -> bool:   # the exact name first: 'dbc[lambda_M=0.3]' is a glob class
+            return p in (r.method, r.agent) or fnmatchcase(r.method, p) or fnmatchcase(r.agent, p)
+
+        keep = [r for r in records if any(hit(r, p) for p in methods)]
+        unmatched = [p for p in methods if not any(hit(r, p) for r in records)]
         if unmatched and records:
             raise ValueError(f"--methods {' '.join(unmatched)} matches no run's method; the methods found: "
                              + ", ".join(_order_methods({r.method for r in records})))
@@ -1605,7 +1623,6 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     if not ln.empty:
         ln.to_csv(out / "ln_table.csv", index=False)
         files.append(out / "ln_table.csv")
-    ut = update_time_table(update_times) if update_times else pd.DataFrame()
     if not ut.empty:
         ut.to_csv(out / "update_time.csv", index=False)
         files.append(out / "update_time.csv")
@@ -1646,8 +1663,29 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                                  window, agg_ci, bad, missing, finished_only, poi, fig_error, files, dirs,
                                  (methods, left_out) if methods else None,
                                  {a: f for a, f in inert.items() if any(r.agent == a for r in records)},
-                                 not_reported, views, gap_view))
+                                 not_reported, views, gap_view, reps))
+    _remove_stale(out, files)
     return Report(records, per_task, agg, files, bad, not_reported if (requested or not present) else [])
+
+
+_MANIFEST = ".metricrl-report-files"
+
+
+def _remove_stale(out: Path, files: Sequence[Path]) -> None:
+    """Delete what an earlier report into ``out`` wrote and this one did not (another --methods, fewer
+    settings): a poi.csv or figure left from it would read as this report's. Only files listed in the earlier
+    report's manifest go; nothing else in the folder is touched."""
+    now = {Path(f).resolve().relative_to(out.resolve()).as_posix() for f in files}
+    manifest = out / _MANIFEST
+    try:
+        before = set(manifest.read_text().split("\n")) - {""}
+    except OSError:
+        before = set()
+    for rel in sorted(before - now):
+        p = out / rel
+        if ".." not in Path(rel).parts and p.is_file():
+            p.unlink()
+    manifest.write_text("\n".join(sorted(now)) + "\n")
 
 
 def _own_methods(groups: dict[str, list[str]]) -> dict[str, list[str]]:
@@ -1899,7 +1937,7 @@ def _common_root(paths: Sequence[str]) -> str:
 
 def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, out, window, agg_ci, bad,
               missing, finished_only, poi=None, fig_error="", files=(), dirs=(), method_filter=None,
-              inert=None, not_reported=(), views=None, gap_view=None) -> str:
+              inert=None, not_reported=(), views=None, gap_view=None, reps: int = 2000) -> str:
     md = ["# metricrl report\n"]
     n_fin = sum(r.status == "finished" for r in records)
     root = _common_root([r.path for r in records] + [p for p, _ in bad] + list(missing))
@@ -1944,18 +1982,23 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
         md.append("- **Reporting windows**: " + "; ".join(
             f"[{_fmt_num(lo)}, {_fmt_num(hi)}] steps ({src}, {len(g)} runs)"
             for (lo, hi, src), g in wins.groupby(["window_lo", "window_hi", "window_source"])) + ".")
-    n_partial = int(sum(r.fallback for r in records))
+    # --finished-only: an unfinished run is scored by nothing, so its last-point fallback is not counted
+    n_partial = int(sum(r.fallback for r in records if r.status == "finished" or not finished_only))
     n_dup = sum(bool(r.duplicate_of) for r in records)
-    md.append(f"- **Partial / missing**: {len(records) - n_fin} unfinished, {n_partial} scored from their last "
+    md.append(f"- **Partial / missing**: {len(records) - n_fin} unfinished"
+              + (" (not scored)" if finished_only else "")
+              + f", {n_partial} scored from their last "
               f"eval point (none inside the window), {len(bad)} unreadable, {len(missing)} missing"
               + (f", {n_dup} duplicate(s) of another run's setting, task, method and seed (not used)" if n_dup else "")
               + "; see "
               "[Runs needing attention](#runs-needing-attention).")
     err = rliable_error()
     md.append("- **Statistics**: run score = mean of the eval points inside the window; per task: mean over seeds, "
-              "95% Student-t CI; across tasks: mean of task means and IQM, 95% CI by "
-              + ("rliable's stratified bootstrap (seeds resampled within each task)" if agg_ci == "bootstrap" else
-                 "a t-interval over per-seed task averages (IQM CIs: rliable's stratified bootstrap)")
+              "95% Student-t CI; across tasks: mean of task means and IQM, "
+              + ("no CI (--reps 0)" if reps == 0 and agg_ci == "bootstrap" else
+                 "95% CI by rliable's stratified bootstrap (seeds resampled within each task)"
+                 if agg_ci == "bootstrap" else
+                 "95% CI by a t-interval over per-seed task averages (IQM CIs: rliable's stratified bootstrap)")
               + ("; probability of improvement over the baseline with rliable" if poi is not None and not poi.empty
                  else "") + ".")
     if err:
