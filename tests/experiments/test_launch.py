@@ -323,6 +323,8 @@ def test_ctrl_c_stops_a_local_sweep_without_starting_more_runs(tmp_path):
     out = p.stdout.read().decode()
     assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
     assert sum(r.run_dir.exists() for r in runs) == 2
+    summary = json.loads((tmp_path / "runs" / "slow" / "sweep_summary.json").read_text())
+    assert summary["interrupted"] and (summary["launched"], summary["to_launch"]) == (2, 4)   # 2 started of 4
     assert subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True).returncode == 1  # none left
 
 
@@ -610,7 +612,8 @@ def test_an_interrupted_sweep_replaces_the_previous_summary(tiny, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
     now = json.loads(path.read_text())   # not the first invocation's "done: 1" of 1 run
-    assert now["interrupted"] is True and now["total"] == 2 and now["launched"] == 1 and now["finished"] == 1
+    assert now["interrupted"] is True and now["total"] == 2 and now["finished"] == 1
+    assert now["to_launch"] == 1 and now["launched"] == 0     # interrupted before its one trainer started
 
 
 def test_importing_the_launcher_leaves_logging_handlers_and_their_streams_open():
@@ -637,3 +640,29 @@ def test_importing_the_launcher_leaves_logging_handlers_and_their_streams_open()
     assert out.returncode == 0, out.stderr
     # 20: INFO, submitit's default level; its warnings on stderr only
     assert out.stdout.split() == ["False", "False", "False", "True", "2", "20", "1"]
+
+
+def test_the_train_cmd_environment_variable_skips_the_trainer_config_check_like_train_cmd(tmp_path, monkeypatch,
+                                                                                            capsys):
+    """docs: train_cmd= or METRICRL_TRAIN_CMD; a custom trainer's keys (fake_fail) are not metricrl train's."""
+    import shlex
+
+    f = tmp_path / "f.yaml"
+    f.write_text(TINY_SWEEP + "include:\n  - {task: walker/walk, agent: dbc, fake_fail: true}\n")
+    monkeypatch.setenv("METRICRL_TRAIN_CMD", shlex.join(TRAIN_CMD))
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "steps=1000", "dry_run=true"]) == 0
+    assert "unknown config key" not in capsys.readouterr().err
+    monkeypatch.delenv("METRICRL_TRAIN_CMD")
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "steps=1000", "dry_run=true"]) == 2
+    assert "unknown config key 'fake_fail'" in capsys.readouterr().err
+
+
+def test_a_timed_out_run_is_reported_as_a_time_out(tmp_path, capsys):
+    import shlex
+
+    f = tmp_path / "f.yaml"
+    f.write_text(TINY_SWEEP.replace("agent: [sac, simsr]", "agent: [sac]"))
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "steps=1000", "fake_sleep=30", "timeout=2",
+                       "progress=false", f"train_cmd={shlex.join(TRAIN_CMD)}"]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED (timed out after timeout=2 s" in out and "larger timeout=" in out, out

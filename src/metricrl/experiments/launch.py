@@ -751,6 +751,13 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def _touched_since(path: Path, t0: float) -> bool:
+    try:
+        return path.stat().st_mtime >= t0 - 1.0   # coarse file-system clocks
+    except OSError:
+        return False
+
+
 def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", launcher: str = "local",
                  train_cmd: Sequence[str] | None = None, threads: int = 1, jobs: int | str = "auto",
                  timeout: float | None = None, max_runs: int | None = None, progress: bool = True,
@@ -776,8 +783,10 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     except KeyboardInterrupt:
         # the previous invocation's summary must not stand for this one: what is known now, marked interrupted
         states = [state for _, state, _ in run_status(runs)]
+        started = sum(_touched_since(Path(r.run_dir) / "run.log", t0) for r in todo)  # execute opens it first
         _write_json(path, {"sweep": sweep, "launcher": launcher, "root": str(root), "total": len(runs),
-                           "interrupted": True, "launched": len(todo), "finished": states.count("finished"),
+                           "interrupted": True, "launched": started, "to_launch": len(todo),
+                           "finished": states.count("finished"),
                            "diverged": states.count("diverged"), "wall_time_s": round(time.time() - t0, 2),
                            "logs": "each run's stdout/stderr: <run_dir>/run.log"})
         raise
@@ -805,7 +814,7 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
           + (f", {len(submitted)} submitted" if submitted else "")
           + (f", {len(busy)} busy (a trainer is running in them; not launched again)" if busy else ""), file=out)
     for f in summary["failed_runs"]:
-        print(f"  FAILED {_why_failed(f['rc'], f['status'])}: {f['log']}", file=out)
+        print(f"  FAILED {_why_failed(f['rc'], f['status'], timeout)}: {f['log']}", file=out)
     if diverged:
         print(f"  {len(diverged)} diverged before and not launched again (resumed from its last checkpoint with the "
               "same seed and config it would diverge again; change the config, e.g. a learning rate, or pass "
@@ -818,10 +827,13 @@ def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", lau
     return summary
 
 
-def _why_failed(rc: int | None, status: str) -> str:
+def _why_failed(rc: int | None, status: str, timeout: float | None = None) -> str:
     """One line a researcher can act on, for a run that did not finish."""
     how = ("no exit code: the task or job was lost" if rc is None
-           else f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}")
+           else f"killed by signal {-rc}" if rc < 0
+           else f"timed out after timeout={timeout:g} s, stopped with a checkpoint if it had one; rerun with a "
+                "larger timeout= to resume" if rc == 124 and timeout is not None
+           else f"exit code {rc}")
     what = {"killed": "the trainer died without writing its status (SIGKILL, out of memory, a lost node); "
                       "rerun the sweep to resume from its last checkpoint",
             "running": "still running when the sweep stopped waiting",
