@@ -1163,6 +1163,23 @@ def test_a_checkpoint_is_refused_by_another_configuration_even_without_its_confi
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["40", "80"]
 
 
+def test_a_finished_run_without_its_config_yaml_refuses_another_configuration(tmp_path):
+    """'already finished; nothing to do' must not first write the other command's config.yaml."""
+    from metricrl.training.config import ConfigError
+
+    args = ("agent=sac", "task=cartpole/balance", "obs=state", "distraction=gaussian", "steps=40")
+    run = _run(tmp_path, *args)
+    original = (run / "config.yaml").read_text()
+    (run / "config.yaml").unlink()
+    for other, diff in (("seed=3", r"seed: 1 -> 3"), ("agent=dbc", r"agent: 'sac' -> 'dbc'")):
+        with pytest.raises(ConfigError, match=rf"trained with another configuration \({diff}\).*config.yaml was missing"):
+            _run(tmp_path, *args, other)
+        assert not (run / "config.yaml").exists()
+    _run(tmp_path, *args)                          # the original command: nothing to do, its config.yaml back
+    assert (run / "config.yaml").read_text() == original
+    assert json.loads((run / "summary.json").read_text())["step"] == 40
+
+
 def test_an_unwritable_run_folder_is_a_one_line_error_and_a_finished_one_has_nothing_to_do(tmp_path, monkeypatch):
     import builtins
     import errno as errno_
@@ -1242,3 +1259,16 @@ def test_a_summary_that_cannot_be_written_leaves_no_temporary_file_and_small_siz
     with pytest.raises(OSError, match="No space left"):
         trainer._write_summary("running")
     assert not (tmp_path / "summary.json.tmp").exists()
+
+
+def test_a_budget_that_is_not_a_multiple_of_num_envs_is_scored_at_its_last_step(tmp_path):
+    """steps=80 on 3 envs ends at step 81 (27 vector steps), where the final evaluation is: the default window
+    [76, 80] missed it and summary.json had no score."""
+    from metricrl.experiments.report import load_run
+
+    run = _run(tmp_path, "agent=sac", "task=cartpole/balance", "num_envs=3", "eval_every=80")
+    s = json.loads((run / "summary.json").read_text())
+    assert s["step"] == 81 and [r["step"] for r in _rows(run / "eval.csv")][-1] == "81"
+    assert s["window"] == [76.0, 81.0] and s["eval_points_in_window"] == 1 and s["return_id"] is not None
+    rec, _ = load_run(run)
+    assert rec.window == (76.0, 81.0) and not rec.fallback and rec.n_points == 1

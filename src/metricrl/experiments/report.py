@@ -418,12 +418,16 @@ def setting_key(setting: str, params: dict) -> tuple:
             dim != 32, dim, std, setting)
 
 
-def window_for(budget: float, window: tuple[float, float] | None) -> tuple[tuple[float, float], str]:
+def window_for(budget: float, window: tuple[float, float] | None, num_envs: int = 1
+               ) -> tuple[tuple[float, float], str]:
+    """The trainer's reporting window (``trainer.reporting_window``): a budget that is not a multiple of
+    ``num_envs`` ends at the next multiple, which the last 5% includes."""
     if window is not None:
         return (float(window[0]), float(window[1])), "given"
     if budget >= PAPER_WINDOW[1]:
         return (float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])), "paper [1.95M, 2.05M]"
-    return (0.95 * budget, float(budget)), "last 5% of budget"
+    n = max(1, int(num_envs))
+    return (0.95 * budget, float(-(-int(budget) // n) * n)), "last 5% of budget"
 
 
 def score_run(ev: pd.DataFrame, window: tuple[float, float], metrics: Sequence[str] = METRICS
@@ -483,7 +487,8 @@ def load_run(path: str | Path, window: tuple[float, float] | None = None,
             np.isfinite(_num(v)) for v in own):
         win, source = (_num(own[0]), _num(own[1])), "the run's window="
     else:
-        win, source = window_for(budget, window)
+        n_envs = _num(cfg.get("num_envs", 10), 10.0)
+        win, source = window_for(budget, window, int(n_envs) if np.isfinite(n_envs) and n_envs >= 1 else 1)
     scores, npts, fallback = score_run(ev, win, metrics)
     setting, params = setting_of(cfg)
     last = float(ev["step"].max()) if not ev.empty and "step" in ev else math.nan

@@ -66,12 +66,13 @@ class Preempted(RuntimeError):
 
 
 def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
-    """The paper's [1.95M, 2.05M] when the budget reaches it, else the last 5% of the budget."""
+    """The paper's [1.95M, 2.05M] when the budget reaches it, else the last 5% of the budget, up to the run's
+    last step (a budget that is not a multiple of num_envs ends past it: steps=1000 with 3 envs ends at 1002)."""
     if cfg.window is not None:
         return float(cfg.window[0]), float(cfg.window[1])
     if cfg.steps >= PAPER_WINDOW[1]:
         return float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])
-    return 0.95 * cfg.steps, float(cfg.steps)
+    return 0.95 * cfg.steps, float(-(-cfg.steps // cfg.num_envs) * cfg.num_envs)
 
 
 def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
@@ -804,6 +805,9 @@ class Trainer:
 
         cfg = self.cfg
         finished = self._finished_step()
+        if finished is not None and self._new_config and ckpt.has_state(self.ckpt_dir):
+            # config.yaml deleted from a finished run: "nothing to do" must not adopt another command's config
+            self._check_checkpoint_config()
         if finished is not None:
             log.info("%s already finished at step %d; nothing to do", self.run_dir, finished)
             if not cfg.keep_replay or ckpt.replay_dropped(self.ckpt_dir) is not None:  # or finish a cut-short drop
