@@ -191,3 +191,34 @@ def test_a_config_built_without_build_config_resolves_log_every_too(tmp_path):
                     out=str(tmp_path / "r"))
     assert c.log_every is None and resolved_log_every(c) == 300
     validate(c)  # null until resolved: not a TypeError
+
+
+def test_python_none_is_null_for_nullable_agent_fields_too():
+    assert resolve_agent_spec(cfg("agent=sac", "agent.hidden_dim=None")).hidden_dim is None
+    assert resolve_agent_spec(cfg("agent=dbc-normed", "agent.max_norm_radius=None")).max_norm_radius is None
+    with pytest.raises(ConfigError, match="feature_dim"):
+        resolve_agent_spec(cfg("agent=sac", "agent.feature_dim=None"))   # not nullable: still refused
+
+
+def test_the_default_out_folder_is_the_same_for_the_same_agent_however_it_is_typed(tmp_path, monkeypatch):
+    from metricrl.training.config import default_out
+
+    monkeypatch.chdir(tmp_path)
+    plain = default_out(cfg("agent=sac"))
+    assert plain == default_out(cfg("agent=sac", "agent.lambda_M=0.5"))      # the preset's own value
+    assert plain == default_out(cfg("agent=sac", "agent.feature_dim=50"))
+    assert plain == default_out(cfg("agent=sac", "agent.description=my run"))  # prose
+    assert default_out(cfg("agent=dbc", "agent.lambda_M=1")) == default_out(cfg("agent=dbc", "agent.lambda_M=1.0"))
+    assert default_out(cfg("agent=dbc", "agent.lambda_M=1")) != default_out(cfg("agent=dbc"))
+    assert default_out(cfg("agent=dbc", "agent.lambda_M=0.3")) != default_out(cfg("agent=dbc", "agent.lambda_M=1"))
+    # a run an earlier version started under the raw overrides' hash is found there
+    from pathlib import Path
+
+    from metricrl.training.config import _out_path
+
+    c = cfg("agent=sac", "agent.feature_dim=50")
+    legacy = _out_path(c, dict(c.agent))
+    assert str(legacy) != plain
+    legacy.mkdir(parents=True)
+    (legacy / "config.yaml").write_text("task: cheetah/run\n")
+    assert default_out(c) == str(legacy) and not Path(plain).exists()

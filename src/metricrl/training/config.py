@@ -281,10 +281,14 @@ def resolve_agent_spec(cfg: TrainConfig):
     except (KeyError, ValueError) as e:
         from metricrl.agents import list_presets
 
-        hint = "" if "did you mean" in str(e).lower() else _suggest(name, list_presets())  # say it once
+        # say it once; none for a known name (a broken METRICRL_PLUGINS file: its error says what to fix)
+        hint = "" if "did you mean" in str(e).lower() or name in list_presets() else _suggest(name, list_presets())
         raise ConfigError(f"agent={name!r}:{hint} {e}") from None
     if agent:
-        known = [f.name for f in fields(spec)]
+        types = {f.name: str(f.type) for f in fields(spec)}
+        # agent.hidden_dim=None: Python's spelling of null, as for the top-level keys (_coerce)
+        agent = {k: None if v == "None" and "None" in types.get(k, "") else v for k, v in agent.items()}
+        known = list(types)
         hint = "".join(_suggest(k, known) for k in agent if k not in known)  # agent.lamda_M: did you mean ...
         try:
             spec = spec.replace(**agent)
@@ -511,14 +515,49 @@ def media_abspaths(cfg: TrainConfig) -> dict[str, str]:
     return {k: os.path.abspath(os.path.expanduser(str(getattr(cfg, k)))) for k in MEDIA_KEYS if getattr(cfg, k)}
 
 
-def default_out(cfg: TrainConfig) -> str:
-    """runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash of the other settings>."""
+def _canonical(v: Any) -> Any:
+    """1.0 and 1 (and 1e0) are one value in a folder's hash."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, (list, tuple)):
+        return [_canonical(x) for x in v]
+    return v
+
+
+def _agent_for_hash(cfg: TrainConfig) -> dict:
+    """The preset's name and the fields an ``agent.*`` override changed from the preset's values: an override
+    that restates a preset value (``agent.feature_dim=50``) or prose (``agent.description``) is the same run."""
+    from metricrl.agents import get_preset
+
+    name = cfg.agent.get("name")
+    try:
+        now, base = resolve_agent_spec(cfg).to_dict(), get_preset(name).to_dict()
+    except (ConfigError, KeyError, ValueError, TypeError):
+        return dict(cfg.agent)   # refused later, with the reason
+    out = {"name": name}
+    out.update({k: _canonical(v) for k, v in now.items()
+                if k not in ("name", "description") and k in cfg.agent and _canonical(v) != _canonical(base.get(k))})
+    return out
+
+
+def _out_path(cfg: TrainConfig, agent: dict) -> Path:
     d = dataclasses.asdict(cfg)
     for k in RUNTIME_KEYS | {"seed", "task", "obs", "distraction"}:
         d.pop(k, None)
+    d["agent"] = agent
     digest = hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
     task = cfg.task.replace("/", "-")
-    return str(Path("runs") / task / f"{cfg.obs}-{cfg.distraction}" / cfg.agent["name"] / f"seed_{cfg.seed}-{digest}")
+    return Path("runs") / task / f"{cfg.obs}-{cfg.distraction}" / cfg.agent["name"] / f"seed_{cfg.seed}-{digest}"
+
+
+def default_out(cfg: TrainConfig) -> str:
+    """runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash of the other settings>; the agent's part of the hash
+    is what its overrides change (:func:`_agent_for_hash`)."""
+    new = _out_path(cfg, _agent_for_hash(cfg))
+    legacy = _out_path(cfg, dict(cfg.agent))   # the raw overrides' hash, as versions before 2026-12-24 named it
+    if legacy != new and (legacy / "config.yaml").exists() and not new.exists():
+        return str(legacy)   # a run started by an earlier version resumes where it is
+    return str(new)
 
 
 def config_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
