@@ -222,3 +222,17 @@ def test_the_default_out_folder_is_the_same_for_the_same_agent_however_it_is_typ
     legacy.mkdir(parents=True)
     (legacy / "config.yaml").write_text("task: cheetah/run\n")
     assert default_out(c) == str(legacy) and not Path(plain).exists()
+
+
+@pytest.mark.parametrize("args, match", [
+    (("obs=state", "render_quality=best"), r"render_quality must be 'fast' or 'standard'.*unused with obs=state"),
+    (("obs=state", "num_frames=0"), r"num_frames must be positive"),
+    (("obs=pixels", "noise_std=-1"), r"noise_std must be a finite number >= 0.*unused with obs=pixels"),
+    (("agent=sac", "agent.d_psi=L3"), r"d_psi|psi distance"),
+    (("agent=sac", "agent.d_T=nope"), r"unknown transition distance d_T='nope'"),
+])
+def test_a_bad_value_of_an_unused_setting_is_refused_too(args, match):
+    """A sweep-wide override is unused by some runs; a typo in it must not pass there and fail elsewhere."""
+    with pytest.raises(ConfigError, match=match):
+        c = cfg(*args)
+        resolve_agent_spec(c)

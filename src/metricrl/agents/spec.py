@@ -258,14 +258,15 @@ class MethodSpec:
                 "transition='none' (set agent.transition=probabilistic, or turn it off)")
         if self.reward_variance and not self.lambda_SR > 0:
             bad("reward_variance=True needs a reward signal for the variance model: lambda_SR must be > 0")
+        # names are checked whether or not this spec uses them: a sweep-wide agent.d_psi=L3 must not pass on SAC
+        for kind, name in (("psi", self.d_psi), ("reward", self.d_R)):
+            try:
+                get_distance(kind, name)
+            except ValueError as e:
+                bad(str(e))
+        if self.d_T != "psi" and self.d_T not in list_distances("transition"):
+            bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
         if self.has_metric:
-            for kind, name in (("psi", self.d_psi), ("reward", self.d_R)):
-                try:
-                    get_distance(kind, name)
-                except ValueError as e:
-                    bad(str(e))
-            if self.d_T != "psi" and self.d_T not in list_distances("transition"):
-                bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
             if self.d_R.startswith("rap") and not self.reward_variance:
                 bad(f"d_R={self.d_R!r} needs RAP's reward variance model: set reward_variance=True")
             if self.next_latent.startswith("transition") and self.transition == "none":

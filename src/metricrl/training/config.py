@@ -358,6 +358,16 @@ def validate(cfg: TrainConfig) -> None:
         resolve_settings(cfg.obs, cfg.distraction, env_settings(cfg))
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    # the other obs type's values too: unused here (warned about), but render_quality=best must not pass
+    other = ({"num_frames": cfg.num_frames, "pixel_noise_std": cfg.pixel_noise_std,
+              "render_quality": cfg.render_quality} if cfg.obs == "state" else
+             {"noise_dim": cfg.noise_dim, "noise_std": cfg.noise_std, "noise_mean": cfg.noise_mean,
+              "proj_std": cfg.proj_std})
+    try:
+        resolve_settings("pixels" if cfg.obs == "state" else "state", "none", other)
+    except ValueError as e:
+        raise ConfigError(f"{e} (a {'pixel' if cfg.obs == 'state' else 'state'} setting, unused with "
+                          f"obs={cfg.obs}, but not a valid value)") from None
     for key in ("media_dir", "media_eval_dir"):
         path = getattr(cfg, key)
         if cfg.obs == "pixels" and path is not None and not Path(os.path.expanduser(path)).is_dir():
