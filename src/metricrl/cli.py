@@ -169,6 +169,9 @@ def cmd_evaluate(args: list[str]) -> int:
         if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
             raise ConfigError(f"eval_seed must be a non-negative integer, got {eval_seed!r}")
         out = ov.pop("json", None)
+        if "json" in {a.split("=", 1)[0] for a in rest} and (not isinstance(out, str) or not out.strip()):
+            raise ConfigError(f"json={out!r}: pass the path of the JSON file to write (or a folder ending in /), "
+                              "e.g. json=eval_noise8.json; leave json= out to write it into the run's folder")
         out = None if out is None else os.path.expanduser(str(out))  # a str: a trailing / means a folder
         if out is not None:  # before the (minutes of) evaluation: a destination that cannot be written
             where = Path(out) if out.endswith(("/", os.sep)) or Path(out).is_dir() else Path(out).parent
@@ -224,14 +227,30 @@ def _config_table() -> str:
     return "\n".join(f"  {k:<{kw}}  {v:<{vw}}  {m}".rstrip() for k, v, m in rows)
 
 
-def cmd_presets(args: list[str]) -> int:
-    from metricrl.agents import list_presets
+PRESETS_USAGE = """usage: metricrl presets [NAME ...]
 
+Without a name: every preset with its one-line description. With names: each preset's fields (the MethodSpec)
+as YAML, every one overridable as agent.<field>=<value> on the command line."""
+
+
+def cmd_presets(args: list[str]) -> int:
+    from metricrl.agents import get_preset, list_presets
+
+    if any(a in ("-h", "--help") for a in args):
+        print(PRESETS_USAGE)
+        return 0
     try:
         presets = list_presets()
-    except ValueError as e:  # a METRICRL_PLUGINS entry that does not import
+        specs = [get_preset(a) for a in args]
+    except ValueError as e:  # a METRICRL_PLUGINS entry that does not import, an unknown name
         print(f"metricrl presets: {e}", file=sys.stderr)
         return 2
+    if specs:
+        import yaml
+
+        for spec in specs:
+            print(yaml.safe_dump({spec.name: spec.to_dict()}, sort_keys=False, allow_unicode=True), end="")
+        return 0
     width = max(len(n) for n in presets)
     for name, desc in presets.items():
         print(f"{name:<{width}}  {desc}")
@@ -344,6 +363,15 @@ def _main(argv: list[str] | None) -> int:
         return cmd_train(rest)
     if cmd == "presets":
         return cmd_presets(rest)
+    if cmd in ("tasks", "config") and rest:
+        if any(a in ("-h", "--help") for a in rest):
+            print(f"usage: metricrl {cmd}\n\n" + ("Every task, its action repeat and the benchmark sets it is in."
+                                                  if cmd == "tasks" else
+                                                  "Every train key with its default and what it means."))
+            return 0
+        print(f"metricrl {cmd}: takes no arguments, got {' '.join(rest)}"
+              + ("; `metricrl presets NAME` shows a preset's fields" if cmd == "config" else ""), file=sys.stderr)
+        return 2
     if cmd == "tasks":
         return cmd_tasks(rest)
     if cmd == "config":

@@ -79,3 +79,23 @@ def test_envdemo_draws_the_chosen_distractions_and_checks_every_env_first(tmp_pa
         f"cartpole-balance_pixels_{d}_{s}.png" for d in ("images", "images_gray") for s in ("eval", "train"))
     assert main(["envdemo", str(out), "task=cartpole/balance", "distraction=imagse"]) == 2
     assert "choose from none, " in capsys.readouterr().err
+
+
+def test_presets_with_names_show_their_fields_and_listings_refuse_arguments(capsys):
+    import yaml
+
+    from metricrl.agents import get_preset
+
+    assert main(["presets", "simsr", "dbc-normed"]) == 0
+    shown = yaml.safe_load(capsys.readouterr().out)
+    assert shown["simsr"] == get_preset("simsr").to_dict() and shown["dbc-normed"]["max_norm"] is True
+    assert main(["presets", "simsrr"]) == 2 and "did you mean simsr" in capsys.readouterr().err
+    assert main(["presets", "--help"]) == 0 and "usage: metricrl presets" in capsys.readouterr().out
+    for cmd in ("config", "tasks"):
+        assert main([cmd, "agent=simsr"]) == 2 and "takes no arguments" in capsys.readouterr().err
+        assert main([cmd, "--help"]) == 0 and f"usage: metricrl {cmd}" in capsys.readouterr().out
+
+
+def test_a_seed_too_large_for_the_rngs_is_named(capsys):
+    assert main(["train", "seed=18446744073709551616", "steps=10"]) == 2
+    assert "seed must be at most 2,147,483,647" in capsys.readouterr().err

@@ -323,3 +323,19 @@ def test_results_on_two_folders_of_the_same_name_do_not_overwrite_each_other(run
     paths = [write_result(run_dir, r, f"{tmp_path / 'out'}/") for r in rows]
     assert paths[0] != paths[1] and all(p.name.startswith("step80-media_eval_dir=eval.") for p in paths)
     assert [json.loads(p.read_text())["return_ood"] for p in paths] == [1.0, 2.0]
+
+
+def test_json_true_or_empty_is_refused_before_the_evaluation(run_dir, tmp_path, monkeypatch, capsys):
+    """json=true wrote a file named 'True'; an empty json= wrote into the working folder."""
+    from metricrl import cli
+    from metricrl.training import evaluate_run as E
+
+    def never(*a, **k):
+        raise AssertionError("evaluated")
+
+    monkeypatch.setattr(E, "evaluate_run", never)
+    monkeypatch.chdir(tmp_path)
+    for arg in ("json=true", "json=", "json=null"):
+        assert cli.main(["evaluate", str(run_dir), arg]) == 2, arg
+        assert "pass the path of the JSON file to write" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -297,6 +297,9 @@ def resolve_agent_spec(cfg: TrainConfig):
     return spec
 
 
+MAX_SEED = 2 ** 31 - 1
+
+
 def validate(cfg: TrainConfig) -> None:
     """Cheap checks of every value; raises ConfigError naming the key and its valid choices."""
     from metricrl.envs import get_task
@@ -329,6 +332,8 @@ def validate(cfg: TrainConfig) -> None:
     for key in ("init_steps", "init_updates", "threads", "noise_dim", "seed"):
         if getattr(cfg, key) < 0:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
+    if cfg.seed > MAX_SEED:  # torch and the env seeds (seed + offsets) overflow a 64-bit integer further up
+        raise ConfigError(f"seed must be at most {MAX_SEED:,} (2**31 - 1), got {cfg.seed}")
     if not (math.isfinite(cfg.replay_ratio) and cfg.replay_ratio >= 0):  # inf / nan failed at the first update
         raise ConfigError(f"replay_ratio must be a finite number >= 0, got {cfg.replay_ratio}")
     if not cfg.checkpoint_minutes >= 0:  # nan (never a checkpoint) too; inf: only the final one
