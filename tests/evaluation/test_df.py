@@ -400,3 +400,11 @@ def test_an_out_of_memory_error_is_not_turned_into_a_dtype_hint():
     k = np.ones((2, 2, 3, 4, 4), np.uint8)
     with pytest.raises(RuntimeError, match="not enough memory"):
         denoising_factor(oom, a, k, k)
+
+
+def test_a_rollout_of_one_observation_is_refused_not_scored_minus_one():
+    """Its only negative is itself (distance 0): DF = -1 whatever the encoder."""
+    ro = collect_rollout(wiggle_policy, FakeStateVec(num_envs=1, T=1))
+    assert ro.obs.shape[0] == 1
+    with pytest.raises(ValueError, match="at least 2 rollout observations"):
+        rollout_df(lambda x: x, ro, FakeStateVec(num_envs=1, T=1), np.random.default_rng(0), df_k=4)

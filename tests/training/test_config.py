@@ -236,3 +236,10 @@ def test_a_bad_value_of_an_unused_setting_is_refused_too(args, match):
     with pytest.raises(ConfigError, match=match):
         c = cfg(*args)
         resolve_agent_spec(c)
+
+
+def test_df_on_a_single_eval_observation_is_refused_at_once():
+    with pytest.raises(ConfigError, match=r"df=true with eval_episodes=1 x max_episode_steps=1.*df=false"):
+        cfg("eval_episodes=1", "max_episode_steps=1")
+    assert not cfg("eval_episodes=1", "max_episode_steps=1", "df=false").df
+    assert cfg("eval_episodes=2", "max_episode_steps=1").df

@@ -141,8 +141,9 @@ def rollout_df(
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     m = rollout.obs.shape[0]
-    if m == 0:
-        raise ValueError("the rollout has no observations to use as anchors")
+    if m < 2:   # one observation would be its own only negative: DF = -1 for any encoder
+        raise ValueError(f"the DF needs at least 2 rollout observations (the negatives are the rollout's "
+                         f"observations), got {m}")
     if max_anchors is not None and max_anchors < 1:
         raise ValueError(f"max_anchors must be >= 1 or None, got {max_anchors}")
     if max_anchors is not None and max_anchors < m:

@@ -332,6 +332,10 @@ def validate(cfg: TrainConfig) -> None:
     for key in ("init_steps", "init_updates", "threads", "noise_dim", "seed"):
         if getattr(cfg, key) < 0:
             raise ConfigError(f"{key} must be >= 0, got {getattr(cfg, key)}")
+    if cfg.df and cfg.max_episode_steps is not None and 0 < cfg.eval_episodes * cfg.max_episode_steps < 2:
+        raise ConfigError(f"df=true with eval_episodes={cfg.eval_episodes} x max_episode_steps="
+                          f"{cfg.max_episode_steps}: the DF needs at least 2 eval observations (its negatives are the "
+                          "rollout's other observations); pass df=false or more steps / episodes")
     if cfg.seed > MAX_SEED:  # torch and the env seeds (seed + offsets) overflow a 64-bit integer further up
         raise ConfigError(f"seed must be at most {MAX_SEED:,} (2**31 - 1), got {cfg.seed}")
     if not (math.isfinite(cfg.replay_ratio) and cfg.replay_ratio >= 0):  # inf / nan failed at the first update
