@@ -444,7 +444,7 @@ def test_a_corrupt_checkpoint_falls_back_to_the_previous_one_and_still_equals_un
 
     with caplog.at_level("WARNING", logger="metricrl"):
         train(build_config(parse_overrides([*RESUME, f"out={out}"])))
-    assert "could not be read" in caplog.text and "resuming from state.prev.pt" in caplog.text
+    assert "could not be read" in caplog.text and "using state.prev.pt instead" in caplog.text
     assert _strip(_rows(out / "eval.csv")) == _strip(_rows(ref / "eval.csv"))
     assert _strip(_rows(out / "train.csv")) == _strip(_rows(ref / "train.csv"))
     from metricrl.training import checkpoint as ckpt
@@ -682,7 +682,12 @@ def test_second_ctrl_c_stops_at_once_and_the_run_stays_resumable(tmp_path):
     proc.send_signal(signal.SIGINT)
     assert proc.wait(60) == 130
     assert b"interrupted; rerun the same command" in proc.stdout.read()
-    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted"
+    # where the rerun resumes: the last checkpoint, at or before the step it stopped at
+    ck = torch.load(out / "checkpoint" / "state.pt", weights_only=False)
+    assert isinstance(s["checkpoint_step"], int) and 0 < s["checkpoint_step"] <= s["step"]
+    assert s["checkpoint_step"] == ck["counters"]["step"], (s, ck["counters"])
     proc = _cli(args)
     assert proc.wait(300) == 0
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["800", "1600", "2400"]
@@ -1270,5 +1275,7 @@ def test_a_budget_that_is_not_a_multiple_of_num_envs_is_scored_at_its_last_step(
     s = json.loads((run / "summary.json").read_text())
     assert s["step"] == 81 and [r["step"] for r in _rows(run / "eval.csv")][-1] == "81"
     assert s["window"] == [76.0, 81.0] and s["eval_points_in_window"] == 1 and s["return_id"] is not None
+    assert type(s["last_eval"]["step"]) is int and s["last_eval"]["step"] == 81      # a counter, not 81.0
+    assert type(s["last_eval"]["return_id"]) is float
     rec, _ = load_run(run)
     assert rec.window == (76.0, 81.0) and not rec.fallback and rec.n_points == 1

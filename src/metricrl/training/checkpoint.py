@@ -132,7 +132,7 @@ def load_state(folder: Path) -> tuple[dict, Path]:
             errors.append(f"{name}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
             continue
         if errors:
-            logging.getLogger("metricrl").warning("checkpoint %s could not be read (%s); resuming from %s",
+            logging.getLogger("metricrl").warning("checkpoint %s could not be read (%s); using %s instead",
                                                   folder / STATE, "; ".join(errors), path.name)
         return state, path
     if not errors:

@@ -1046,9 +1046,12 @@ class Trainer:
             vals = [float(r[key]) for r in inside if r.get(key) not in (None, "")]
             summary[key] = float(np.mean(vals)) if vals else None
         if rows:
-            summary["last_eval"] = {k: (float(v) if v not in ("", None) else None) for k, v in rows[-1].items()}
+            summary["last_eval"] = {k: (None if v in ("", None) else int(float(v)) if k in ("step", "frames", "grad_steps")
+                                        else float(v)) for k, v in rows[-1].items()}   # counters stay integers
         if status == "finished":
             summary["wall_time"] = self._wall() if hasattr(self, "_t0") else None
+        if status in ("interrupted", "failed", "diverged"):   # where a rerun resumes from (step: where it stopped)
+            summary["checkpoint_step"] = getattr(self, "_last_ckpt_step", None)
         tmp = self.run_dir / "summary.json.tmp"
         try:
             tmp.write_text(json.dumps(summary, indent=2))
