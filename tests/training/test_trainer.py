@@ -1279,3 +1279,21 @@ def test_a_budget_that_is_not_a_multiple_of_num_envs_is_scored_at_its_last_step(
     assert type(s["last_eval"]["return_id"]) is float
     rec, _ = load_run(run)
     assert rec.window == (76.0, 81.0) and not rec.fallback and rec.n_points == 1
+
+
+def test_typing_a_default_that_follows_from_the_run_is_the_same_run(tmp_path):
+    """action_repeat=null is the task's own (cartpole: 8), agent.hidden_dim=null is 256 on state: typing those
+    values is the same configuration, another value is not."""
+    from metricrl.envs import get_task
+    from metricrl.training.config import ConfigError
+
+    ar = get_task("cartpole/balance").action_repeat
+    args = ("agent=sac", "task=cartpole/balance", "steps=40")
+    run = _run(tmp_path, *args)
+    _run(tmp_path, *args, f"action_repeat={ar}", "agent.hidden_dim=256")      # nothing to do, not refused
+    _run(tmp_path, *args)                                                        # and back
+    with pytest.raises(ConfigError, match=rf"action_repeat: {ar} -> {ar + 1}"):
+        _run(tmp_path, *args, f"action_repeat={ar + 1}")
+    with pytest.raises(ConfigError, match=r"agent.hidden_dim: 256 -> 64"):
+        _run(tmp_path, *args, "agent.hidden_dim=64")
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"

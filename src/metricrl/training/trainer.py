@@ -214,9 +214,26 @@ def _write_fix(e: OSError) -> str:
     return "check the folder, then rerun the same command"
 
 
+def _with_defaults_filled(d: dict) -> dict:
+    """``null`` where it stands for a value that follows from the run (the task's action repeat, the obs type's
+    hidden width) replaced by that value: typing the default (``action_repeat=4`` on cartpole) is the same run."""
+    from metricrl.envs import get_task
+
+    d = dict(d)
+    try:
+        if d.get("action_repeat") is None and isinstance(d.get("task"), str):
+            d["action_repeat"] = get_task(d["task"]).action_repeat
+    except ValueError:
+        pass
+    agent = d.get("agent")
+    if isinstance(agent, dict) and "hidden_dim" in agent and agent["hidden_dim"] is None:
+        d["agent"] = {**agent, "hidden_dim": 1024 if d.get("obs") == "pixels" else 256}   # Agent's own rule
+    return d
+
+
 def _run_differences(old: dict, new: dict) -> list[str]:
     """:func:`config_differences`, another preset named by its name, not by its ten differing fields."""
-    diffs = config_differences(old, new)
+    diffs = config_differences(_with_defaults_filled(old), _with_defaults_filled(new))
     if any(d.startswith("agent.name:") for d in diffs):
         diffs = [d.replace("agent.name:", "agent:", 1) for d in diffs
                  if d.startswith("agent.name:") or not d.startswith("agent.")]
