@@ -1402,3 +1402,22 @@ def test_a_copy_with_a_score_is_kept_over_a_finished_copy_without_one_and_a_bad_
                           figures=False)
     assert rep.per_task.iloc[0]["mean"] == pytest.approx(60.0) and rep.per_task.iloc[0].seeds == "1"  # window: step 1000
     assert [p for p, why in rep.unreadable if "c_badseed" in p and "seed 'abc' is not an integer" in why]
+
+
+def test_the_poi_tables_list_settings_in_sweep_order_not_alphabetically(tmp_path):
+    for dim in (2, 16, 128):
+        for agent, v in (("sac", 10), ("simsr", 20)):
+            for seed in (1, 2):
+                make_run(tmp_path / "runs" / f"{agent}-{dim}-{seed}", agent=agent, seed=seed, steps=1000,
+                         evals=[(1000, v + seed, 0.5)], noise_dim=dim)
+    rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=20,
+                    figures=False)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    poi = md.split("## Probability of improvement")[1].split("\n## ")[0]
+    agg = md.split("## Aggregates over tasks")[1].split("\n## ")[0]
+    overview = md.split("## Overview")[1].split("\n## ")[0]
+    # "dim=128" sorts before "dim=16" and "dim=2" as text; the sweep's order is 2, 16, 128
+    for section in (overview, agg, poi):
+        at = [min(section.index(f"dim={d}{end}") for end in (" ", "`") if f"dim={d}{end}" in section)
+              for d in (2, 16, 128)]
+        assert at == sorted(at), section

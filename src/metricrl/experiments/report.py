@@ -1190,7 +1190,7 @@ def _steps_formatter():
 
 
 def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], path: Path,
-             rows: list[list[str]] | None = None) -> None:
+             rows: list[list[str]] | None = None, title_metric: bool = True) -> None:
     """Fig. 5.1 style: one panel per setting, one bar per method (aggregated over tasks, 95% CI); ``rows`` puts the
     settings on rows of panels (default: one row of ``settings``)."""
     plt = _plt()
@@ -1231,7 +1231,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
             _set_title(ax, s.split("/", 1)[-1])
             ax.grid(axis="y", alpha=0.3)
         axes[i][0].set_ylabel(_label(metric))
-    fig.suptitle(f"{family}: {metric}, mean over tasks (95% CI)", fontsize=9)
+    fig.suptitle(f"{family}{f': {metric}' if title_metric else ''}, mean over tasks (95% CI)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -1290,7 +1290,8 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
                             alpha=0.2, lw=0)
             drew = True
         ax.set_title(task, fontsize=8)
-        ax.tick_params(labelsize=6)
+        ax.tick_params(labelsize=7)
+        ax.ticklabel_format(axis="y", useOffset=False)   # a narrow range printed '1e-10+5e1' over the title
         ax.xaxis.set_major_formatter(_steps_formatter())
         ax.grid(alpha=0.3)
     for i, ax in enumerate(axes.flat):
@@ -1313,7 +1314,7 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     fig.tight_layout()
     fig.legend([handles[m] for m in order], order, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7,
                frameon=False)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
+    fig.savefig(path, dpi=150, bbox_inches="tight")   # wide figures: readable once scaled to a page width
     plt.close(fig)
     return True
 
@@ -1409,10 +1410,11 @@ def fig_poi(poi: pd.DataFrame, metric: str, family: str, settings: list[str], pa
                 continue
             a, b, p = ds.loc[m, "poi_lo"], ds.loc[m, "poi_hi"], ds.loc[m, "poi"]
             if np.isfinite(a) and np.isfinite(b):
-                ax.barh(k, b - a, left=a, height=0.6, color=colors[m], alpha=0.75)
-            ax.plot([p], [k], "o", color="black", ms=3)
+                # a CI of [1, 1] (every run better) is a bar of zero width: drawn as a short tick, not nothing
+                ax.barh(k, max(b - a, 0.012), left=min(a, 1.0 - 0.012), height=0.6, color=colors[m], alpha=0.75)
+            ax.plot([p], [k], "o", color="black", ms=3, clip_on=False, zorder=3)
         ax.axvline(0.5, color="gray", ls="--", lw=0.8)
-        ax.set_xlim(0, 1)
+        ax.set_xlim(-0.03, 1.03)        # a dot at 0 or 1 is not cut in half by the frame
         ax.set_yticks(range(len(methods)), methods, fontsize=7)
         if i % ncol:
             ax.tick_params(labelleft=False)
@@ -1455,8 +1457,9 @@ def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
         im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, vmin=-vmax, vmax=vmax, aspect="auto")
         for i in range(m.shape[0]):
             for j in range(m.shape[1]):
+                dark = np.isfinite(m[i, j]) and abs(m[i, j]) > 0.6 * vmax    # saturated red / blue
                 ax.text(j, i, f"{m[i, j]:+.0f}" if np.isfinite(m[i, j]) else "n/a", ha="center", va="center",
-                        fontsize=7, color="black" if np.isfinite(m[i, j]) else "gray")
+                        fontsize=7, color=("white" if dark else "black") if np.isfinite(m[i, j]) else "gray")
         ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
         if k == 0:
             ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
@@ -1472,7 +1475,7 @@ def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
 def fig_gap(agg_gap: pd.DataFrame, path: Path, tag: str = "") -> None:
     """Fig. gen_gap: ID - OOD reward gap per method, one panel per setting with held-out media."""
     settings = list(dict.fromkeys(agg_gap.setting))
-    fig_bars(agg_gap, "gap_id_ood", "ID - OOD reward gap" + tag, settings, path)
+    fig_bars(agg_gap, "gap_id_ood", "ID - OOD reward gap" + tag, settings, path, title_metric=False)
 
 
 # ----------------------------------------------------------------------------- the report
@@ -1966,7 +1969,8 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                   f"{_n(len({r.setting for r in records}), 'setting')}, {_n(len({r.method for r in records}), 'method')} "
                   f"({', '.join(_order_methods({r.method for r in records}))}), seeds "
                   f"{', '.join(map(str, sorted({r.seed for r in records})))}.")
-        for setting in sorted({r.setting for r in records}):
+        params_of = {r.setting: r.params for r in records}
+        for setting in sorted(params_of, key=lambda st: setting_key(st, params_of[st])):   # the sweep's order
             rs = [r for r in records if r.setting == setting]
             md.append(f"  - `{setting}`: {_n(len({r.task for r in rs}), 'task')} × "
                       f"{_n(len({r.method for r in rs}), 'method')}, {_n(len(rs), 'run')}")
@@ -2074,10 +2078,13 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                 d = poi[(poi.metric == m) & (poi.group == group)]
                 if d.empty:
                     continue
+                # settings in the aggregates' (sweep) order, not pivot's alphabetical one
+                known = list(dict.fromkeys(agg.setting)) if agg is not None and not agg.empty else []
+                rows = [x for x in known if (d.setting == x).any()] + sorted(set(d.setting) - set(known))
                 table = d.assign(cell=[f"{p:.2f} [{a:.2f}, {b:.2f}]" if np.isfinite(a) else f"{p:.2f}"
                                        for p, a, b in zip(d.poi, d.poi_lo, d.poi_hi)]).pivot(
                     index="setting", columns="method", values="cell").reindex(
-                    columns=_order_methods(d.method.unique())).fillna("").reset_index()
+                    index=rows, columns=_order_methods(d.method.unique())).fillna("").reset_index()
                 table.insert(1, "baseline", [", ".join(sorted(set(d[d.setting == s].baseline)))
                                              for s in table.setting])
                 if group:
