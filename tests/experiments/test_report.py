@@ -1421,3 +1421,16 @@ def test_the_poi_tables_list_settings_in_sweep_order_not_alphabetically(tmp_path
         at = [min(section.index(f"dim={d}{end}") for end in (" ", "`") if f"dim={d}{end}" in section)
               for d in (2, 16, 128)]
         assert at == sorted(at), section
+
+
+def test_each_method_is_drawn_next_to_its_layernorm_variant(tmp_path):
+    for agent, v in (("sac", 10), ("sac-ln", 12), ("simsr", 30), ("simsr-ln", 20), ("dbc", 5)):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs" / f"{agent}-{seed}", agent=agent, seed=seed, steps=1000,
+                     evals=[(1000, v + seed, 0.5)])
+    rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=0)
+    settings, bases = rp.ln_pairs(rep.aggregate, "return_id")
+    assert bases == ["sac", "simsr"] and len(settings) == 1       # dbc has no -ln run: not paired
+    png = tmp_path / "rep" / "figures" / "ln_pairs_return_id.png"
+    assert png in rep.files and png.stat().st_size > 0
+    assert "figures/ln_pairs_return_id.png" in (tmp_path / "rep" / "report.md").read_text()

@@ -1472,6 +1472,50 @@ def fig_ln_heatmap(ln: pd.DataFrame, setting: str, path: Path) -> None:
     plt.close(fig)
 
 
+def ln_pairs(agg: pd.DataFrame, metric: str) -> tuple[list[str], list[str]]:
+    """(settings, base methods) of ``agg`` where a method and its -ln variant both have ``metric``."""
+    d = agg[agg.metric == metric]
+    have = set(zip(d.setting, d.method))
+    bases = _order_methods({m for s_, m in have if (s_, m + "-ln") in have})
+    settings = [st for st in dict.fromkeys(d.setting) if any((st, b) in have and (st, b + "-ln") in have
+                                                              for b in bases)]
+    return settings, bases
+
+
+def fig_ln_pairs(agg: pd.DataFrame, metric: str, path: Path) -> bool:
+    """R vs R' (tab:5.2ln, aggregated): each method without LN (dark) next to its -ln variant (light), one panel
+    per setting, mean over tasks with 95% CI."""
+    settings, bases = ln_pairs(agg, metric)
+    if not settings:
+        return False
+    plt = _plt()
+    d = agg[agg.metric == metric].set_index(["setting", "method"])
+    colors = _colors(bases + [b + "-ln" for b in bases])
+    fig, axes = plt.subplots(1, len(settings), figsize=(max(5.0, (0.8 + 0.55 * len(bases)) * len(settings)), 3.2),
+                             squeeze=False, sharey=True)
+    for ax, st in zip(axes[0], settings):
+        for k, b in enumerate(bases):
+            for dx, m, hatch in ((-0.2, b, None), (0.2, b + "-ln", "//")):
+                if (st, m) not in d.index:
+                    continue
+                row = d.loc[(st, m)]
+                ax.bar(k + dx, row["mean"], width=0.4, color=colors[m], hatch=hatch, edgecolor="white", lw=0)
+                if np.isfinite(row.ci_lo) and np.isfinite(row.ci_hi):
+                    err = [[max(row["mean"] - row.ci_lo, 0.0)], [max(row.ci_hi - row["mean"], 0.0)]]
+                    ax.errorbar(k + dx, row["mean"], yerr=err, fmt="none", ecolor="black", elinewidth=1, capsize=2)
+        ax.set_xticks(range(len(bases)), bases, rotation=45, ha="right", fontsize=7)
+        ax.tick_params(axis="y", labelsize=7)
+        ax.grid(axis="y", alpha=0.3)
+        _set_title(ax, st)
+    axes[0][0].set_ylabel(_label(metric), fontsize=8)
+    fig.suptitle(f"LayerNorm: each method without (plain) and with LN (light, hatched): {metric}, mean over tasks "
+                 "(95% CI)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return True
+
+
 def fig_gap(agg_gap: pd.DataFrame, path: Path, tag: str = "") -> None:
     """Fig. gen_gap: ID - OOD reward gap per method, one panel per setting with held-out media."""
     settings = list(dict.fromkeys(agg_gap.setting))
@@ -1881,6 +1925,10 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             p = fdir / f"ln_heatmap_{_slug(s)}.png"
             fig_ln_heatmap(ln, s, p)
             figs.append(p)
+    for m in metrics:
+        p = fdir / f"ln_pairs_{m}.png"
+        if fig_ln_pairs(agg, m, p):
+            figs.append(p)
     bar.update(1)
     bar.close()
     return figs
@@ -2119,6 +2167,7 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
                                        "paper_diff"]]))
         md.append("\nLaTeX with \\cellcolor shading: `ln_table.tex`.\n")
         figlinks("ln_heatmap_")
+        figlinks("ln_pairs_")
     if levels is not None and not levels.empty:
         md.append("## Task difficulty (tab:state_levels / tab:pixel_levels) vs the paper\n")
         md.append(markdown_table(levels))
