@@ -240,3 +240,29 @@ def test_an_animated_png_or_multipage_tiff_gives_its_first_frame(tmp_path, ext):
     img = media.load_image(str(tmp_path / f"anim.{ext}"), 84)
     assert img.shape == (3, 84, 84)
     assert (img.reshape(3, -1) == np.array(colours[0], np.uint8)[:, None]).all()   # a flat first frame stays flat
+
+
+@pytest.mark.parametrize("compression", ["tiff_lzw", "jpeg"])
+def test_compressed_tiffs_that_pillow_reads_load(tmp_path, compression):
+    """tifffile needs the imagecodecs package for LZW / JPEG-compressed TIFFs; Pillow reads them itself."""
+    Image.new("RGB", (20, 20), (250, 10, 10)).save(tmp_path / "a.tif", compression=compression)
+    img = media.load_image(str(tmp_path / "a.tif"), 84)
+    assert img.shape == (3, 84, 84)
+    assert np.abs(img.reshape(3, -1).mean(axis=1) - [250, 10, 10]).max() < 6      # JPEG is lossy
+
+
+def test_a_still_image_under_a_video_extension_is_named_and_a_one_frame_eval_bank_warned(tmp_path):
+    (tmp_path / "eval").mkdir()
+    Image.new("RGB", (32, 32), (0, 200, 0)).save(tmp_path / "eval" / "photo.mp4", format="PNG")
+    with pytest.warns(RuntimeWarning, match=r"photo\.mp4' is a still image \(png_pipe\), not a video"):
+        clip = media.decode_clip(str(tmp_path / "eval" / "photo.mp4"), 84, False)
+    assert clip.shape == (1, 3, 84, 84)
+    rng = np.random.default_rng(0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bank = media.build_frame_bank(str(tmp_path / "eval"), "eval", 10, False, rng)
+    said = " ".join(str(w.message) for w in caught)
+    assert bank.shape == (10, 3, 84, 84)
+    assert "give one distinct frame" in said and "df_ood is 1 for any encoder" in said
+    assert f"Background clips in {tmp_path / 'eval'} give only 1 frames" in said            # the folder, not the file
+    assert "sets the training and the held-out bank alike" in said

@@ -253,3 +253,21 @@ def test_gallery_of_an_episode_shorter_than_its_steps(tmp_path):
     assert [p.name for p in paths] == ["cheetah-run_pixels_none_train.png", "cheetah-run_pixels_none_eval.png",
                                        "cheetah-run_state_none.png"]
     assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_gallery_adds_its_distraction_hint_only_to_a_folder_without_clips(tmp_path):
+    from PIL import Image
+
+    from metricrl.envs.demo import write_gallery
+    from metricrl.envs.media import MediaError
+
+    for name in ("m", "e"):
+        (tmp_path / name).mkdir()
+        Image.new("RGB", (16, 16), (9, 9, 9)).save(tmp_path / name / "a.png")
+    with pytest.raises(ValueError, match=r"no video clip.*distraction=images,images_gray"):
+        write_gallery("cartpole/balance", out_dir=tmp_path / "g", distraction="video", media_dir=str(tmp_path / "m"),
+                      media_eval_dir=str(tmp_path / "e"))
+    with pytest.raises(MediaError, match="share") as e:    # train and eval overlap: no hint about images
+        write_gallery("cartpole/balance", out_dir=tmp_path / "g", distraction="images", media_dir=str(tmp_path / "m"),
+                      media_eval_dir=str(tmp_path / "m"))
+    assert "distraction=<list>" not in str(e.value)

@@ -34,7 +34,7 @@ def test_overrides_are_typed_and_win_over_presets():
     (["obs=pixels", "distraction=random_projection"], "random_projection"),
     (["steps=-5"], "steps must be positive"),
     (["seed=abc"], "seed must be an integer"),
-    (["obs=pixels", "media_dir=/no/such/folder"], "media_dir.*not a folder"),  # state runs: a warning
+    (["obs=pixels", "media_dir=/no/such/folder"], "media_dir=.*does not exist"),  # state runs: a warning
     (["device=cuda"], "CUDA"),
     (["window=[10,5]"], "window"),
     (["obs=pixels", "distraction=clean", "precision=fp16"], "precision='fp16'.*fp32, bf16"),
@@ -243,3 +243,13 @@ def test_df_on_a_single_eval_observation_is_refused_at_once():
         cfg("eval_episodes=1", "max_episode_steps=1")
     assert not cfg("eval_episodes=1", "max_episode_steps=1", "df=false").df
     assert cfg("eval_episodes=2", "max_episode_steps=1").df
+
+
+def test_a_missing_media_folder_and_a_file_are_told_apart(tmp_path):
+    (tmp_path / "clip.mp4").write_bytes(b"")
+    with pytest.raises(ConfigError, match=r"media_dir='.*nope' does not exist; pass a folder"):
+        cfg("obs=pixels", f"media_dir={tmp_path / 'nope'}", f"media_eval_dir={tmp_path}")
+    with pytest.raises(ConfigError, match=r"does not exist \(nor does its parent"):
+        cfg("obs=pixels", f"media_dir={tmp_path / 'a' / 'b'}", f"media_eval_dir={tmp_path}")
+    with pytest.raises(ConfigError, match=r"media_eval_dir='.*clip.mp4' is a file, not a folder \(its folder: "):
+        cfg("obs=pixels", f"media_dir={tmp_path}", f"media_eval_dir={tmp_path / 'clip.mp4'}")

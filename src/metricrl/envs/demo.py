@@ -99,6 +99,8 @@ def write_gallery(task: str = "cheetah/run", out_dir="envdemo", seed: int = 0, s
                     try:
                         env = make(t, obs="pixels", distraction=dist, seed=seed, split=split, **pix)
                     except ValueError as e:  # e.g. a folder of images has no clips for the video panels
+                        if "no video clip" not in str(e):   # another fault: its own message says what to fix
+                            raise
                         raise ValueError(f"{e} (the {dist} panels; distraction=<list> draws only some, e.g. "
                                          "distraction=images,images_gray for a folder of images)") from e
                     envs.append((out / f"{t.domain}-{t.task}_pixels_{dist}_{split}.png",

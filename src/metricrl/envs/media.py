@@ -289,6 +289,13 @@ def load_image(path, size: int = 84, gray: bool = False) -> np.ndarray:
         except OSError as e:   # Pillow: "image file is truncated (N bytes not processed)"
             raise MediaError(f"{str(path)!r} is not an image file Pillow or skimage can read: {e} (a truncated "
                              "download? fetch it again)") from None
+        except ValueError as e:   # tifffile without imagecodecs: LZW / JPEG-compressed TIFFs, which Pillow reads
+            try:
+                with Image.open(str(path)) as im:
+                    arr = np.asarray(im.convert("RGB"))      # the first frame of a multi-page file
+            except Exception:  # noqa: BLE001 - Pillow cannot either: the first reader's error says why
+                raise e from None
+            n_frames = 1
         if n_frames > 1 and arr.ndim in (3, 4) and arr.shape[0] == n_frames:
             arr = arr[0]       # an animated PNG / multi-page TIFF: its first frame, as an MPO JPEG's first image
     img = _resize_rgb(arr, size)[None]
@@ -385,6 +392,10 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
                 raise MediaError(f"{str(path)!r} has no video stream (streams: "
                                  f"{', '.join(st.type for st in container.streams) or 'none'})")
             stream = container.streams.video[0]
+            if container.format.name.endswith("_pipe") or container.format.name == "image2":
+                warnings.warn(f"{str(path)!r} is a still image ({container.format.name}), not a video: it is one "
+                              "background frame. Put images in an images* setting's folder, or replace it with a "
+                              "clip.", RuntimeWarning, stacklevel=3)
             declared = _declared_frames(container, stream)
             first_time = last_time = None
             for frame in container.decode(video=0):
@@ -439,7 +450,7 @@ def _resolve_images(folder, split) -> tuple[Path, ...]:
 
 @functools.lru_cache(maxsize=32)
 def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int = 0,
-                 warn_short: bool = True, where: str = "") -> np.ndarray:
+                 warn_short: bool = True, where: str = "", split_is_eval: bool = False) -> np.ndarray:
     chunks, total, bad = [], 0, []
     for p in paths:
         if total >= num_frames:
@@ -464,10 +475,13 @@ def _bank_cached(paths: tuple, num_frames: int, size: int, gray: bool, skip: int
     bank = np.concatenate(chunks) if len(chunks) > 1 else np.array(chunks[0])
     if total < num_frames:   # always N frames (the recorded num_frames holds); the offline default silently
         if warn_short:
-            where = os.path.commonpath([str(p) for p in paths]) if len(paths) > 1 else str(paths[0])
+            where = os.path.commonpath([str(p) for p in paths]) if len(paths) > 1 else str(Path(paths[0]).parent)
             warnings.warn(f"Background clips in {where} give only {total} frames, fewer than num_frames={num_frames}; "
                           f"the {total} frames are cycled (add clips to the media folder, or pass "
-                          f"num_frames={total} to silence this).", RuntimeWarning, stacklevel=4)
+                          f"num_frames={total} to silence this; num_frames sets the training and the held-out "
+                          "bank alike).", RuntimeWarning, stacklevel=4)
+        if split_is_eval and bool((bank == bank[:1]).all()):
+            _warn_single_frame(where)
         bank = bank[np.arange(num_frames) % total]
     bank = np.ascontiguousarray(bank)
     bank.setflags(write=False)
@@ -489,7 +503,15 @@ def build_frame_bank(folder, split: str, num_frames: int, gray: bool, rng: np.ra
     skip = int(rng.integers(2**31))
     # the offline default is a few short clips by design (docs/envs.md): cycling them is expected, not news
     return _bank_cached(tuple(str(clips[i]) for i in order), int(num_frames), int(size), bool(gray), skip,
-                        warn_short=folder is not None, where=_where(folder, split))
+                        warn_short=folder is not None, where=_where(folder, split),
+                        split_is_eval=folder is not None and split == "eval")
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_single_frame(where: str) -> None:   # cached: once per folder
+    warnings.warn(f"The held-out clips of {where} give one distinct frame (a still image, or one frame cycled): "
+                  "every positive of the OOD DF has the same background and df_ood is 1 for any encoder. Add clips.",
+                  RuntimeWarning, stacklevel=5)
 
 
 @functools.lru_cache(maxsize=None)

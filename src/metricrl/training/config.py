@@ -379,8 +379,12 @@ def validate(cfg: TrainConfig) -> None:
                           f"obs={cfg.obs}, but not a valid value)") from None
     for key in ("media_dir", "media_eval_dir"):
         path = getattr(cfg, key)
-        if cfg.obs == "pixels" and path is not None and not Path(os.path.expanduser(path)).is_dir():
-            raise ConfigError(f"{key}={path!r} is not a folder; pass a folder of clips or images "
+        p = Path(os.path.expanduser(path)) if path is not None else None
+        if cfg.obs == "pixels" and p is not None and not p.is_dir():
+            what = (f"is a file, not a folder (its folder: {str(p.parent)!r})" if p.exists()
+                    else "does not exist" + (f" (nor does its parent {str(p.parent)!r})" if not p.parent.is_dir()
+                                             else ""))
+            raise ConfigError(f"{key}={path!r} {what}; pass a folder of clips or images "
                               f"(mp4/avi/webm/jpg/png), or leave it unset for the offline default")
     _check_media_content(cfg)
     resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
