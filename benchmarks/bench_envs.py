@@ -31,7 +31,7 @@ def main(argv=None):
 
     def single(env):
         env.reset()
-        a = rng.uniform(-1, 1, (n, env.action_dim))
+        a = rng.uniform(-1, 1, (max(n, 20), env.action_dim))   # the standard-quality case runs >= 20 steps
 
         def run(k):
             for i in range(k):

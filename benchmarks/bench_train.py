@@ -40,9 +40,10 @@ def run(args: list[str], out: Path):
     startup = time.time() - t0
     tr.run()  # builds again (cheap: media and models are cached/small) and trains
     rows = list(csv.DictReader(open(out / "train.csv")))
-    # steady state: rows whose window starts after the warm-up burst (which runs at step init_steps = 1000)
-    steady = [float(r["steps_per_s"]) for prev, r in zip(rows, rows[1:]) if int(prev["step"]) >= 1000]
-    steady = steady or [float(rows[-1]["steps_per_s"])]
+    # steady state: rows whose window starts after the warm-up burst (which runs at step init_steps)
+    steady = [float(r["steps_per_s"]) for prev, r in zip(rows, rows[1:]) if int(prev["step"]) >= cfg.init_steps]
+    if not steady:
+        raise SystemExit(f"bench_train: no train.csv row after the warm-up and burst in {out}; pass a larger --steps")
     ev = list(csv.DictReader(open(out / "eval.csv")))
     eval_s = float(ev[-1]["eval_seconds"]) if ev else float("nan")
     wall = float(rows[-1]["wall_time"])
@@ -67,17 +68,29 @@ def main():
                    help="pixel run precision(s), comma-separated: fp32, bf16 (precision=bf16: mixed-precision "
                         "pixel encoder)")
     a = p.parse_args()
+    from metricrl.agents import get_preset
+
+    agents = [x for x in a.agents.split(",") if x not in ("", "none")]
+    try:
+        for agent in agents:   # before any training: a typo must not cost the runs before it
+            get_preset(agent)
+    except ValueError as e:
+        p.error(str(e))
+    for name, steps, least in (("--steps", a.steps, 3000), ("--pixel-steps", a.pixel_steps, 1500)):
+        if steps < least:   # warm-up (1,000 transitions) plus rows after the burst, or the figure is the warm-up's
+            p.error(f"{name} {steps}: at least {least}, so that train.csv has rows after the warm-up and burst")
     print(f"{'agent':<12} {'obs':<7} {'startup s':>9} {'trans/s':>8} {'ref':>6} {'x ref':>6} {'eval s':>7} "
           f"{'eval %':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         # a fresh folder per run: a repeated name must not resume (and re-read) the earlier run
-        for i, agent in enumerate(x for x in a.agents.split(",") if x not in ("", "none")):
+        for i, agent in enumerate(agents):
             common = [f"agent={agent}", "task=cheetah/run", "obs=state", "distraction=gaussian",
                       f"steps={a.steps}", f"eval_every={a.steps}", f"log_every={a.steps // 6}",
                       f"threads={a.threads}"] + (["agent.sequential_update=false"] if a.fused else [])
             s, tps, ev, frac = run(common, Path(tmp) / f"{i}-{agent}")
-            ref = REFERENCE.get(agent)
-            print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref:>6} {tps / ref:>6.2f} {ev:>7.2f} "
+            ref = REFERENCE.get(agent)   # the 7 benchmarked presets only: '-' for an ablation or a plugin
+            ref_s, x_s = (f"{ref:>6}", f"{tps / ref:>6.2f}") if ref else (f"{'-':>6}", f"{'-':>6}")
+            print(f"{agent:<12} {'state':<7} {s:>9.2f} {tps:>8.0f} {ref_s} {x_s} {ev:>7.2f} "
                   f"{eval_share(ev, tps):>6.1f}%", flush=True)
         for prec in [] if a.no_pixel else a.precision.split(","):
             # the steady state excludes the warm-up burst, so the pixel run shortens it (1,000 updates: ~7 min)

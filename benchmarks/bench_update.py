@@ -26,7 +26,8 @@ PAPER_RATIO = {
     "state": {"sac": 1.0, "deepmdp": 1.42, "dbc": 1.76, "dbc-normed": 1.95, "mico": 1.39, "rap": 2.08, "simsr": 1.68},
     "pixel": {"sac": 1.0, "deepmdp": 1.44, "dbc": 2.03, "dbc-normed": 2.12, "mico": 1.53, "rap": 2.20, "simsr": 1.75},
 }
-# the reference implementation's CPU times on this machine (state, ms per update)
+# the reference implementation's CPU times (state, ms per update), measured on the 2-core CPU host of issue #3:
+# a fixed figure, comparable only on that host and only with device=cpu
 REFERENCE_MS = {"sac": 10.1, "deepmdp": 15.5, "dbc": 20.5, "dbc-normed": 21.7, "mico": 15.3, "rap": 28.4,
                 "simsr": 20.1}
 
@@ -109,6 +110,12 @@ def main(argv=None):
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available")
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
+    if "bf16" in args.precision.split(",") and dev == "cpu":
+        from metricrl.training.trainer import _cpu_has_bf16
+
+        if not _cpu_has_bf16():
+            print("warning: this CPU has no AVX512-BF16 / AMX: bfloat16 convolutions are emulated and slower than "
+                  "fp32 here (the bf16 rows measure the emulation)")
     print(f"torch {torch.__version__}, device={dev}, threads={torch.get_num_threads()}, batch={args.batch_size}, "
           f"sequential_update={not args.fused}, flush_denormal={not args.no_flush_denormal}")
     rows: list[tuple] = []
@@ -128,7 +135,8 @@ def main(argv=None):
             print(f"\n{mode} ({'9x84x84' if pixel else 'obs 56'}, |A|=6, batch {args.batch_size}"
                   f"{', precision ' + prec if pixel else ''})")
             hdr = f"{'preset':<12}{'ms/update':>10}{'ratio':>8}{'paper':>8}"
-            if not pixel:
+            cpu_ref = not pixel and args.device == "cpu"   # REFERENCE_MS are CPU times: no ratio to GPU ms
+            if cpu_ref:
                 hdr += f"{'ref ms':>9}{'ours/ref':>9}"
             elif len(precisions) > 1 and prec != precisions[0]:
                 hdr += f"{'vs ' + precisions[0]:>9}"
@@ -136,7 +144,7 @@ def main(argv=None):
             for name, ms in sub.items():
                 ratio = ms / sac if sac else float("nan")
                 line = f"{name:<12}{ms:>10.2f}{ratio:>8.2f}{PAPER_RATIO[mode].get(name, float('nan')):>8.2f}"
-                if not pixel and name in REFERENCE_MS:
+                if cpu_ref and name in REFERENCE_MS:
                     line += f"{REFERENCE_MS[name]:>9.1f}{ms / REFERENCE_MS[name]:>9.2f}"
                 elif pixel and len(precisions) > 1 and prec != precisions[0]:
                     line += f"{ms / res[(name, precisions[0])]:>9.2f}"
