@@ -143,3 +143,24 @@ def test_a_run_from_before_the_id_file_keeps_its_old_wandb_id(monkeypatch, tmp_p
     (run / "checkpoint").mkdir(parents=True)
     assert WandbSink.run_id(run) == str(run).replace("/", "-")[-64:]
     assert (run / "wandb_id").read_text().strip() == str(run).replace("/", "-")[-64:]
+
+
+def test_a_header_widening_that_fails_on_a_full_disk_leaves_no_temporary_file(tmp_path, monkeypatch):
+    import pytest
+
+    import errno
+    import os
+
+    from metricrl.training.logging import CsvLog
+
+    log = CsvLog(tmp_path / "train.csv", extend=True)
+    log.append({"step": 1, "a": 1.0})
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full)
+    with pytest.raises(OSError, match="No space left"):
+        log.append({"step": 2, "a": 2.0, "b": 3.0})       # widens the header: a rewrite through train.tmp
+    assert not (tmp_path / "train.tmp").exists()
+    assert (tmp_path / "train.csv").read_text().splitlines() == ["step,a", "1,1.0"]   # the original intact

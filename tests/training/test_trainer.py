@@ -1297,3 +1297,19 @@ def test_typing_a_default_that_follows_from_the_run_is_the_same_run(tmp_path):
     with pytest.raises(ConfigError, match=r"agent.hidden_dim: 256 -> 64"):
         _run(tmp_path, *args, "agent.hidden_dim=64")
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
+def test_a_row_cut_short_after_the_checkpoint_counted_it_is_warned_about_and_padded(tmp_path, caplog):
+    """The resume compared row counts only: a cut-off last row of eval.csv passed silently, short of cells."""
+    args = ("agent=sac", "task=cartpole/balance")
+    run = _run(tmp_path, *args)                        # finished at 80: eval rows at 40 and 80, checkpoint counts 2
+    text = (run / "eval.csv").read_text()
+    (run / "eval.csv").write_text(text[: len(text) - 40])   # the last row loses its last cells (and its newline)
+    with caplog.at_level("WARNING", logger="metricrl"):
+        _run(tmp_path, *args, "steps=120")                    # extends the run: resumes from the final checkpoint
+    assert re.search(r"eval.csv: row\(s\) 2 cut short since the checkpoint at step 80", caplog.text), caplog.text
+    with open(run / "eval.csv", newline="") as f:
+        lines = list(csv.reader(f))
+    assert len({len(line) for line in lines}) == 1          # rectangular again
+    assert [line[0] for line in lines[1:]] == ["40", "80", "120"]
+    assert not (run / "eval.tmp").exists()

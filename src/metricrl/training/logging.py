@@ -68,9 +68,13 @@ class CsvLog:
 
     def _rewrite(self, lines: list[list[str]]) -> None:
         tmp = self.path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            csv.writer(f).writerows(lines)
-        os.replace(tmp, self.path)
+        try:
+            with tmp.open("w", newline="") as f:
+                csv.writer(f).writerows(lines)
+            os.replace(tmp, self.path)
+        except OSError:   # a full disk: leave no partial temporary file next to the intact original
+            tmp.unlink(missing_ok=True)
+            raise
 
     def _widen(self, extra: list[str]) -> None:
         self.columns = self.columns + extra
@@ -79,19 +83,25 @@ class CsvLog:
         pad = [""] * len(extra)
         self._rewrite([self.columns] + [line + pad for line in self._read()[1:]])
 
-    def truncate(self, rows: int) -> None:
-        """Keep the header and the first `rows` rows (resume: drop rows written after the checkpoint)."""
+    def truncate(self, rows: int) -> list[int]:
+        """Keep the header and the first `rows` rows (resume: drop rows written after the checkpoint). Returns the
+        numbers (1-based) of kept rows that were cut short (fewer cells than the header: the file was damaged
+        after the checkpoint counted them); they are padded with empty cells, their missing values are lost."""
         if not self.path.exists():
             self.rows = 0
-            return
+            return []
         lines = self._read()
         if not lines:
             self.rows = 0
-            return
+            return []
         keep = lines[: rows + 1]
+        width = len(keep[0])
+        short = [i for i, line in enumerate(keep[1:], 1) if len(line) < width]
+        keep = [keep[0]] + [line + [""] * (width - len(line)) for line in keep[1:]]
         self._rewrite(keep)
         self.columns = keep[0]
         self.rows = len(keep) - 1
+        return short
 
 
 class TensorBoardSink:

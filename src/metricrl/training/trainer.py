@@ -589,8 +589,12 @@ class Trainer:
         self.recent_returns = list(state.get("train_episode_returns", []))
         self.window.load_state_dict(state["train_window"], self.device)
         # Rows written after the checkpoint are produced again: drop them so none is duplicated.
-        self.eval_log.truncate(self.counters.eval_rows)
-        self.train_log.truncate(self.counters.train_rows)
+        for csv_log, want in ((self.eval_log, self.counters.eval_rows), (self.train_log, self.counters.train_rows)):
+            short = csv_log.truncate(want)
+            if short:   # a hand edit, a copy cut off: the checkpoint counted these rows whole
+                log.warning("%s: row(s) %s cut short since the checkpoint at step %d counted them (fewer cells than "
+                            "the header); padded with empty cells, their missing values are lost (restore the file "
+                            "from a copy to keep them)", csv_log.path, ", ".join(map(str, short)), self.counters.step)
         for csv_log, want in ((self.eval_log, self.counters.eval_rows), (self.train_log, self.counters.train_rows)):
             if csv_log.rows < want:  # deleted or edited by hand since: those rows are not produced again
                 log.warning("%s holds %d rows, the checkpoint at step %d was taken after %d: %d row(s) were "
