@@ -339,3 +339,16 @@ def test_json_true_or_empty_is_refused_before_the_evaluation(run_dir, tmp_path, 
         assert cli.main(["evaluate", str(run_dir), arg]) == 2, arg
         assert "pass the path of the JSON file to write" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_setting_the_runs_distraction_does_not_read_is_refused(run_dir, pixel_run):
+    """pixel_noise_std=2 on a video run gave the plain evaluation's numbers, recorded as a change."""
+    with pytest.raises(ConfigError, match=r"pixel_noise_std has no effect with distraction=video_gray"):
+        evaluate_run(pixel_run / "run", {"pixel_noise_std": 2.0})
+    with pytest.raises(ConfigError, match=r"noise_std has no effect with distraction=none"):
+        evaluate_run(run_dir, {"distraction": "none", "noise_std": 2.0})
+    # with the distraction that reads it, it is a change (the config builds; nothing is evaluated here)
+    from metricrl.training.evaluate_run import run_config
+
+    assert run_config(pixel_run / "run", {"distraction": "noise", "pixel_noise_std": 2.0}).pixel_noise_std == 2.0
+    assert run_config(run_dir, {"noise_std": 2.0}).noise_std == 2.0

@@ -125,9 +125,20 @@ def run_config(run_dir: str | Path, overrides: dict[str, Any] | None = None) -> 
         raise ConfigError(f"{', '.join(idle)} {'does' if len(idle) == 1 else 'do'} not apply to this {obs} run "
                           f"(settings of {obs} runs: {', '.join(sorted(OBS_KEYS.get(obs, ())))}, distraction)")
     try:
-        return build_config({**saved, **overrides, "out": str(run_dir)})
+        cfg = build_config({**saved, **overrides, "out": str(run_dir)})
     except ConfigError as e:
         raise ConfigError(f"{e}{_media_hint(saved, overrides) if 'media' in str(e) else ''}") from e
+    d = str(cfg.distraction)
+    uses = {"pixel_noise_std": d == "noise", "num_frames": d.startswith("video"),
+            "media_dir": d.startswith(("images", "video")), "media_eval_dir": d.startswith(("images", "video")),
+            "proj_std": d == "random_projection", "noise_dim": d != "none", "noise_std": d != "none",
+            "noise_mean": d != "none"}
+    idle = sorted(k for k in overrides if k in uses and not uses[k])
+    if idle:  # e.g. pixel_noise_std=2 on a video run: the same numbers, recorded as a change
+        raise ConfigError(f"{', '.join(idle)} {'has' if len(idle) == 1 else 'have'} no effect with "
+                          f"distraction={d}: the evaluation would equal the plain one (pass distraction= too to "
+                          "change the kind of distraction)")
+    return cfg
 
 
 def _load_into(agent, run_dir: Path, fit_hint: str = "") -> dict:
