@@ -1434,3 +1434,11 @@ def test_each_method_is_drawn_next_to_its_layernorm_variant(tmp_path):
     png = tmp_path / "rep" / "figures" / "ln_pairs_return_id.png"
     assert png in rep.files and png.stat().st_size > 0
     assert "figures/ln_pairs_return_id.png" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_the_task_levels_table_lists_state_tasks_before_pixel_tasks_as_the_paper():
+    recs = [_rec(t, m, sd, v + sd, setting=f"{obs}-s", obs=obs)
+            for obs, t in (("pixels", "cartpole/swingup"), ("state", "walker/run"))
+            for m, v in (("sac", 500.0), ("simsr", 900.0)) for sd in (1, 2)]
+    lv = rp.task_levels_table(rp.per_task_table(recs, ["return_id"]))
+    assert lv.obs.tolist() == ["state", "pixels"]

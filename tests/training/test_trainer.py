@@ -1313,3 +1313,14 @@ def test_a_row_cut_short_after_the_checkpoint_counted_it_is_warned_about_and_pad
     assert len({len(line) for line in lines}) == 1          # rectangular again
     assert [line[0] for line in lines[1:]] == ["40", "80", "120"]
     assert not (run / "eval.tmp").exists()
+
+
+def test_a_finished_run_whose_checkpoint_files_are_all_corrupt_says_so(tmp_path, caplog):
+    args = ("agent=sac", "task=cartpole/balance")
+    run = _run(tmp_path, *args)
+    for f in (run / "checkpoint").glob("state*.pt"):
+        f.write_bytes(b"not a checkpoint")
+    with caplog.at_level("WARNING", logger="metricrl"):
+        _run(tmp_path, *args)                               # nothing to do, but not silently
+    assert "no checkpoint file in" in caplog.text and "cannot be extended, re-evaluated" in caplog.text
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"

@@ -852,7 +852,8 @@ def task_levels_table(per_task: pd.DataFrame) -> pd.DataFrame:
                              paper_max_min=ref.get("ratio", math.nan), paper_level=ref.get("level", "")))
     out = pd.DataFrame(rows, columns=["obs", "task", "avg", "paper_avg", "max", "paper_max", "min", "paper_min",
                                       "max_min", "paper_max_min", "paper_level", "n_settings", "n_methods"])
-    return out.sort_values(["obs", "paper_avg"], ascending=[True, False], na_position="last")
+    # state first, as the paper (tab:state_levels, then tab:pixel_levels); "pixels" sorts before "state" as text
+    return out.sort_values(["obs", "paper_avg"], ascending=[False, False], na_position="last")
 
 
 def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:

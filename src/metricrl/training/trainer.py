@@ -831,6 +831,12 @@ class Trainer:
             self._check_checkpoint_config()
         if finished is not None:
             log.info("%s already finished at step %d; nothing to do", self.run_dir, finished)
+            if self._loaded is None and ckpt.has_state(self.ckpt_dir):
+                try:   # its results stand, but a broken checkpoint should be known before it is needed
+                    ckpt.load_state(self.ckpt_dir)
+                except ckpt.CheckpointError as e:
+                    log.warning("%s; the run's results (eval.csv, summary.json) are intact, but it cannot be "
+                                "extended, re-evaluated or loaded with load_agent", e)
             if not cfg.keep_replay or ckpt.replay_dropped(self.ckpt_dir) is not None:  # or finish a cut-short drop
                 self._drop_replay(finished)
             return self.run_dir
