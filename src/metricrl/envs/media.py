@@ -355,17 +355,6 @@ def _declared_seconds(container, stream) -> float:
     return 0.0
 
 
-def _decoded_seconds(first_time, last_time, stream) -> float:
-    """Seconds the decoded frames span (first frame's start to last frame's end), 0 if the times are unknown."""
-    try:
-        rate = float(stream.average_rate or 0)
-        if first_time is None or last_time is None or rate <= 0:
-            return 0.0
-        return float(last_time) - float(first_time) + 1.0 / rate
-    except (TypeError, ValueError, ZeroDivisionError):
-        return 0.0
-
-
 @functools.lru_cache(maxsize=32)
 def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None = None) -> np.ndarray:
     """Decode one clip to (T, C, size, size) uint8, read-only (cached). Raises on failure."""
@@ -406,8 +395,10 @@ def decode_clip(path, size: int = 84, gray: bool = False, max_frames: int | None
                 if max_frames is not None and len(out) >= max_frames:
                     break
             declared_s = _declared_seconds(container, stream)
-            decoded_s = _decoded_seconds(first_time, last_time, stream)
             frame_s = 1.0 / float(stream.average_rate) if stream.average_rate else 0.0
+            # the decoded frames' span, first frame's start to last frame's end (0: times unknown)
+            decoded_s = (float(last_time) - float(first_time) + frame_s
+                         if first_time is not None and last_time is not None and frame_s else 0.0)
         frames = np.stack(out).transpose(0, 3, 1, 2) if out else np.zeros((0, 3, size, size), np.uint8)
         expected = declared if max_frames is None else min(declared, max_frames)
         # a truncated file (interrupted download) ends early without an error; 2 frames of slack for containers

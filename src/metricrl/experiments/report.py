@@ -420,14 +420,13 @@ def setting_key(setting: str, params: dict) -> tuple:
 
 def window_for(budget: float, window: tuple[float, float] | None, num_envs: int = 1
                ) -> tuple[tuple[float, float], str]:
-    """The trainer's reporting window (``trainer.reporting_window``): a budget that is not a multiple of
-    ``num_envs`` ends at the next multiple, which the last 5% includes."""
+    """The trainer's reporting window (``config.default_window``) and where it comes from."""
+    from metricrl.training.config import default_window
+
     if window is not None:
         return (float(window[0]), float(window[1])), "given"
-    if budget >= PAPER_WINDOW[1]:
-        return (float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])), "paper [1.95M, 2.05M]"
-    n = max(1, int(num_envs))
-    return (0.95 * budget, float(-(-int(budget) // n) * n)), "last 5% of budget"
+    source = "paper [1.95M, 2.05M]" if budget >= PAPER_WINDOW[1] else "last 5% of budget"
+    return default_window(budget, max(1, int(num_envs))), source
 
 
 def score_run(ev: pd.DataFrame, window: tuple[float, float], metrics: Sequence[str] = METRICS
@@ -686,17 +685,18 @@ def aggregate_table(records: list[RunRecord], metrics: Sequence[str], method: st
             mat, _, dropped = score_matrix(per_task)
             boot = rliable_aggregate(mat, reps=reps)
             n_runs = int(sum(len(d) for d in per_task.values()))
-            if dropped and rliable_modules() is not None:
+            if dropped:
                 # the mean of task means over every run, and its CI by resampling each task's own runs (the
                 # matrix's CI would describe another subset: a mean outside its own interval); IQM from the matrix
                 boot["mean"] = float(np.mean([np.mean(list(d.values())) for d in per_task.values()]))
-                boot["lo"], boot["hi"] = ragged_mean_ci([list(d.values()) for d in per_task.values()], reps)
-            elif dropped:
-                boot["mean"] = float(np.mean([np.mean(list(d.values())) for d in per_task.values()]))
+                if rliable_modules() is not None:
+                    boot["lo"], boot["hi"] = ragged_mean_ci([list(d.values()) for d in per_task.values()], reps)
             mean = boot["mean"]
             if method == "seed-t":  # mean and interval over the seeds present in every task
                 st = seed_t_aggregate(list(per_task.values()))
-                mean, lo, hi = (st["mean"], st["lo"], st["hi"]) if dropped else (mean, st["lo"], st["hi"])
+                lo, hi = st["lo"], st["hi"]
+                if dropped:
+                    mean = st["mean"]
             else:
                 lo, hi = boot["lo"], boot["hi"]
             missing = sorted(all_tasks[setting] - set(per_task))

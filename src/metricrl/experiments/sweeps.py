@@ -29,7 +29,6 @@ import functools
 import hashlib
 import itertools
 import json
-import os
 import re
 import shlex
 import signal
@@ -634,8 +633,8 @@ def main_sweep(argv: list[str]) -> int:
             launch_mod.check_launcher_options(launcher, sub, threads, runs)
         except launch_mod.LaunchError as e:
             raise SweepError(str(e)) from None
-        if train_cmd is None and not os.environ.get("METRICRL_TRAIN_CMD"):
-            # the default `metricrl train`: its config rules are known here (not those of another trainer)
+        if train_cmd is None and launch_mod.default_train_cmd() == list(launch_mod.DEFAULT_TRAIN_CMD):
+            # the default `metricrl train` (no METRICRL_TRAIN_CMD): its config rules are known here
             # device=cuda from a login node without a GPU is fine when the runs train on the cluster's nodes
             here = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
                     or (launcher == "slurm" and sub.get("cluster") in ("local", "debug")))

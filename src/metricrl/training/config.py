@@ -538,6 +538,21 @@ def media_abspaths(cfg: TrainConfig) -> dict[str, str]:
     return {k: os.path.abspath(os.path.expanduser(str(getattr(cfg, k)))) for k in MEDIA_KEYS if getattr(cfg, k)}
 
 
+def last_step(steps: int, num_envs: int) -> int:
+    """The step a budget ends at: whole vector steps, so ``steps`` rounded up to a multiple of ``num_envs``."""
+    return -(-int(steps) // int(num_envs)) * int(num_envs)
+
+
+def default_window(steps: float, num_envs: int = 1) -> tuple[float, float]:
+    """The reporting window without ``window=``: the paper's [1.95M, 2.05M] when the budget reaches it, else the
+    last 5% of the budget, up to the run's last step (steps=1000 on 3 envs ends, and is evaluated, at 1002)."""
+    from metricrl.experiments.paper_numbers import REPORT_WINDOW
+
+    if steps >= REPORT_WINDOW[1]:
+        return float(REPORT_WINDOW[0]), float(REPORT_WINDOW[1])
+    return 0.95 * steps, float(last_step(steps, num_envs))
+
+
 def _canonical(v: Any) -> Any:
     """1.0 and 1 (and 1e0) are one value in a folder's hash."""
     if isinstance(v, float) and v.is_integer():

@@ -27,8 +27,9 @@ import yaml
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    ConfigError, TrainConfig, config_differences, default_out, env_settings, inert_env_settings, load_run_config,
-    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
+    ConfigError, TrainConfig, config_differences, default_out, default_window, env_settings, inert_env_settings,
+    last_step, load_run_config, media_abspaths, recorded_media, replay_capacity, resolve_agent_spec,
+    resolved_log_every, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -36,7 +37,6 @@ log = logging.getLogger("metricrl")
 
 EVAL_COLUMNS = ["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id", "df_ood",
                 "pos_id", "neg_id", "pos_ood", "neg_ood", "eval_seconds"]
-PAPER_WINDOW = (1_950_000, 2_050_000)
 
 
 def _on_terminal() -> bool:
@@ -66,13 +66,10 @@ class Preempted(RuntimeError):
 
 
 def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
-    """The paper's [1.95M, 2.05M] when the budget reaches it, else the last 5% of the budget, up to the run's
-    last step (a budget that is not a multiple of num_envs ends past it: steps=1000 with 3 envs ends at 1002)."""
+    """``window=`` if given, else :func:`config.default_window` of the budget."""
     if cfg.window is not None:
         return float(cfg.window[0]), float(cfg.window[1])
-    if cfg.steps >= PAPER_WINDOW[1]:
-        return float(PAPER_WINDOW[0]), float(PAPER_WINDOW[1])
-    return 0.95 * cfg.steps, float(-(-cfg.steps // cfg.num_envs) * cfg.num_envs)
+    return default_window(cfg.steps, cfg.num_envs)
 
 
 def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
@@ -333,7 +330,7 @@ class Trainer:
             log.warning("threads=%d is more than this machine's %d CPU cores: the threads contend and every "
                         "update slows down; leave threads=0 (auto) or pass at most %d", cfg.threads,
                         os.cpu_count() or 1, os.cpu_count() or 1)
-        if -(-cfg.steps // cfg.num_envs) * cfg.num_envs < cfg.init_steps:  # the last step count < init_steps
+        if last_step(cfg.steps, cfg.num_envs) < cfg.init_steps:
             log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
                         "makes no gradient update", cfg.init_steps, cfg.steps)
         inert_env = inert_env_settings(cfg)
