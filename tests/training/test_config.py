@@ -253,3 +253,21 @@ def test_a_missing_media_folder_and_a_file_are_told_apart(tmp_path):
         cfg("obs=pixels", f"media_dir={tmp_path / 'a' / 'b'}", f"media_eval_dir={tmp_path}")
     with pytest.raises(ConfigError, match=r"media_eval_dir='.*clip.mp4' is a file, not a folder \(its folder: "):
         cfg("obs=pixels", f"media_dir={tmp_path}", f"media_eval_dir={tmp_path / 'clip.mp4'}")
+
+
+def test_overlapping_media_folders_are_named_both_without_one_settings_prefix(tmp_path):
+    """The overlap is a property of the pair: the error must not read as if media_dir alone were wrong (it was
+    prefixed 'media_dir=...:' even when media_eval_dir was the folder the user had just changed)."""
+    import numpy as np
+    from PIL import Image
+
+    (tmp_path / "train" / "eval").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for f in ("a.png", "eval/b.png"):
+        Image.fromarray(rng.integers(0, 256, (20, 20, 3), dtype=np.uint8)).save(tmp_path / "train" / f)
+    with pytest.raises(ConfigError) as e:
+        cfg("obs=pixels", "distraction=images", f"media_dir={tmp_path / 'train'}",
+            f"media_eval_dir={tmp_path / 'train' / 'eval'}")
+    msg = str(e.value)
+    assert msg.startswith("distraction=images backgrounds: media_dir ") and "share 1 media file" in msg, msg
+    assert "media_dir='" not in msg and "media_eval_dir='" not in msg, msg

@@ -1266,6 +1266,34 @@ def test_a_summary_that_cannot_be_written_leaves_no_temporary_file_and_small_siz
     assert not (tmp_path / "summary.json.tmp").exists()
 
 
+def test_a_full_disk_still_turns_the_running_summary_into_failed(tmp_path, monkeypatch):
+    """On a full disk no new file (summary.json.tmp) can be made, so the "failed" summary was lost and the run's
+    summary.json kept saying "running" for every monitor and report. The old file's own blocks take it."""
+    import errno as errno_
+
+    import metricrl.training.trainer as T
+
+    trainer = Trainer(build_config(parse_overrides([*TINY, "agent=sac", "task=cartpole/balance", f"out={tmp_path}"])))
+    trainer.counters = T.Counters()
+    trainer._last_ckpt_step = 40
+    trainer._write_summary("running")
+    for method in ("write_bytes", "write_text"):
+        def full(self, data, *a, _real=getattr(Path, method), **k):
+            if self.name.endswith(".tmp"):
+                self.touch()   # created, then no block for its contents, as on a full tmpfs
+                raise OSError(errno_.ENOSPC, "No space left on device")
+            return _real(self, data, *a, **k)
+
+        monkeypatch.setattr(Path, method, full)
+    trainer._write_summary("failed")
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["status"] == "failed" and s["checkpoint_step"] == 40 and s["step"] == 0
+    assert not (tmp_path / "summary.json.tmp").exists()
+    (tmp_path / "summary.json").unlink()   # nothing to overwrite: the disk-full error is raised, as before
+    with pytest.raises(OSError, match="No space left"):
+        trainer._write_summary("failed")
+
+
 def test_a_budget_that_is_not_a_multiple_of_num_envs_is_scored_at_its_last_step(tmp_path):
     """steps=80 on 3 envs ends at step 81 (27 vector steps), where the final evaluation is: the default window
     [76, 80] missed it and summary.json had no score."""

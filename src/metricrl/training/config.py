@@ -407,10 +407,15 @@ def _check_media_content(cfg: TrainConfig) -> None:
     import numpy as np
 
     from metricrl.envs import distractions as D
+    from metricrl.envs import media
     from metricrl.envs.dmc import IMAGE_SIZE
 
     if cfg.obs != "pixels" or not (cfg.media_dir or cfg.media_eval_dir) or cfg.distraction in ("none", "noise"):
         return
+    try:  # its message names both folders: no one setting's prefix (it named media_dir for a changed eval dir)
+        media.check_disjoint(cfg.media_dir, cfg.media_eval_dir)
+    except ValueError as e:
+        raise ConfigError(f"distraction={cfg.distraction} backgrounds: {e}") from None
     for key, split in (("media_dir", "train"), ("media_eval_dir", "eval")):
         if getattr(cfg, key) is None:
             continue  # the bundled offline media

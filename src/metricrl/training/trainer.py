@@ -968,7 +968,7 @@ class Trainer:
             try:
                 self._write_summary("failed")
             except OSError:
-                pass  # the disk is full for this small file too: the stale "running" summary stays
+                pass  # not even the old summary.json could be overwritten (see _overwrite_in_place)
             if e.errno in (errno.ENOSPC, errno.EDQUOT):
                 at = (f"the last complete checkpoint (step {self._last_ckpt_step}) is intact"
                       if self._last_ckpt_step is not None else "no checkpoint was written yet")
@@ -1076,14 +1076,31 @@ class Trainer:
             summary["wall_time"] = self._wall() if hasattr(self, "_t0") else None
         if status in ("interrupted", "failed", "diverged"):   # where a rerun resumes from (step: where it stopped)
             summary["checkpoint_step"] = getattr(self, "_last_ckpt_step", None)
+        text, final = json.dumps(summary, indent=2).encode(), self.run_dir / "summary.json"
         tmp = self.run_dir / "summary.json.tmp"
         try:
-            tmp.write_text(json.dumps(summary, indent=2))
-            os.replace(tmp, self.run_dir / "summary.json")
-        except OSError:
+            tmp.write_bytes(text)
+            os.replace(tmp, final)
+        except OSError as e:
             with contextlib.suppress(OSError):  # a full disk: leave no partial temporary file
                 tmp.unlink(missing_ok=True)
-            raise
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT) or not _overwrite_in_place(final, text):
+                raise
+
+
+def _overwrite_in_place(path: Path, text: bytes) -> bool:
+    """A full disk has no block for a new file, but the old summary.json's own blocks take a new text no larger
+    than their size (the failed summary is about as long as the running one): without this, a run stopped by a
+    full disk kept a summary that said ``running``. False where that cannot be done."""
+    try:
+        if not path.exists() or len(text) > max(path.stat().st_blocks * 512, path.stat().st_size):
+            return False
+        with path.open("r+b") as f:
+            f.write(text)
+            f.truncate()
+        return True
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager
