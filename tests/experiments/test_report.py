@@ -580,6 +580,36 @@ def test_a_method_has_the_same_colour_in_every_figure():
     assert len(set(rows[0].values())) == 5
 
 
+def test_the_seven_methods_stay_apart_for_colour_blind_readers():
+    """CIELAB distance between every two of the paper's 7 method colours, as seen with full deuteranopia and
+    protanopia (Machado, Oliveira & Fernandes 2009, severity 1). tab20's pairs gave dbc / dbc-normed (green /
+    red) a distance of 7.3 for a deuteranope and deepmdp / dbc 4.6 for a protanope: one colour to them."""
+    import itertools
+
+    from matplotlib.colors import to_rgb
+
+    sim = {"deutan": np.array([[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413],
+                               [-0.011820, 0.042940, 0.968881]]),
+           "protan": np.array([[0.152286, 1.052583, -0.204868], [0.114503, 0.786281, 0.099216],
+                               [-0.003882, -0.048116, 1.051998]]), "normal": np.eye(3)}
+
+    def lab(c, m):   # sRGB -> linear -> simulated -> XYZ (D65) -> CIELAB
+        c = np.asarray(to_rgb(c))
+        c = np.clip(m @ np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4), 0, 1)
+        xyz = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]) @ c
+        t = xyz / np.array([0.9505, 1.0, 1.089])
+        f = np.where(t > (6 / 29) ** 3, np.cbrt(t), t / (3 * (6 / 29) ** 2) + 4 / 29)
+        return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+    colors = rp._colors([*rp.paper.METHODS, *(m + "-ln" for m in rp.paper.METHODS)])
+    for kind, m in sim.items():
+        for a, b in itertools.combinations(rp.paper.METHODS, 2):
+            d = np.linalg.norm(lab(colors[a], m) - lab(colors[b], m))
+            assert d > 15, (kind, a, b, round(float(d), 1))
+    for base in rp.paper.METHODS:   # the -ln variant: the same hue, lighter
+        assert sum(colors[base + "-ln"][:3]) > sum(colors[base][:3])
+
+
 def a_mico():
     return rp._colors(["mico"])["mico"]
 

@@ -1120,19 +1120,31 @@ def _plt():
     return plt
 
 
+#: the paper's 7 methods (paper.METHODS order) in the Okabe-Ito colour-blind-safe palette; tab20's pairs made
+#: dbc / dbc-normed a red / green pair, which a red-green colour-blind reader (1 man in 12) cannot tell apart
+METHOD_COLORS = ("#555555", "#E69F00", "#0072B2", "#009E73", "#CC79A7", "#D55E00", "#56B4E9")
+
+
+def _tint(rgba, amount: float = 0.55):
+    """A lighter shade of a colour (its -ln variant): mixed with white."""
+    return tuple(c + (1.0 - c) * amount for c in rgba[:3]) + (1.0,)
+
+
 def _colors(methods: Sequence[str]) -> dict[str, Any]:
-    """The same colour for a method in every figure: the paper's 7 methods a fixed tab20 pair each (dark: the
-    method, light: its -ln variant); an isolated phi_tilde objective its metric's colour (isolated-dbc-zp-ln as
+    """The same colour for a method in every figure: the paper's 7 methods a fixed colour-blind-safe pair each
+    (dark: the method, light: its -ln variant); an isolated phi_tilde objective its metric's colour (isolated-dbc-zp-ln as
     dbc in each row of Fig. 5.3compared; isolated-zp as DeepMDP's light shade); any other method a colour picked
     by its name (the next free one where two names meet)."""
     import zlib
 
+    from matplotlib.colors import to_rgba
+
     plt = _plt()
-    tab20, extra = plt.get_cmap("tab20"), plt.get_cmap("tab20b")
-    fixed = {m: tab20(2 * i) for i, m in enumerate(paper.METHODS)}
-    fixed.update({m + "-ln": tab20(2 * i + 1) for i, m in enumerate(paper.METHODS)})
+    extra = plt.get_cmap("tab20b")
+    fixed = {m: to_rgba(c) for m, c in zip(paper.METHODS, METHOD_COLORS)}
+    fixed.update({m + "-ln": _tint(fixed[m]) for m in paper.METHODS})
     fixed["zp"] = fixed["deepmdp-ln"]
-    spare = [tab20(i) for i in range(2 * len(paper.METHODS), 20)] + [extra(i) for i in range(extra.N)]
+    spare = [extra(i) for i in range(extra.N)]
     out, used = {}, set()
     for m in methods:
         base = m    # dbc[lambda_M=0.3] next to dbc[lambda_M=0.5]: two colours of their own, not dbc's
