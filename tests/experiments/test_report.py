@@ -544,6 +544,52 @@ def test_curves_of_seeds_with_different_eval_steps_are_aligned():
     assert (~np.isnan(vals)).sum(axis=0).tolist() == [1, 2, 2, 2, 2, 1]
 
 
+def test_curve_legends_say_how_many_seeds_each_method_has(tmp_path, monkeypatch):
+    """A figure of a half-done sweep must say so: simsr with 1 seed on one task and 3 on the other reads '1-3
+    seeds', not like sac's 3 (before, no count was drawn at all)."""
+    from matplotlib.figure import Figure
+
+    run = lambda k: pd.DataFrame({"step": [100, 200], "return_id": [1.0 * k, 2.0 * k]})   # noqa: E731
+    curves = {("state/gaussian", "cheetah/run", "sac"): [run(1), run(2), run(3)],
+              ("state/gaussian", "walker/walk", "sac"): [run(1), run(2), run(3)],
+              ("state/gaussian", "cheetah/run", "simsr"): [run(1)],
+              ("state/gaussian", "walker/walk", "simsr"): [run(1), run(2), run(3)],
+              ("state/gaussian", "walker/walk", "dbc"): [run(1)]}
+    labels, real = [], Figure.legend
+
+    def spy(self, handles, names, **k):
+        labels.extend(names)
+        return real(self, handles, names, **k)
+
+    monkeypatch.setattr(Figure, "legend", spy)
+    assert rp.fig_curves(curves, "state/gaussian", "return_id", tmp_path / "c.png")
+    assert labels == ["sac (3 seeds)", "dbc (1 seed)", "simsr (1-3 seeds)"]
+    _png_ok(tmp_path / "c.png")
+
+
+def test_bar_figures_say_how_many_runs_a_bar_stands_for(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    def agg(n_runs):
+        return pd.DataFrame([dict(setting=s, method=m, metric="return_id", mean=1.0, ci_lo=0.5, ci_hi=1.5, n_tasks=4,
+                                  n_runs=n_runs(m)) for s in ("state/a", "state/b") for m in ("sac", "simsr")])
+
+    titles, real = [], Figure.suptitle
+    monkeypatch.setattr(Figure, "suptitle", lambda self, t, **k: titles.append(t) or real(self, t, **k))
+    rp.fig_bars(agg(lambda m: 12), "return_id", "state", ["state/a", "state/b"], tmp_path / "a.png")
+    assert titles[-1].endswith("(95% CI); 12 runs over 4 tasks per bar"), titles
+    rp.fig_bars(agg(lambda m: 12 if m == "sac" else 7), "return_id", "state", ["state/a", "state/b"],
+                tmp_path / "b.png")   # mid-sweep: each bar's own count
+    assert titles[-1].endswith("; [n]: runs per bar"), titles
+    ticks = []
+    real_ticks = rp._plt().Axes.set_xticks
+    monkeypatch.setattr(rp._plt().Axes, "set_xticks", lambda self, x, labels=None, **k: ticks.append(list(labels))
+                        or real_ticks(self, x, labels, **k))
+    rp.fig_bars(agg(lambda m: 12 if m == "sac" else 7), "return_id", "state", ["state/a"], tmp_path / "c.png")
+    assert ticks == [["sac [12]", "simsr [7]"]]
+    _png_ok(tmp_path / "b.png")
+
+
 def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypatch):
     agg = pd.DataFrame([dict(setting=s, method=m, metric="return_ood", mean=100.0, ci_lo=90.0, ci_hi=110.0)
                         for s in ("pixels/video", "pixels/images") for m in ("sac", "simsr")])

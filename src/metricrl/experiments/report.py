@@ -1213,6 +1213,9 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
     rows = [r for r in rows if r]
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
+    shown = d[d.setting.isin([s for r in rows for s in r])]
+    counts = sorted({_count(r) for _, r in shown.iterrows()} - {None})
+    per_bar = len(counts) > 1
     ncol = max(len(r) for r in rows)
     fig, axes = plt.subplots(len(rows), ncol, figsize=(max(5.0, (0.6 + 0.28 * len(methods)) * ncol), 3.2 * len(rows)),
                              squeeze=False, sharey=True)
@@ -1238,16 +1241,30 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
                     ax.text(x, 0.03, "n/a", ha="center", va="bottom", fontsize=7, color="gray", rotation=90,
                             transform=ax.get_xaxis_transform())
                 elif not ci:   # without a mark a missing whisker reads as a tiny CI
-                    ax.text(x, 0.03, "no CI", ha="center", va="bottom", fontsize=6, color="dimgray", rotation=90,
-                            transform=ax.get_xaxis_transform())
-            ax.set_xticks(xs, [m for m in methods], rotation=60, ha="right", fontsize=7)
+                    ax.text(x, 0.03, "no CI", ha="center", va="bottom", fontsize=6, color="black", rotation=90,
+                            transform=ax.get_xaxis_transform(),   # on a white patch: readable on a dark bar
+                            bbox=dict(facecolor="white", alpha=0.75, lw=0, pad=1))
+            runs = {m: c for m in methods if m in ds.index and (c := _count(ds.loc[m])) is not None}
+            ax.set_xticks(xs, [f"{m} [{runs[m][1]}]" if per_bar and m in runs else m for m in methods],
+                          rotation=60, ha="right", fontsize=7)
             _set_title(ax, s.split("/", 1)[-1])
             ax.grid(axis="y", alpha=0.3)
         axes[i][0].set_ylabel(_label(metric))
-    fig.suptitle(f"{family}{f': {metric}' if title_metric else ''}, mean over tasks (95% CI)", fontsize=9)
+    # how many runs a bar stands for: one count for the figure, or each bar's in [] where they differ (mid-sweep)
+    told = (f"; [n]: runs per bar" if per_bar else
+            f"; {counts[0][1]} runs over {counts[0][0]} task{'s' if counts[0][0] != 1 else ''} per bar" if counts else "")
+    fig.suptitle(f"{family}{f': {metric}' if title_metric else ''}, mean over tasks (95% CI){told}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+def _count(row) -> tuple[int, int] | None:
+    """(tasks, runs) behind one aggregate row, None where the table does not say."""
+    try:
+        return int(row["n_tasks"]), int(row["n_runs"])
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _align_curves(runs: Sequence[pd.DataFrame], metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -1286,6 +1303,8 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     nrow = math.ceil(len(tasks) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.5 * nrow), squeeze=False)
     drew = False
+    seeds: dict[str, set[int]] = {}   # per method: the seed counts of its panels (told in the legend)
+    band_alpha = 0.2 if len(methods) <= 4 else 0.1   # seven overlapping bands at 0.2 blend into one grey area
     for ax, task in zip(axes.flat, tasks):
         for m in methods:
             runs = curves.get((setting, task, m))
@@ -1294,13 +1313,14 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
             steps, per_run = _align_curves(runs, metric)
             if not len(steps):
                 continue
+            seeds.setdefault(m, set()).add(len(per_run))
             mean, half, _ = t_bands(per_run)  # t_interval per step, vectorised
             half = np.nan_to_num(half)
             ax.plot(steps, mean, color=colors[m], label=m, lw=1.2, marker="o" if len(steps) <= 12 else None, ms=2.5)
             lo, hi = _METRIC_RANGE.get(metric.split("_")[0], (-np.inf, np.inf))
             # a t-band over few seeds can be wide: clip it to the metric's possible range
             ax.fill_between(steps, np.clip(mean - half, lo, hi), np.clip(mean + half, lo, hi), color=colors[m],
-                            alpha=0.2, lw=0)
+                            alpha=band_alpha, lw=0)
             drew = True
         ax.set_title(task, fontsize=8)
         ax.tick_params(labelsize=7)
@@ -1325,11 +1345,17 @@ def fig_curves(curves: dict[tuple[str, str, str], list[pd.DataFrame]], setting: 
     order = [m for m in methods if m in handles]
     fig.suptitle(f"{setting}{f' ({group})' if group else ''}: {metric} (mean over seeds, 95% t-band)", fontsize=9)
     fig.tight_layout()
-    fig.legend([handles[m] for m in order], order, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7,
-               frameon=False)
+    fig.legend([handles[m] for m in order], [f"{m} ({_seed_range(seeds[m])})" for m in order], loc="center left",
+               bbox_to_anchor=(1.0, 0.5), fontsize=7, frameon=False)
     fig.savefig(path, dpi=150, bbox_inches="tight")   # wide figures: readable once scaled to a page width
     plt.close(fig)
     return True
+
+
+def _seed_range(counts: set[int]) -> str:
+    """'5 seeds', or '3-5 seeds' where a method's panels have different seed counts (a sweep half done)."""
+    lo, hi = min(counts), max(counts)
+    return f"{lo} seed{'s' if hi > 1 else ''}" if lo == hi else f"{lo}-{hi} seeds"
 
 
 def fig_sensitivity(agg: pd.DataFrame, params: dict[str, dict], metric: str, family: str, param: str,
