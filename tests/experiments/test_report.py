@@ -588,6 +588,15 @@ def test_bar_figures_say_how_many_runs_a_bar_stands_for(tmp_path, monkeypatch):
     rp.fig_bars(agg(lambda m: 12 if m == "sac" else 7), "return_id", "state", ["state/a"], tmp_path / "c.png")
     assert ticks == [["sac [12]", "simsr [7]"]]
     _png_ok(tmp_path / "b.png")
+    iv = agg(lambda m: 12 if m == "sac" else 7).assign(iqm=1.0, iqm_lo=0.5, iqm_hi=1.5)
+    real_y = rp._plt().Axes.set_yticks
+    yt = []
+    monkeypatch.setattr(rp._plt().Axes, "set_yticks", lambda self, y, labels=None, **k: yt.append(list(labels))
+                        or real_y(self, y, labels, **k))
+    rp.fig_intervals(iv, "return_id", "state", ["state/a"], tmp_path / "d.png")
+    assert titles[-1].endswith("point estimate; [n]: runs per interval)") and yt[0] == ["sac [12]", "simsr [7]"]
+    rp.fig_intervals(iv.assign(n_runs=12), "return_id", "state", ["state/a"], tmp_path / "e.png")
+    assert titles[-1].endswith("; 12 runs over 4 tasks per interval)") and yt[-1] == ["sac", "simsr"]
 
 
 def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypatch):

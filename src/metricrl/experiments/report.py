@@ -1213,9 +1213,7 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
     rows = [r for r in rows if r]
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
-    shown = d[d.setting.isin([s for r in rows for s in r])]
-    counts = sorted({_count(r) for _, r in shown.iterrows()} - {None})
-    per_bar = len(counts) > 1
+    per_bar, told = _run_counts(d[d.setting.isin([s for r in rows for s in r])], "bar")
     ncol = max(len(r) for r in rows)
     fig, axes = plt.subplots(len(rows), ncol, figsize=(max(5.0, (0.6 + 0.28 * len(methods)) * ncol), 3.2 * len(rows)),
                              squeeze=False, sharey=True)
@@ -1244,15 +1242,10 @@ def fig_bars(agg: pd.DataFrame, metric: str, family: str, settings: list[str], p
                     ax.text(x, 0.03, "no CI", ha="center", va="bottom", fontsize=6, color="black", rotation=90,
                             transform=ax.get_xaxis_transform(),   # on a white patch: readable on a dark bar
                             bbox=dict(facecolor="white", alpha=0.75, lw=0, pad=1))
-            runs = {m: c for m in methods if m in ds.index and (c := _count(ds.loc[m])) is not None}
-            ax.set_xticks(xs, [f"{m} [{runs[m][1]}]" if per_bar and m in runs else m for m in methods],
-                          rotation=60, ha="right", fontsize=7)
+            ax.set_xticks(xs, _counted(methods, ds, per_bar), rotation=60, ha="right", fontsize=7)
             _set_title(ax, s.split("/", 1)[-1])
             ax.grid(axis="y", alpha=0.3)
         axes[i][0].set_ylabel(_label(metric))
-    # how many runs a bar stands for: one count for the figure, or each bar's in [] where they differ (mid-sweep)
-    told = (f"; [n]: runs per bar" if per_bar else
-            f"; {counts[0][1]} runs over {counts[0][0]} task{'s' if counts[0][0] != 1 else ''} per bar" if counts else "")
     fig.suptitle(f"{family}{f': {metric}' if title_metric else ''}, mean over tasks (95% CI){told}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -1265,6 +1258,26 @@ def _count(row) -> tuple[int, int] | None:
         return int(row["n_tasks"]), int(row["n_runs"])
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _run_counts(shown: pd.DataFrame, what: str) -> tuple[bool, str]:
+    """How many runs a bar (interval) of a figure stands for: (per_bar, title text). One count for the whole
+    figure goes into its title; where they differ (mid-sweep) each method's label gets its own ``[n]``."""
+    counts = sorted({_count(r) for _, r in shown.iterrows()} - {None})
+    if len(counts) > 1:
+        return True, f"; [n]: runs per {what}"
+    if counts:
+        tasks, runs = counts[0]
+        return False, f"; {runs} runs over {tasks} task{'s' if tasks != 1 else ''} per {what}"
+    return False, ""
+
+
+def _counted(methods: Sequence[str], ds: pd.DataFrame, per_bar: bool) -> list[str]:
+    """Method labels, with each one's run count ``[n]`` where the figure's counts differ."""
+    if not per_bar:
+        return list(methods)
+    runs = {m: c for m in methods if m in ds.index and (c := _count(ds.loc[m])) is not None}
+    return [f"{m} [{runs[m][1]}]" if m in runs else m for m in methods]
 
 
 def _align_curves(runs: Sequence[pd.DataFrame], metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -1395,6 +1408,7 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
     methods = _order_methods(d.method.unique())
     colors = _colors(methods)
     settings = [s for s in settings if (d.setting == s).any()]
+    per_bar, told = _run_counts(d, "interval")
     fig, axes = plt.subplots(len(settings), 2, figsize=(8.0, 0.8 + (0.22 * len(methods) + 0.55) * len(settings)),
                              squeeze=False, sharex="col", layout="constrained")
     for i, s in enumerate(settings):
@@ -1411,7 +1425,7 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
                 if np.isfinite(a) and np.isfinite(b):
                     ax.barh(k, b - a, left=a, height=0.6, color=colors[m], alpha=0.75)
                 ax.plot([ds.loc[m, col]] * 2, [k - 0.3, k + 0.3], color="black", lw=1.2)
-            ax.set_yticks(range(len(methods)), methods, fontsize=7)
+            ax.set_yticks(range(len(methods)), _counted(methods, ds, per_bar), fontsize=7)
             if j:
                 ax.tick_params(labelleft=False)
             ax.set_ylim(len(methods) - 0.5, -0.5)
@@ -1420,8 +1434,8 @@ def fig_intervals(agg: pd.DataFrame, metric: str, family: str, settings: list[st
             _set_title(ax, f"{name}, {s}")
         axes[-1][0].set_xlabel(_label(metric), fontsize=8)
         axes[-1][1].set_xlabel(_label(metric), fontsize=8)
-    fig.suptitle(f"{family}: {metric} over tasks\n(rliable 95% stratified-bootstrap CIs; black: point estimate)",
-                 fontsize=9)
+    fig.suptitle(f"{family}: {metric} over tasks\n(rliable 95% stratified-bootstrap CIs; black: point estimate"
+                 f"{told})", fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
