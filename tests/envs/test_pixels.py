@@ -105,6 +105,21 @@ def test_eval_media_disjoint_from_train():
     assert not any(np.array_equal(tri, e) for e in evi)
 
 
+def test_offline_colour_image_backgrounds_are_in_colour():
+    """Six of the 13 bundled photographs are gray (R = G = B): the colour `images` setting drew them for 14 of 40
+    seeds (media seeds 0, 3, 4, ...), where it was the gray setting (seed 0: bit-identical observations)."""
+    for split in ("train", "eval"):
+        for seed in range(40):
+            img = media.choose_image(None, split, False, np.random.default_rng(seed))
+            assert img.shape == (3, 84, 84) and (img[0] != img[1]).mean() > 0.05, (split, seed)
+        # the gray setting keeps every photograph, gray ones included
+        assert len(media.offline_images(split)) == {"train": 8, "eval": 5}[split]
+        assert {p.name for p in media.offline_images(split, colour=True)} < {p.name for p in media.offline_images(split)}
+    col = make("cheetah/run", obs="pixels", distraction="images", seed=0).reset(seed=0)[0]
+    gray = make("cheetah/run", obs="pixels", distraction="images_gray", seed=0).reset(seed=0)[0]
+    assert not np.array_equal(col, gray) and (col[6] != col[7]).any()
+
+
 @pytest.mark.parametrize("dist", ["video", "images", "noise", "video_gray"])
 def test_pixel_emit(dist):
     env = make("walker/walk", obs="pixels", distraction=dist, seed=0, num_frames=10, time_limit=10)
