@@ -204,6 +204,19 @@ def test_gymnasium_make_with_render_mode():
         gym.make("metricrl/cartpole-balance-state-none-v0", render_mode="human")
 
 
+def test_gymnasium_env_checker_passes_without_a_render_fps_warning():
+    """render_fps: one frame per agent step, 1 / (control timestep x action repeat): cheetah 1 / (0.01 x 4)."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("metricrl/cheetah-run-pixels-noise-v0", render_mode="rgb_array", time_limit=40)
+    assert env.unwrapped.metadata["render_fps"] == pytest.approx(25.0)
+    assert make("walker/walk").metadata["render_fps"] == pytest.approx(1 / (0.025 * 2))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=False)
+    assert not [w for w in caught if "render fps" in str(w.message)], [str(w.message) for w in caught]
+
+
 def test_gym_id_rejects_combinations_that_are_not_registered():
     assert gym_id("cheetah/run", "state", "gaussian") in gym.registry
     with pytest.raises(ValueError, match="not one of the paper's 20 state tasks"):

@@ -257,6 +257,9 @@ class DistractingDMCEnv(gym.Env):
                               task_kwargs={"random": self._task_random, "time_limit": float("inf")},
                               visualize_reward=False)
         self._physics, self._task, self._nsub = self._dm._physics, self._dm._task, self._dm._n_sub_steps
+        # one rendered frame per agent step (gymnasium's check_env warns without it; video writers read it)
+        self.metadata = {**type(self).metadata,
+                         "render_fps": 1.0 / (self._dm.control_timestep() * self.action_repeat)}
         self._legacy_step = bool(self._physics.legacy_step)
         # one mj_step (then mj_step1 for the legacy step) unless the legacy step splits it (not with RK4)
         self._whole_mj_step = (not self._legacy_step
