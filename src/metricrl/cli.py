@@ -391,7 +391,10 @@ def _main(argv: list[str] | None) -> int:
         return cmd_demo(rest)
     if cmd == "envdemo":
         return cmd_envdemo(rest)
-    print(f"metricrl: unknown command {cmd!r}\n{USAGE}", file=sys.stderr)
+    from metricrl.training.config import _suggest
+
+    commands = ("train", "evaluate", "presets", "tasks", "config", "sweep", "report", "demo", "envdemo", "version")
+    print(f"metricrl: unknown command {cmd!r}.{_suggest(cmd, commands)}\n{USAGE}", file=sys.stderr)
     return 2
 
 

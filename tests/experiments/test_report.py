@@ -439,7 +439,7 @@ def test_report_bad_args(tmp_path, capsys):
     assert "LO <= HI" in capsys.readouterr().err
     # a folder without runs (a wrong root) is an error with the fix, and no empty report is written
     (tmp_path / "empty").mkdir()
-    assert rp.main_report([str(tmp_path / "empty"), "--out", str(tmp_path / "o4")]) == 1
+    assert rp.main_report([str(tmp_path / "empty"), "--out", str(tmp_path / "o4")]) == 2
     assert "no run directories" in capsys.readouterr().err and not (tmp_path / "o4").exists()
 
 
@@ -597,6 +597,7 @@ def test_bar_figures_say_how_many_runs_a_bar_stands_for(tmp_path, monkeypatch):
     assert titles[-1].endswith("point estimate; [n]: runs per interval)") and yt[0] == ["sac [12]", "simsr [7]"]
     rp.fig_intervals(iv.assign(n_runs=12), "return_id", "state", ["state/a"], tmp_path / "e.png")
     assert titles[-1].endswith("; 12 runs over 4 tasks per interval)") and yt[-1] == ["sac", "simsr"]
+    assert rp._run_counts(iv.assign(n_runs=1, n_tasks=1), "bar") == (False, "; 1 run over 1 task per bar")
 
 
 def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypatch):

@@ -26,6 +26,13 @@ def test_top_level_usage_lists_every_command(capsys):
         assert f"metricrl {cmd}" in out, cmd
 
 
+def test_a_mistyped_command_gets_a_suggestion(capsys):
+    assert main(["trian", "agent=sac"]) == 2
+    assert "unknown command 'trian'. Did you mean train?" in capsys.readouterr().err
+    assert main(["reprot"]) == 2 and "Did you mean report?" in capsys.readouterr().err
+    assert main(["xyz"]) == 2 and "unknown command 'xyz'.\n" in capsys.readouterr().err   # nothing close
+
+
 def test_envdemo_arguments(tmp_path, capsys):
     assert main(["envdemo", "-x"]) == 2 and "unknown option '-x'" in capsys.readouterr().err
     assert main(["envdemo", str(tmp_path), "seed=x"]) == 2 and "'seed=x'" in capsys.readouterr().err

@@ -985,7 +985,15 @@ def test_eval_every_off_the_episode_grid_says_how_evaluations_fall(tmp_path, cap
     with caplog.at_level(logging.WARNING, logger="metricrl"):
         run = _run(tmp_path, "agent=sac", "task=cartpole/balance", "steps=120", "eval_every=30")
     assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [40, 60, 100, 120]
-    assert "the gaps between them vary; pass a multiple of 20" in caplog.text
+    assert "the gaps between them vary; pass eval_every=<a multiple of 20>" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="metricrl"):   # one periodic evaluation at most: no gaps to vary
+        _run(tmp_path / "short", "agent=sac", "task=cartpole/balance", "steps=50", "eval_every=30")
+        # the default cadence (50 episodes of 10 steps = 500) on 3 envs (30 per episode), a budget of two of them
+        _run(tmp_path / "default", "agent=sac", "task=cartpole/balance", "steps=1000", "num_envs=3",
+             "eval_every=null")
+    assert caplog.text.count("the gaps between them vary") == 1, caplog.text
+    assert "eval_every=500 (the default: 50 episodes)" in caplog.text
 
 
 def test_rerun_compares_behaviour_not_preset_prose_and_names_another_preset_once(tmp_path):

@@ -1268,7 +1268,8 @@ def _run_counts(shown: pd.DataFrame, what: str) -> tuple[bool, str]:
         return True, f"; [n]: runs per {what}"
     if counts:
         tasks, runs = counts[0]
-        return False, f"; {runs} runs over {tasks} task{'s' if tasks != 1 else ''} per {what}"
+        return False, (f"; {runs} run{'s' if runs != 1 else ''} over {tasks} task{'s' if tasks != 1 else ''} "
+                       f"per {what}")
     return False, ""
 
 
@@ -2305,7 +2306,7 @@ def main_report(argv: list[str]) -> int:
         if not expected and not find_run_dirs(args.dirs):  # nothing to report: say so, write no empty report
             print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}; "
                   "pass the folder your runs were written to (train's out=, sweep's root=)", file=sys.stderr)
-            return 1
+            return 2   # bad input, like every other refused argument (it was 1, as for a failed run)
         rep = build_report(args.dirs, args.out, tuple(args.window) if args.window else None, args.metric,
                            args.update_times, args.agg_ci, args.reps, not args.no_figures, args.finished_only,
                            expected, args.baseline, args.poi_reps, progress=not args.quiet,

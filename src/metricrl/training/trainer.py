@@ -361,11 +361,13 @@ class Trainer:
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
         per_episode = cfg.num_envs * self.episode_len
-        if self.eval_every % per_episode:
+        # only where two periodic evaluations fall inside the budget: a shorter run has no gaps to vary
+        if self.eval_every % per_episode and cfg.steps >= 2 * self.eval_every:
             log.warning("evaluations happen at episode boundaries (every %d transitions with %d envs): each one at "
-                        "the first boundary at or after a multiple of eval_every=%d, so the gaps between them vary; "
-                        "pass a multiple of %d for evenly spaced evaluations", per_episode, cfg.num_envs,
-                        self.eval_every, per_episode)
+                        "the first boundary at or after a multiple of eval_every=%d%s, so the gaps between them "
+                        "vary; pass eval_every=<a multiple of %d> for evenly spaced evaluations", per_episode,
+                        cfg.num_envs, self.eval_every, "" if cfg.eval_every else " (the default: 50 episodes)",
+                        per_episode)
         self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                 action_repeat=self.action_repeat, device=str(self.device), precision=cfg.precision)
         if cfg.precision == "bf16":
