@@ -458,8 +458,10 @@ def test_method_label_from_varying_agent_fields(tmp_path):
     for r in recs:
         if r.agent == "dbc":
             r.agent_fields["lambda_M"] = 0.5 if "0.5" in r.path else 0.3
-    rp._label_methods(recs)
+            r.agent_fields["description"] = f"DBC, edited for seed {r.seed}"   # prose: must not split a method
+    ignored = rp._label_methods(recs)
     assert {r.method for r in recs} == {"dbc[lambda_M=0.5]", "dbc[lambda_M=0.3]", "sac"}
+    assert ignored["dbc"] == {"description": "a label, not behaviour"}
 
 
 def test_ctrl_c_during_a_report_exits_130_with_a_message(tmp_path, monkeypatch, capsys):

@@ -12,6 +12,7 @@ from pathlib import Path
 from metricrl.agents.spec import MethodSpec
 
 _PRESETS: dict[str, MethodSpec] = {}
+_BUILTIN: dict[str, MethodSpec] = {}   # the presets defined here (filled at the end of the module)
 _PLUGINS_LOADED = False
 PLUGIN_ENV = "METRICRL_PLUGINS"
 PLUGIN_GROUP = "metricrl.plugins"
@@ -36,7 +37,7 @@ def load_plugins() -> list[str]:
             raise ValueError(f"metricrl plugin entry point {ep.name!r} ({ep.value}) failed to import: "
                              f"{type(e).__name__}: {e}") from e
         done.append(ep.value)
-    for item in (x.strip() for x in os.environ.get(PLUGIN_ENV, "").split(",")):
+    for item in dict.fromkeys(x.strip() for x in os.environ.get(PLUGIN_ENV, "").split(",")):   # once each
         if not item:
             continue
         try:
@@ -63,9 +64,20 @@ def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
     if not isinstance(spec, MethodSpec):
         raise TypeError(f"register_preset needs a MethodSpec (e.g. get_preset('dbc').replace(name='my-dbc', ...)), "
                         f"got {type(spec).__name__}")
+    builtin = spec.name in _BUILTIN
     if spec.name in _PRESETS and not overwrite:
+        if builtin:
+            raise ValueError(f"preset {spec.name!r} is built in (one of the paper's methods or ablations): register "
+                             f"yours under a new name, e.g. get_preset({spec.name!r}).replace(name='my-{spec.name}', "
+                             "...)")
         raise ValueError(f"preset {spec.name!r} already exists (pass overwrite=True to replace it)")
     spec.validate()
+    if builtin and _PRESETS[spec.name] != spec:
+        import logging
+
+        logging.getLogger("metricrl").warning(
+            "register_preset(overwrite=True) replaces the built-in preset %r: agent=%s is then your method, and "
+            "its runs and reports carry the paper's name; a new name keeps them apart", spec.name, spec.name)
     _PRESETS[spec.name] = spec
     return spec
 
@@ -76,6 +88,10 @@ def get_preset(name: str) -> MethodSpec:
         by_lower = {k.lower(): k for k in _PRESETS}  # agent=SAC: a matter of case
         close = [by_lower[c] for c in difflib.get_close_matches(str(name).lower(), list(by_lower), n=3)]
         hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        base = str(name)[:-3]
+        if str(name).endswith("-ln") and base in _PRESETS:   # a plugin's method: no -ln twin is made for it
+            hint = (f" ('-ln' twins exist for the built-in presets only: pass agent={base} agent.layer_norm=true, "
+                    f"or register {name!r} in your plugin)")
         raise ValueError(f"unknown preset {name!r}{hint}; valid presets: the {len(_PRESETS)} that `metricrl presets` "
                          f"(or metricrl.agents.list_presets()) lists (a method of your own: register it in a module "
                          f"and list that in {PLUGIN_ENV}=, see docs/agents.md)")
@@ -169,3 +185,4 @@ for _m, (_d, _kw) in _ISO.items():
             _add(_n, _desc, **dict(_ISO_BASE, **_kw, layer_norm=_base_ln, iso_layer_norm=_iso_ln))
 
 BENCHMARKED = ("sac", "deepmdp", "dbc", "dbc-normed", "mico", "rap", "simsr")
+_BUILTIN.update(_PRESETS)

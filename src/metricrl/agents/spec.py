@@ -11,7 +11,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, fields
 
-from metricrl.metrics.distances import get_distance, list_distances
+from metricrl.metrics.distances import check_distance, get_distance, list_distances
 from metricrl.metrics.metric_loss import METRIC_LOSSES
 
 ENCODER_POSTS = ("auto", "none", "layer_norm", "l2_norm", "l2_norm+layer_norm", "layer_norm+tanh")  # last: SAC-AE
@@ -266,6 +266,13 @@ class MethodSpec:
                 bad(str(e))
         if self.d_T != "psi" and self.d_T not in list_distances("transition"):
             bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
+        if self.has_metric:   # a user's distance with a wrong signature, shape or NaN: here, not after the warm-up
+            for kind, name in (("psi", self.d_psi), ("reward", self.d_R), ("transition", self.d_T)):
+                if name != "psi":
+                    try:
+                        check_distance(kind, name)
+                    except ValueError as e:
+                        bad(str(e))
         if self.has_metric:
             if self.d_R.startswith("rap") and not self.reward_variance:
                 bad(f"d_R={self.d_R!r} needs RAP's reward variance model: set reward_variance=True")

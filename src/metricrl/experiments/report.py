@@ -584,10 +584,13 @@ def _label_methods(records: list[RunRecord]) -> dict[str, dict[str, str]]:
     ignored: dict[str, dict[str, str]] = {}
     for agent, rs in by_agent.items():
         inert = {id(r): inert_agent_fields(agent, r.agent_fields) for r in rs}
-        keys = sorted({k for r in rs for k in r.agent_fields})
+        # the description is prose, not behaviour: an edited one must not split a method (nor fill its label)
+        keys = sorted({k for r in rs for k in r.agent_fields} - {"name", "description"})
         cells: dict[tuple, list[RunRecord]] = {}
         for r in rs:
             cells.setdefault((r.task, r.setting), []).append(r)
+        if len({str(r.agent_fields.get("description")) for r in rs}) > 1:
+            ignored.setdefault(agent, {})["description"] = "a label, not behaviour"
         varying = [k for k in keys if any(
             len({_agent_json(r.agent_fields.get(k)) for r in c if k not in inert[id(r)]}) > 1
             for c in cells.values())]

@@ -20,15 +20,77 @@ import torch.nn.functional as F
 _REGISTRIES: dict[str, dict[str, Callable]] = {"psi": {}, "reward": {}, "transition": {}}
 
 
-def register_distance(kind: str, name: str) -> Callable[[Callable], Callable]:
+SIGNATURES = {"psi": "fn(x, y, *, beta, half_norm) -> (B,)", "reward": "fn(r1, r2, *, var1, var2) -> (B,)",
+              "transition": "fn(mu1, mu2, s1, s2) -> (B,)"}
+_BUILTIN: dict[str, frozenset] = {}   # filled at the end of this module
+
+
+def register_distance(kind: str, name: str, overwrite: bool = False) -> Callable[[Callable], Callable]:
+    """Decorator: add ``fn`` as the ``kind`` distance ``name`` (signatures: ``SIGNATURES``, the module docstring).
+
+    A built-in name (the paper's presets use them) is refused unless ``overwrite=True``, which also warns: runs
+    would still record the built-in's name. One of your own names is replaced, silently when the function is the
+    same one defined again (a notebook cell run twice), else with a warning."""
     if kind not in _REGISTRIES:
         raise ValueError(f"unknown distance kind {kind!r}; valid kinds: {sorted(_REGISTRIES)}")
 
     def deco(fn: Callable) -> Callable:
+        old = _REGISTRIES[kind].get(name)
+        if old is not None and old is not fn:
+            import logging
+
+            if name in _BUILTIN.get(kind, ()):
+                if not overwrite:
+                    raise ValueError(f"{kind} distance {name!r} is built in (the paper's presets use it): register "
+                                     "yours under a new name (overwrite=True replaces it for every preset)")
+                logging.getLogger("metricrl").warning(
+                    "register_distance(%r, %r, overwrite=True) replaces a built-in distance: every preset that "
+                    "uses it (and every run, whose config still names %r) now computes yours", kind, name, name)
+            elif not overwrite and (getattr(old, "__module__", None), getattr(old, "__qualname__", None)) != (
+                    getattr(fn, "__module__", None), getattr(fn, "__qualname__", None)):
+                logging.getLogger("metricrl").warning(
+                    "%s distance %r is registered twice (%s.%s, then %s.%s): the second one is used", kind, name,
+                    old.__module__, old.__qualname__, fn.__module__, fn.__qualname__)
         _REGISTRIES[kind][name] = fn
+        _PROBED.discard((kind, name))
         return fn
 
     return deco
+
+
+_PROBED: set[tuple[str, str]] = set()
+
+
+def check_distance(kind: str, name: str) -> None:
+    """Call a registered distance once on a tiny batch (B = 4) and refuse a wrong signature, a result that is not
+    one finite value per row, or a failure, naming the distance: broadcasting would otherwise turn a (B, 1) result
+    into a (B, B) loss and train on to the end. Once per distance and process."""
+    if (kind, name) in _PROBED:
+        return
+    fn = get_distance(kind, name)
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
+    sd = torch.rand(4, 3, generator=g) + 0.1
+    r1, r2 = torch.rand(4, generator=g), torch.rand(4, generator=g)
+    try:
+        if kind == "psi":
+            out = fn(x, y, beta=0.1, half_norm=False)
+        elif kind == "reward":
+            out = fn(r1, r2, var1=r1 + 0.1, var2=r2 + 0.1)
+        else:
+            out = fn(x, y, sd, sd.flip(0))
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{kind} distance {name!r} fails on a test batch of 4 rows ({type(e).__name__}: {e}); it is "
+                         f"called as {SIGNATURES[kind]} (accept unused keywords with **_)") from e
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (4,):
+        got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise ValueError(f"{kind} distance {name!r} returned {got} for a batch of 4 rows; it must return one value "
+                         f"per row, shape (B,) = (4,) ({SIGNATURES[kind]}; e.g. reduce the feature axis with "
+                         ".sum(-1) or .mean(-1), without keepdim)")
+    if not bool(torch.isfinite(out).all()):
+        raise ValueError(f"{kind} distance {name!r} returned a non-finite value on a test batch of 4 finite rows "
+                         f"({out.tolist()}): check its arithmetic (e.g. sqrt or division at 0)")
+    _PROBED.add((kind, name))
 
 
 def list_distances(kind: str) -> list[str]:
@@ -195,3 +257,6 @@ def metric_bound(c_R: float, c_T: float, r_min: float, r_max: float) -> float:
 def transition_distance(name: str, mu1, mu2, s1, s2, bound: float) -> torch.Tensor:
     """Closed-form d_T by name, clamped to [0, bound] (reference; decisions #8)."""
     return get_distance("transition", name)(mu1, mu2, s1, s2).clamp(0.0, bound)
+
+
+_BUILTIN.update({k: frozenset(v) for k, v in _REGISTRIES.items()})

@@ -76,6 +76,9 @@ def metric_loss(cfg: MetricConfig, z: torch.Tensor, z2: torch.Tensor, reward: to
     target, d_r, d_t = metric_target(cfg, reward, perm, next_mean=next_mean, next_std=next_std,
                                      reward_var=reward_var)
     d_psi = get_distance("psi", cfg.d_psi)(z, z2[perm], beta=cfg.beta, half_norm=cfg.half_norm)
+    if d_psi.shape != target.shape:   # (B, 1) against (B,) would broadcast to a (B, B) loss without an error
+        raise ValueError(f"d_psi={cfg.d_psi!r} returned shape {tuple(d_psi.shape)} for {len(z)} pairs; a psi distance "
+                         "returns one value per row, shape (B,)")
     if cfg.loss == "mse":
         loss = (d_psi - target).pow(2).mean()
     elif cfg.loss == "huber":
