@@ -317,3 +317,32 @@ def test_media_folders_without_usable_media_of_a_runs_kind_are_refused_before_la
     assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={imgs}"]) == 0
     assert "would launch 4 with launcher=local" in capsys.readouterr().out
     assert not any((tmp_path / "runs").rglob("config.yaml"))
+
+
+def test_a_preset_edited_since_its_runs_were_made_stops_the_sweep(tmp_path, capsys, monkeypatch):
+    """Folders are named by the overrides: after a plugin's preset changed (lambda_M 0.5 -> 0.1) a sweep said
+    '4 finished; would launch 0' and the report then mixed both definitions under one name."""
+    from metricrl.agents import get_preset, register_preset
+    from metricrl.agents import presets as P
+    from metricrl.training import build_config, parse_overrides
+    from metricrl.training.config import resolve_agent_spec, save_yaml, to_dict
+
+    monkeypatch.setattr(P, "_PRESETS", dict(P._PRESETS))
+    register_preset(get_preset("dbc").replace(name="edited-m", description="mine", lambda_M=0.5))
+    f = tmp_path / "m.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, steps: 1500, agent: edited-m}\n"
+                 "seeds: [1, 2]\n")
+    args = [str(f), f"root={tmp_path / 'runs'}", "dry_run=true", "progress=false"]
+    _, runs, _ = sw.resolve_runs(args)
+    for r in runs:   # the runs as `metricrl train` wrote them (a config.yaml is what the check reads)
+        cfg = build_config(parse_overrides([*r.args(), f"out={r.run_dir}"]))
+        r.run_dir.mkdir(parents=True)
+        save_yaml(to_dict(cfg, resolve_agent_spec(cfg)), r.run_dir / "config.yaml")
+    assert main_sweep(args) == 0, capsys.readouterr().err   # unchanged: fine
+    register_preset(get_preset("edited-m").replace(lambda_M=0.1), overwrite=True)
+    capsys.readouterr()
+    assert main_sweep(args) == 2
+    err = capsys.readouterr().err
+    assert "1 configuration(s) of this sweep differ from the runs already in their folders" in err, err
+    assert "agent.lambda_M: 0.5 -> 0.1" in err and "Register the changed method under a new name" in err
+    assert main_sweep([str(f), f"root={tmp_path / 'new'}", "dry_run=true", "progress=false"]) == 0   # a new root

@@ -415,6 +415,41 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
         more = f"\n  ... and {len(bad) - 5} more" if len(bad) > 5 else ""
         raise SweepError(f"{len(bad)} of {len(runs)} runs have an invalid config; nothing was launched:\n"
                          f"{shown}{more}")
+    stale = _stale_runs(runs)
+    if stale:
+        shown = "\n".join(f"  {r.run_dir}: {'; '.join(d)}" for r, d in stale[:5])
+        more = f"\n  ... and {len(stale) - 5} more" if len(stale) > 5 else ""
+        raise SweepError(
+            f"{len(stale)} configuration(s) of this sweep differ from the runs already in their folders (folders "
+            "are named by the overrides, not by a preset's contents, so an edited plugin preset or a changed "
+            f"default lands in the same folder):\n{shown}{more}\nFinished runs would be skipped as if they were "
+            "the new configuration, and the others refused. Register the changed method under a new name "
+            "(get_preset(...).replace(name=...)), or pass root=<a new folder>; nothing was launched.")
+
+
+def _stale_runs(runs: list[Run]) -> list[tuple[Run, list[str]]]:
+    """Per distinct configuration (seeds share one), its first run that has a config.yaml: the differences
+    between that file and what `metricrl train` would resolve now (empty: up to date)."""
+    from metricrl.training import build_config, parse_overrides
+    from metricrl.training.config import load_run_config, resolve_agent_spec, to_dict
+    from metricrl.training.trainer import _run_differences
+
+    done: set[tuple] = set()
+    stale = []
+    for r in runs:
+        k = tuple(a for a in r.args() if not a.startswith("seed="))
+        path = Path(r.run_dir) / "config.yaml"
+        if k in done or not path.is_file():
+            continue
+        done.add(k)
+        try:
+            cfg = build_config(parse_overrides([*r.args(), f"out={r.run_dir}"]))
+            diffs = _run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
+        except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
+            continue
+        if diffs:
+            stale.append((r, diffs))
+    return stale
 
 
 def offline_media_warning(runs: list[Run]) -> str:
