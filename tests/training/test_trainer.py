@@ -193,10 +193,10 @@ def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_
     from metricrl.training import ConfigError
     from metricrl.training.replay import ReplayBuffer
 
-    # TINY: capacity = min(replay_capacity=1000, steps=80) = 80 transitions of cheetah/run's 17 + 32 dims
-    need = ReplayBuffer.nbytes_for(80, 2, (49,), 6, 1, np.float32, min_episode_len=10)
+    # TINY: replay_capacity=1000 (typed: kept as typed) transitions of cheetah/run's 17 + 32 dims
+    need = ReplayBuffer.nbytes_for(1000, 2, (49,), 6, 1, np.float32, min_episode_len=10)
     monkeypatch.setattr(T, "memory_limits", lambda: (need // 2, need // 2))
-    with pytest.raises(ConfigError, match=r"replay buffer of 80 transitions needs .* more than this machine's"):
+    with pytest.raises(ConfigError, match=r"replay buffer of 1,000 transitions needs .* more than this machine's"):
         _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert not (tmp_path / "eval.csv").exists() and not (tmp_path / "summary.json").exists()  # before any work
     monkeypatch.setattr(T, "memory_limits", lambda: (10 * need, need))  # fits the machine, not what is free now
@@ -204,6 +204,32 @@ def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_
         run = _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert "may be killed for memory late" in caplog.text
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
+def test_a_pilot_with_its_final_replay_capacity_extends_into_the_full_run(tmp_path):
+    """docs/training.md: "train a pilot you mean to extend with the final replay_capacity=". The capacity was
+    capped at the pilot's budget whatever was typed, so the extended pilot trained on a smaller buffer and its
+    returns parted from the full run's after the pilot's end."""
+    base = [a for a in TINY if not a.startswith("replay_capacity=")] + ["agent=sac", "task=cartpole/balance"]
+
+    def run(out, *args):
+        return train(build_config(parse_overrides([*base, *args, f"out={out}"])))
+
+    args = ["replay_capacity=160", "log_every=40"]
+    pilot = run(tmp_path / "pilot", *args, "steps=80")
+    assert yaml.safe_load((pilot / "resolved.yaml").read_text())["replay_capacity"] == 160
+    run(tmp_path / "pilot", *args, "steps=160")
+    full = run(tmp_path / "full", *args, "steps=160")
+    drop = ("wall_time", "eval_seconds")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]   # noqa: E731
+    assert strip(_rows(pilot / "eval.csv")) == strip(_rows(full / "eval.csv")) and len(_rows(full / "eval.csv")) == 4
+    # null (the default) is still the paper's 1M capped at the budget; runs that recorded 1000000 resume
+    short = run(tmp_path / "short")
+    assert yaml.safe_load((short / "resolved.yaml").read_text())["replay_capacity"] == 80
+    text = (short / "config.yaml").read_text()
+    assert "replay_capacity: null" in text
+    (short / "config.yaml").write_text(text.replace("replay_capacity: null", "replay_capacity: 1000000"))
+    assert run(tmp_path / "short") == short   # "nothing to do", not "a different configuration"
 
 
 def test_the_memory_check_comes_before_the_allocation_and_a_failed_start_leaves_no_config(tmp_path, monkeypatch):

@@ -59,7 +59,7 @@ class TrainConfig:
     seed: int = 1
     steps: int = 2_500_000  # agent transitions summed over parallel envs (decisions #1)
     num_envs: int = 10
-    replay_capacity: int = 1_000_000
+    replay_capacity: int | None = None   # null: DEFAULT_REPLAY_CAPACITY, capped at the budget
     batch_size: int = 128
     init_steps: int = 1000  # random warm-up transitions
     init_updates: int = 1000  # one burst of updates after the warm-up (decisions #16)
@@ -114,7 +114,8 @@ KEY_HELP = {
     "seed": "training env i uses seed + i; eval envs, projection A and media derive from it",
     "steps": "budget: transitions summed over the parallel envs (x action repeat = frames)",
     "num_envs": "parallel training envs",
-    "replay_capacity": "transitions kept (capped at steps)",
+    "replay_capacity": "transitions kept (null: 1,000,000 capped at steps; a typed value is kept as typed, e.g. for "
+                       "a pilot you will extend)",
     "batch_size": "transitions per gradient update",
     "init_steps": "uniform random warm-up transitions",
     "init_updates": "burst of gradient updates right after the warm-up",
@@ -263,9 +264,16 @@ def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | No
     return cfg
 
 
+DEFAULT_REPLAY_CAPACITY = 1_000_000   # the paper's (decisions #1)
+
+
 def replay_capacity(cfg: TrainConfig) -> int:
-    """The replay buffer a new run allocates: no larger than its budget (a resumed run keeps its buffer's)."""
-    return min(cfg.replay_capacity, max(cfg.steps, cfg.batch_size))
+    """The replay buffer a new run allocates (a resumed run keeps its buffer's): ``replay_capacity`` as typed, or
+    for null the paper's 1M no larger than the budget (a short run does not allocate, or checkpoint, a 1M
+    buffer). A pilot meant to be extended passes its final capacity: the cap would keep the pilot's."""
+    if cfg.replay_capacity is not None:
+        return int(cfg.replay_capacity)
+    return min(DEFAULT_REPLAY_CAPACITY, max(cfg.steps, cfg.batch_size))
 
 
 def resolve_agent_spec(cfg: TrainConfig):
@@ -348,7 +356,7 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"max_episode_steps must be positive or null, got {cfg.max_episode_steps}")
     if cfg.out is not None and Path(str(cfg.out)).expanduser().is_file():
         raise ConfigError(f"out={cfg.out!r} is a file, not a run folder; choose another out")
-    if cfg.batch_size > cfg.replay_capacity:
+    if cfg.replay_capacity is not None and cfg.batch_size > cfg.replay_capacity:
         raise ConfigError(f"batch_size={cfg.batch_size} is larger than replay_capacity={cfg.replay_capacity}; "
                           "lower batch_size or raise replay_capacity")
     if cfg.init_steps < cfg.batch_size and cfg.init_steps < cfg.steps:
@@ -587,6 +595,8 @@ def _out_path(cfg: TrainConfig, agent: dict) -> Path:
     d = dataclasses.asdict(cfg)
     for k in RUNTIME_KEYS | {"seed", "task", "obs", "distraction"}:
         d.pop(k, None)
+    if d.get("replay_capacity") is None:   # the null default hashes as the 1M it was before: same folders
+        d["replay_capacity"] = DEFAULT_REPLAY_CAPACITY
     d["agent"] = agent
     digest = hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
     task = cfg.task.replace("/", "-")

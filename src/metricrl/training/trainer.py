@@ -27,9 +27,9 @@ import yaml
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    ConfigError, TrainConfig, config_differences, default_out, default_window, env_settings, inert_env_settings,
-    last_step, load_run_config, media_abspaths, recorded_media, replay_capacity, resolve_agent_spec,
-    resolved_log_every, save_yaml, to_dict,
+    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, default_out, default_window, env_settings,
+    inert_env_settings, last_step, load_run_config, media_abspaths, recorded_media, replay_capacity,
+    resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -217,6 +217,8 @@ def _with_defaults_filled(d: dict) -> dict:
     from metricrl.envs import get_task
 
     d = dict(d)
+    if "replay_capacity" in d and d["replay_capacity"] is None:   # the paper's 1M (runs before 2026-12-24 wrote it)
+        d["replay_capacity"] = DEFAULT_REPLAY_CAPACITY
     try:
         if d.get("action_repeat") is None and isinstance(d.get("task"), str):
             d["action_repeat"] = get_task(d["task"]).action_repeat
