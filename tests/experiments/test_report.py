@@ -490,6 +490,9 @@ def test_a_run_folder_copied_elsewhere_is_not_counted_twice(tmp_path):
     copy = runs.loc[str(tmp_path / "runs" / "zz_copy_of_s1")]
     assert not copy.used and "duplicate of" in copy["flags"] and str(tmp_path / "runs" / "s1") in copy["flags"]
     assert "1 duplicate(s)" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()   # the attention table's paths are relative, inside the flags too
+    assert "Paths relative to" in md and "duplicate of s1 (same setting" in md and str(tmp_path / "runs") + "/s1" \
+        not in md.split("## Runs needing attention")[1].split("\n\nAll runs")[0]
     # a finished run wins over an unfinished one of the same seed, whatever the path order
     make_run(tmp_path / "runs" / "a_partial_s2", seed=2, steps=1000, evals=[(500, 999, 0.5)], status="running")
     rep = rp.build_report([tmp_path / "runs"], tmp_path / "rep2", metrics=["return_id"], reps=50, poi_reps=0,

@@ -1933,7 +1933,7 @@ def _figures(agg, agg_gap, ln, curves_src, used, metrics, fdir: Path, poi=None, 
             if group.startswith("isolated"):   # the paper's name for the acting agent's own encoder
                 refs = [m for m in members if m.split("[")[0] in ("sac", "sac-ln")   # the ones drawn here
                         and (g_agg.setting.isin(settings) & (g_agg.method == m)).any()]
-                note = f"; {'/'.join(refs) or 'sac-ln'} = phi~ by the Q loss"
+                note = f"; {'/'.join(refs)} = phi~ by the Q loss" if refs else ""   # only one that is drawn
             title = fam + (f" ({group}{note})" if group else "")
             name = _slug(fam) + tag
             for m in metrics:
@@ -2128,6 +2128,15 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     md.append("## Runs needing attention\n")
     if not flagged.empty:
         shown = flagged.assign(run=[os.path.relpath(p, root) if root else p for p in flagged.path])
+        if root and "flags" in shown:   # "duplicate of <path>" inside a flag: relative like the run column
+            rel = {str(p): os.path.relpath(os.path.abspath(p), root) for p in runs_df.path}
+
+            def relative(flag: str) -> str:
+                for p, r in sorted(rel.items(), key=lambda kv: -len(kv[0])):   # longest first: no prefix clash
+                    flag = flag.replace(f"duplicate of {p} ", f"duplicate of {r} ")
+                return flag
+
+            shown = shown.assign(flags=[relative(str(f)) for f in shown["flags"]])
         md.append((f"Paths relative to `{root}`.\n\n" if root else "")
                   + markdown_table(shown[[c for c in ("run", "status", "last_step", "n_points", "flags")
                                           if c in shown]], digits=0))
