@@ -98,3 +98,19 @@ def test_a_plugin_listed_twice_is_imported_once(tmp_path, monkeypatch, registrie
     monkeypatch.setenv(P.PLUGIN_ENV, f"{plugin},{plugin}")
     assert P.load_plugins() == [str(plugin)]   # the second import said: preset 'twice-sac' already exists
     assert "twice-sac" in P.list_presets()
+
+
+def test_the_import_time_distance_probe_starts_no_worker_threads(tmp_path):
+    """The probe runs torch ops when the built-in presets are registered, at import. Worker threads started by a
+    parallel op before the runner's torch.set_flush_denormal would keep denormals (measured: half of a 4M-element
+    product unflushed after one parallel op first), slowing Adam 8x after ~800 updates (docs/agents.md Speed)."""
+    import subprocess
+    import sys
+
+    code = ("import torch, metricrl.agents\n"
+            "torch.set_flush_denormal(True); torch.set_num_threads(2)\n"
+            "y = torch.full((1 << 22,), 1e-30) * 1e-10\n"
+            "print(int((y != 0).sum()))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "0"
