@@ -45,6 +45,19 @@ def test_a_bad_psi_distance_is_refused_when_its_preset_is_made(registries, body,
         get_preset("dbc").replace(d_psi="user_bad").validate()
 
 
+def test_the_probe_calls_a_distance_as_the_metric_loss_will(registries):
+    """A non-RAP preset passes var1 = var2 = None to d_R, and a deterministic model s1 = s2 = None to d_T: a
+    distance that needs them passed a probe that always gave tensors, then failed after the warm-up."""
+    register_distance("reward", "user_var")(lambda r1, r2, *, var1, var2: (r1 - r2).abs() + var1 + var2)
+    with pytest.raises(ValueError, match=r"reward distance 'user_var' fails .* with var1 = var2 = None"):
+        register_preset(get_preset("dbc").replace(name="mine-r", d_R="user_var"))
+    register_distance("transition", "user_std")(lambda m1, m2, s1, s2: (m1 - m2).abs().sum(-1) + (s1 - s2).sum(-1))
+    register_preset(get_preset("dbc").replace(name="mine-t", d_T="user_std"))   # probabilistic model: stds given
+    with pytest.raises(ValueError, match=r"transition distance 'user_std' fails .* with s1 = s2 = None"):
+        register_preset(get_preset("dbc").replace(name="mine-t2", d_T="user_std", transition="deterministic",
+                                                   zp=False, rp="none", next_latent="transition_mean"))
+
+
 def test_a_wrong_shape_reaching_the_metric_loss_is_an_error_not_a_broadcast():
     from metricrl.metrics import MetricConfig, metric_loss
 

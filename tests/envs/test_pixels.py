@@ -112,8 +112,18 @@ def test_offline_colour_image_backgrounds_are_in_colour():
         for seed in range(40):
             img = media.choose_image(None, split, False, np.random.default_rng(seed))
             assert img.shape == (3, 84, 84) and (img[0] != img[1]).mean() > 0.05, (split, seed)
+        # a seed whose first draw was a colour photograph keeps it (a run started before the fix resumes on it)
+        every = media.offline_images(split)
+        kept = 0
+        for seed in range(40):
+            first = every[np.random.default_rng(seed).permutation(len(every))[0]]
+            if first.name not in media.OFFLINE_GRAY_IMAGES:
+                img = media.choose_image(None, split, False, np.random.default_rng(seed))
+                assert np.array_equal(img, media.load_image(str(first), 84, False)), (split, seed)
+                kept += 1
+        assert kept >= 15
         # the gray setting keeps every photograph, gray ones included
-        assert len(media.offline_images(split)) == {"train": 8, "eval": 5}[split]
+        assert len(every) == {"train": 8, "eval": 5}[split]
         assert {p.name for p in media.offline_images(split, colour=True)} < {p.name for p in media.offline_images(split)}
     col = make("cheetah/run", obs="pixels", distraction="images", seed=0).reset(seed=0)[0]
     gray = make("cheetah/run", obs="pixels", distraction="images_gray", seed=0).reset(seed=0)[0]

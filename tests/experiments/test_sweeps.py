@@ -345,4 +345,9 @@ def test_a_preset_edited_since_its_runs_were_made_stops_the_sweep(tmp_path, caps
     err = capsys.readouterr().err
     assert "1 configuration(s) of this sweep differ from the runs already in their folders" in err, err
     assert "agent.lambda_M: 0.5 -> 0.1" in err and "Register the changed method under a new name" in err
+    import torch   # runs bound for a cluster's GPUs, checked from a login node without one: still stopped
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main_sweep([*args, "device=cuda", "launcher=slurm"]) == 2
+    assert "agent.lambda_M: 0.5 -> 0.1" in capsys.readouterr().err
     assert main_sweep([str(f), f"root={tmp_path / 'new'}", "dry_run=true", "progress=false"]) == 0   # a new root

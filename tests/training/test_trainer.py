@@ -1386,3 +1386,14 @@ def test_a_finished_run_whose_checkpoint_files_are_all_corrupt_says_so(tmp_path,
         _run(tmp_path, *args)                               # nothing to do, but not silently
     assert "no checkpoint file in" in caplog.text and "cannot be extended, re-evaluated" in caplog.text
     assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+
+
+@pytest.mark.parametrize("agent", ["simsr", "isolated-simsr"])
+def test_the_same_command_twice_gives_the_same_numbers(tmp_path, agent):
+    """docs/training.md: the same seed and command (and threads) give the same eval.csv and train.csv."""
+    args = (f"agent={agent}", "task=cartpole/balance", "seed=3")
+    a, b = _run(tmp_path / "a", *args), _run(tmp_path / "b", *args)
+    timing = ("wall_time", "eval_seconds", "steps_per_s")
+    for name in ("eval.csv", "train.csv"):
+        ra, rb = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(d / name)] for d in (a, b))
+        assert ra == rb and len(ra) >= 2, name

@@ -267,10 +267,12 @@ class MethodSpec:
         if self.d_T != "psi" and self.d_T not in list_distances("transition"):
             bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
         if self.has_metric:   # a user's distance with a wrong signature, shape or NaN: here, not after the warm-up
+            # called as the metric loss will: no variances without RAP's model, no stds from a model that has none
+            with_std = self.transition != "deterministic" and self.next_latent != "transition_mean"
             for kind, name in (("psi", self.d_psi), ("reward", self.d_R), ("transition", self.d_T)):
                 if name != "psi":
                     try:
-                        check_distance(kind, name)
+                        check_distance(kind, name, with_var=self.reward_variance, with_std=with_std)
                     except ValueError as e:
                         bad(str(e))
         if self.has_metric:

@@ -415,7 +415,7 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
         more = f"\n  ... and {len(bad) - 5} more" if len(bad) > 5 else ""
         raise SweepError(f"{len(bad)} of {len(runs)} runs have an invalid config; nothing was launched:\n"
                          f"{shown}{more}")
-    stale = _stale_runs(runs)
+    stale = _stale_runs(runs, here)
     if stale:
         shown = "\n".join(f"  {r.run_dir}: {'; '.join(d)}" for r, d in stale[:5])
         more = f"\n  ... and {len(stale) - 5} more" if len(stale) > 5 else ""
@@ -427,9 +427,10 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
             "(get_preset(...).replace(name=...)), or pass root=<a new folder>; nothing was launched.")
 
 
-def _stale_runs(runs: list[Run]) -> list[tuple[Run, list[str]]]:
+def _stale_runs(runs: list[Run], here: bool = True) -> list[tuple[Run, list[str]]]:
     """Per distinct configuration (seeds share one), its first run that has a config.yaml: the differences
-    between that file and what `metricrl train` would resolve now (empty: up to date)."""
+    between that file and what `metricrl train` would resolve now (empty: up to date). ``here=False``: resolved
+    with device=cpu (device is a runtime key), since this machine may have no GPU for device=cuda."""
     from metricrl.training import build_config, parse_overrides
     from metricrl.training.config import load_run_config, resolve_agent_spec, to_dict
     from metricrl.training.trainer import _run_differences
@@ -442,8 +443,10 @@ def _stale_runs(runs: list[Run]) -> list[tuple[Run, list[str]]]:
         if k in done or not path.is_file():
             continue
         done.add(k)
+        args = r.args() if here else [
+            "device=cpu" if re.fullmatch(r"device=cuda(:\d+)?", a) else a for a in r.args()]
         try:
-            cfg = build_config(parse_overrides([*r.args(), f"out={r.run_dir}"]))
+            cfg = build_config(parse_overrides([*args, f"out={r.run_dir}"]))
             diffs = _run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
         except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
             continue

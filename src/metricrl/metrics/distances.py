@@ -52,36 +52,43 @@ def register_distance(kind: str, name: str, overwrite: bool = False) -> Callable
                     "%s distance %r is registered twice (%s.%s, then %s.%s): the second one is used", kind, name,
                     old.__module__, old.__qualname__, fn.__module__, fn.__qualname__)
         _REGISTRIES[kind][name] = fn
-        _PROBED.discard((kind, name))
+        for k in [k for k in _PROBED if k[:2] == (kind, name)]:
+            _PROBED.discard(k)
         return fn
 
     return deco
 
 
-_PROBED: set[tuple[str, str]] = set()
+_PROBED: set[tuple[str, str, bool]] = set()
 
 
-def check_distance(kind: str, name: str) -> None:
-    """Call a registered distance once on a tiny batch (B = 4) and refuse a wrong signature, a result that is not
-    one finite value per row, or a failure, naming the distance: broadcasting would otherwise turn a (B, 1) result
-    into a (B, B) loss and train on to the end. Once per distance and process."""
-    if (kind, name) in _PROBED:
+def check_distance(kind: str, name: str, with_var: bool = True, with_std: bool = True) -> None:
+    """Call a registered distance once on a tiny batch (B = 4), the way the metric loss will (``with_var``: RAP's
+    reward variances, else None; ``with_std``: the model's stds, else None, as for a deterministic model), and
+    refuse a wrong signature, a result that is not one finite value per row, or a failure, naming the distance:
+    broadcasting would otherwise turn a (B, 1) result into a (B, B) loss and train on to the end. Once per
+    distance, way of calling and process."""
+    key = (kind, name, with_var if kind == "reward" else with_std if kind == "transition" else True)
+    if key in _PROBED:
         return
     fn = get_distance(kind, name)
     g = torch.Generator().manual_seed(0)
     x, y = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
     sd = torch.rand(4, 3, generator=g) + 0.1
     r1, r2 = torch.rand(4, generator=g), torch.rand(4, generator=g)
+    how = ""
     try:
         if kind == "psi":
             out = fn(x, y, beta=0.1, half_norm=False)
         elif kind == "reward":
-            out = fn(r1, r2, var1=r1 + 0.1, var2=r2 + 0.1)
+            how = "" if with_var else " with var1 = var2 = None (this preset has no reward variance model)"
+            out = fn(r1, r2, var1=r1 + 0.1, var2=r2 + 0.1) if with_var else fn(r1, r2, var1=None, var2=None)
         else:
-            out = fn(x, y, sd, sd.flip(0))
+            how = "" if with_std else " with s1 = s2 = None (this preset's next latents have no std)"
+            out = fn(x, y, sd, sd.flip(0)) if with_std else fn(x, y, None, None)
     except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{kind} distance {name!r} fails on a test batch of 4 rows ({type(e).__name__}: {e}); it is "
-                         f"called as {SIGNATURES[kind]} (accept unused keywords with **_)") from e
+        raise ValueError(f"{kind} distance {name!r} fails on a test batch of 4 rows{how} ({type(e).__name__}: {e}); "
+                         f"it is called as {SIGNATURES[kind]} (accept unused keywords with **_)") from e
     if not isinstance(out, torch.Tensor) or tuple(out.shape) != (4,):
         got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise ValueError(f"{kind} distance {name!r} returned {got} for a batch of 4 rows; it must return one value "
@@ -90,7 +97,7 @@ def check_distance(kind: str, name: str) -> None:
     if not bool(torch.isfinite(out).all()):
         raise ValueError(f"{kind} distance {name!r} returned a non-finite value on a test batch of 4 finite rows "
                          f"({out.tolist()}): check its arithmetic (e.g. sqrt or division at 0)")
-    _PROBED.add((kind, name))
+    _PROBED.add(key)
 
 
 def list_distances(kind: str) -> list[str]:

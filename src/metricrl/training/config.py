@@ -127,7 +127,7 @@ KEY_HELP = {
     "df_k": "positives and negatives per anchor of the DF",
     "df_max_anchors": "DF on a random subset of this many anchors; null: every eval observation",
     "window": "summary.json averages the evals in [lo, hi]; null: [1.95M, 2.05M], a short run's last 5 %",
-    "out": "run folder; null: runs/<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash>",
+    "out": "run folder; null: runs/<domain>-<task>/<obs>-<distraction>/<agent>/seed_<n>-<hash>",
     "device": "auto | cpu | cuda | cuda:<i> (auto: CUDA when present)",
     "threads": "torch threads; 0: at most 2",
     "flush_denormal": "flush float32 denormals to zero (else CPU Adam slows ~8x after ~800 updates)",
