@@ -132,8 +132,22 @@ def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypa
     with pytest.raises(KeyboardInterrupt):
         L.launch_slurm(runs, train_cmd=TRAIN_CMD, timeout=60, progress=False,
                        options={"cluster": "local", "time": 5, "mem_gb": 1}, folder=root / ".submitit")
-    err = capsys.readouterr().err
-    assert "2 submitted job(s) keep running" in err and "scancel " in err
+    err = capsys.readouterr().err   # submitit's local jobs are processes here: `scancel <pid>` meant nothing
+    assert "2 job(s) that submitit started on this machine may keep running (pids " in err and "kill <pid>" in err
+    assert "scancel" not in err
+    with pytest.raises(KeyboardInterrupt):
+        L.launch_slurm(runs, train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                       options={"cluster": "debug", "time": 5, "mem_gb": 1}, folder=root / ".submitit")
+    err = capsys.readouterr().err   # debug: the jobs ran in this process, which the signal stopped
+    assert "nothing keeps running" in err and "scancel" not in err
+
+
+def test_a_trainer_that_fails_before_its_summary_is_not_told_to_just_rerun():
+    from metricrl.experiments.launch import _why_failed
+
+    assert "a rerun fails the same way until its cause is fixed" in _why_failed(1, "partial")
+    for rc in (-9, 124, 130, 143, None):   # stopped from outside: a rerun resumes
+        assert "rerun the sweep to resume" in _why_failed(rc, "partial", timeout=5), rc
 
 
 def test_launchers_that_cannot_start_fail_with_the_fix_and_exit_2(tiny, monkeypatch, capsys):

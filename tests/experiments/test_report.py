@@ -526,6 +526,21 @@ def test_nan_and_inf_eval_values_are_flagged_and_left_out(tmp_path):
     assert "no finite value in the window" in (out / "report.md").read_text()
 
 
+def test_an_unfinished_run_without_a_score_does_not_flag_the_cell(tmp_path):
+    """A run that failed before its first evaluation adds nothing to a cell; per_task.csv still said 'includes
+    unfinished runs' where aggregate.csv (rightly) did not."""
+    make_run(tmp_path / "r" / "s1", seed=1, steps=1000, evals=[(1000, 10.0, 0.5)])
+    make_run(tmp_path / "r" / "s2", seed=2, steps=1000, evals=[], status="failed")
+    rep = rp.build_report([tmp_path / "r"], tmp_path / "rep", metrics=["return_id"], reps=20, poi_reps=0,
+                          figures=False)
+    pt = rep.per_task.iloc[0]
+    assert pt.n_seeds == 1 and "unfinished" not in pt["flags"], pt["flags"]
+    make_run(tmp_path / "r" / "s3", seed=3, steps=1000, evals=[(500, 30.0, 0.5)], status="running")
+    rep = rp.build_report([tmp_path / "r"], tmp_path / "rep2", metrics=["return_id"], reps=20, poi_reps=0,
+                          figures=False)
+    assert "includes unfinished runs" in rep.per_task.iloc[0]["flags"]   # a scored unfinished run still is
+
+
 def test_a_repeated_eval_step_is_scored_once_and_flagged(tmp_path):
     # eval.csv files concatenated by hand: step 1000 twice; the window mean over 900 and 1000 must weigh each once
     make_run(tmp_path / "r" / "s1", seed=1, steps=1000, evals=[(900, 10, 0.5), (1000, 99, 0.1), (1000, 30, 0.3)])

@@ -602,9 +602,18 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
         # Ctrl-C stops the waiting, not the jobs: they belong to the cluster now
         bar.close()
         ids = " ".join(sorted({str(j.job_id).split("_")[0] for j in left.values()}))  # array jobs: their root id
-        print(f"\nCtrl-C: stopped waiting; {len(left)} submitted job(s) keep running on the cluster. `scancel "
-              f"{ids}` stops them (each checkpoints on SIGTERM). Rerunning the sweep command skips finished "
-              "runs and runs whose trainer is still running (its run-folder lock is held)", file=sys.stderr)
+        if cluster == "debug":   # the jobs ran in this process: the signal stopped the running one
+            print("\nCtrl-C: stopped; slurm.cluster=debug ran the jobs in this process, so the running trainer "
+                  "checkpointed and nothing keeps running. Rerun the sweep command to resume", file=sys.stderr)
+        elif cluster == "local":   # submitit's local jobs are processes of this machine, not Slurm jobs
+            print(f"\nCtrl-C: stopped waiting; {len(left)} job(s) that submitit started on this machine may keep "
+                  f"running (pids {ids}; `kill <pid>` stops one, and it checkpoints on SIGTERM). Rerunning the sweep "
+                  "command skips finished runs and runs whose trainer is still running (its run-folder lock is held)",
+                  file=sys.stderr)
+        else:
+            print(f"\nCtrl-C: stopped waiting; {len(left)} submitted job(s) keep running on the cluster. `scancel "
+                  f"{ids}` stops them (each checkpoints on SIGTERM). Rerunning the sweep command skips finished "
+                  "runs and runs whose trainer is still running (its run-folder lock is held)", file=sys.stderr)
         raise
     bar.close()
     return out
@@ -838,12 +847,15 @@ def _why_failed(rc: int | None, status: str, timeout: float | None = None) -> st
                       "rerun the sweep to resume from its last checkpoint",
             "running": "still running when the sweep stopped waiting",
             "partial": "stopped before its first checkpoint summary; rerun the sweep to resume",
+            "partial_error": "the trainer failed before its first checkpoint summary (see the log: a rerun fails "
+                             "the same way until its cause is fixed)",
             "new": "nothing ran (see the log)",
             "failed": "the trainer failed (see the log)",
             "diverged": "diverged (a NaN or inf in a loss)",
             "preempted": "stopped by a signal with a checkpoint; rerun the sweep to resume",
             "interrupted": "stopped at once (a second Ctrl-C); rerun the sweep to resume from its last checkpoint"
-            }.get(status, status)
+            }.get("partial_error" if status == "partial" and rc is not None and rc > 0 and rc not in (124, 130, 143)
+                  else status, status)
     return f"({how}; status {status}: {what})"
 
 

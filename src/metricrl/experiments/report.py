@@ -621,12 +621,13 @@ def per_task_table(records: list[RunRecord], metrics: Sequence[str]) -> pd.DataF
             if not any(np.isfinite(v) for v in vals):
                 continue
             mean, half, n = t_interval(vals)
+            scored = [r for r, v in zip(rs, vals) if np.isfinite(v)]   # the runs behind the cell's numbers
             flags = []
             if n == 1:
                 flags.append("one seed: no CI")
-            if any(r.status != "finished" for r in rs):
+            if any(r.status != "finished" for r in scored):   # as aggregate_table: a run without a score is not in it
                 flags.append("includes unfinished runs")
-            if any(r.fallback for r in rs):
+            if any(r.fallback for r in scored):
                 flags.append("some runs: last point, not window")
             if any(r.offline_media for r in rs):
                 flags.append(OFFLINE_MEDIA)
