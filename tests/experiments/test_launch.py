@@ -435,6 +435,7 @@ def test_a_sigterm_stops_a_local_sweep_like_ctrl_c(tmp_path):
     assert p.wait(30) == 130
     out = p.stdout.read().decode()
     assert "stopping 2 running run(s)" in out and "interrupted; rerun the same command" in out
+    assert "\nSIGTERM: stopping 2 running run(s)" in out and "Ctrl-C: stopping" not in out   # named as what it was
     assert sum(r.run_dir.exists() for r in runs) == 2  # the third was never started
     assert subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True).returncode == 1  # none left
 

@@ -35,6 +35,19 @@ LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
 
 
+class Stopped(KeyboardInterrupt):
+    """A sweep stopped by a signal other than Ctrl-C (SIGTERM, SIGHUP), which it handles as Ctrl-C; ``label``
+    names it in the messages ("SIGTERM: stopping ..." rather than "Ctrl-C: ...")."""
+
+    def __init__(self, label: str):
+        super().__init__(label)
+        self.label = label
+
+
+def _stop_label(e: BaseException) -> str:
+    return getattr(e, "label", "Ctrl-C")
+
+
 class LaunchError(RuntimeError):
     """A launcher that cannot start (no Slurm here, no Ray cluster at the given address)."""
 
@@ -271,7 +284,7 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
                 rc = None
             out.append(_outcome(r, rc, resumed[r.run_dir]))
             bar.update(1)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         # Ctrl-C: start nothing more; the running trainers (their own sessions: the terminal's SIGINT does not
         # reach them) get SIGTERM, finish their episode with a checkpoint and exit. A second Ctrl-C kills them.
         stopping.set()
@@ -282,8 +295,9 @@ def launch_local(runs: Sequence[Run], train_cmd=None, threads: int = 1, jobs: in
             p.send_signal(signal.SIGTERM)
         try:
             bar.close()
-            print(f"\nCtrl-C: stopping {len(live)} running run(s) at the end of their episode with a checkpoint "
-                  f"(Ctrl-C again to kill them); rerun the same {command} command to resume", file=sys.stderr)
+            print(f"\n{_stop_label(e)}: stopping {len(live)} running run(s) at the end of their episode with a "
+                  f"checkpoint (Ctrl-C again to kill them); rerun the same {command} command to resume",
+                  file=sys.stderr)
         except OSError:
             pass
         try:
@@ -598,20 +612,21 @@ def launch_slurm(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout:
     deadline = None if timeout is None else time.time() + timeout * max(1, len(runs)) + 120
     try:
         _wait_submitit(runs, left, resumed, out, bar, deadline)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         # Ctrl-C stops the waiting, not the jobs: they belong to the cluster now
         bar.close()
+        how = _stop_label(e)
         ids = " ".join(sorted({str(j.job_id).split("_")[0] for j in left.values()}))  # array jobs: their root id
         if cluster == "debug":   # the jobs ran in this process: the signal stopped the running one
-            print("\nCtrl-C: stopped; slurm.cluster=debug ran the jobs in this process, so the running trainer "
+            print(f"\n{how}: stopped; slurm.cluster=debug ran the jobs in this process, so the running trainer "
                   "checkpointed and nothing keeps running. Rerun the sweep command to resume", file=sys.stderr)
         elif cluster == "local":   # submitit's local jobs are processes of this machine, not Slurm jobs
-            print(f"\nCtrl-C: stopped waiting; {len(left)} job(s) that submitit started on this machine may keep "
+            print(f"\n{how}: stopped waiting; {len(left)} job(s) that submitit started on this machine may keep "
                   f"running (pids {ids}; `kill <pid>` stops one, and it checkpoints on SIGTERM). Rerunning the sweep "
                   "command skips finished runs and runs whose trainer is still running (its run-folder lock is held)",
                   file=sys.stderr)
         else:
-            print(f"\nCtrl-C: stopped waiting; {len(left)} submitted job(s) keep running on the cluster. `scancel "
+            print(f"\n{how}: stopped waiting; {len(left)} submitted job(s) keep running on the cluster. `scancel "
                   f"{ids}` stops them (each checkpoints on SIGTERM). Rerunning the sweep command skips finished "
                   "runs and runs whose trainer is still running (its run-folder lock is held)", file=sys.stderr)
         raise
@@ -694,13 +709,13 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
         left = list(refs)
         try:
             _wait_ray(ray, refs, left, resumed, out, bar, timeout)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:
             # as the local launcher: nothing more starts, and each running task's execute() SIGTERMs its trainer,
             # which stops at its episode end with a checkpoint. Ray kills a dead worker's children with SIGKILL,
             # so the tasks must end before any shutdown; a second Ctrl-C leaves at once.
             bar.close()
-            print(f"\nCtrl-C: stopping {len(left)} Ray task(s); running trainers stop at the end of their episode "
-                  "with a checkpoint (Ctrl-C again to leave now); rerun the same sweep command to resume",
+            print(f"\n{_stop_label(e)}: stopping {len(left)} Ray task(s); running trainers stop at the end of "
+                  "their episode with a checkpoint (Ctrl-C again to leave now); rerun the same sweep command to resume",
                   file=sys.stderr)
             _cancel_ray(ray, left)
             raise

@@ -620,7 +620,9 @@ def _signals_as_ctrl_c():
         return
 
     def stop(signum, frame):
-        raise KeyboardInterrupt
+        from metricrl.experiments.launch import Stopped
+
+        raise Stopped(signal.Signals(signum).name)
 
     old = {}
     for sig in (signal.SIGTERM, signal.SIGHUP):
