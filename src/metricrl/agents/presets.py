@@ -5,6 +5,7 @@ from __future__ import annotations
 import difflib
 import importlib
 import importlib.util
+import logging
 import os
 import sys
 from pathlib import Path
@@ -73,8 +74,6 @@ def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
         raise ValueError(f"preset {spec.name!r} already exists (pass overwrite=True to replace it)")
     spec.validate()
     if builtin and _PRESETS[spec.name] != spec:
-        import logging
-
         logging.getLogger("metricrl").warning(
             "register_preset(overwrite=True) replaces the built-in preset %r: agent=%s is then your method, and "
             "its runs and reports carry the paper's name; a new name keeps them apart", spec.name, spec.name)

@@ -266,16 +266,16 @@ class MethodSpec:
                 bad(str(e))
         if self.d_T != "psi" and self.d_T not in list_distances("transition"):
             bad(f"unknown transition distance d_T={self.d_T!r}; valid: {list_distances('transition') + ['psi']}")
-        if self.has_metric:   # a user's distance with a wrong signature, shape or NaN: here, not after the warm-up
-            # called as the metric loss will: no variances without RAP's model, no stds from a model that has none
+        if self.has_metric:
+            # a user's distance with a wrong signature, shape or NaN: here, not after the warm-up; called as the
+            # metric loss will (no variances without RAP's model, no stds from a model that has none)
             with_std = self.transition != "deterministic" and self.next_latent != "transition_mean"
             for kind, name in (("psi", self.d_psi), ("reward", self.d_R), ("transition", self.d_T)):
-                if name != "psi":
+                if name != "psi":   # d_T="psi": d_Psi between next latents, probed above
                     try:
                         check_distance(kind, name, with_var=self.reward_variance, with_std=with_std)
                     except ValueError as e:
                         bad(str(e))
-        if self.has_metric:
             if self.d_R.startswith("rap") and not self.reward_variance:
                 bad(f"d_R={self.d_R!r} needs RAP's reward variance model: set reward_variance=True")
             if self.next_latent.startswith("transition") and self.transition == "none":

@@ -858,6 +858,8 @@ def _why_failed(rc: int | None, status: str, timeout: float | None = None) -> st
            else f"timed out after timeout={timeout:g} s, stopped with a checkpoint if it had one; rerun with a "
                 "larger timeout= to resume" if rc == 124 and timeout is not None
            else f"exit code {rc}")
+    # a trainer that exited with an error of its own before its first summary fails the same way when rerun
+    failed_early = status == "partial" and rc is not None and rc > 0 and rc not in (124, 130, 143)
     what = {"killed": "the trainer died without writing its status (SIGKILL, out of memory, a lost node); "
                       "rerun the sweep to resume from its last checkpoint",
             "running": "still running when the sweep stopped waiting",
@@ -869,8 +871,7 @@ def _why_failed(rc: int | None, status: str, timeout: float | None = None) -> st
             "diverged": "diverged (a NaN or inf in a loss)",
             "preempted": "stopped by a signal with a checkpoint; rerun the sweep to resume",
             "interrupted": "stopped at once (a second Ctrl-C); rerun the sweep to resume from its last checkpoint"
-            }.get("partial_error" if status == "partial" and rc is not None and rc > 0 and rc not in (124, 130, 143)
-                  else status, status)
+            }.get("partial_error" if failed_early else status, status)
     return f"({how}; status {status}: {what})"
 
 

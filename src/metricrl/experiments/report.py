@@ -548,6 +548,9 @@ def _mark_duplicates(records: list[RunRecord]) -> None:
                 r.flags.append(f"duplicate of {keep.path} (same setting, task, method and seed{other}): not used")
 
 
+_DUPLICATE_OF = re.compile(r"duplicate of (.+?) \(same setting")   # the flag of dedupe(), for report.md
+
+
 def _agent_json(v: Any) -> str:
     return json.dumps(v, sort_keys=True, default=str)
 
@@ -2129,15 +2132,10 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
     md.append("## Runs needing attention\n")
     if not flagged.empty:
         shown = flagged.assign(run=[os.path.relpath(p, root) if root else p for p in flagged.path])
-        if root and "flags" in shown:   # "duplicate of <path>" inside a flag: relative like the run column
-            rel = {str(p): os.path.relpath(os.path.abspath(p), root) for p in runs_df.path}
-
-            def relative(flag: str) -> str:
-                for p, r in sorted(rel.items(), key=lambda kv: -len(kv[0])):   # longest first: no prefix clash
-                    flag = flag.replace(f"duplicate of {p} ", f"duplicate of {r} ")
-                return flag
-
-            shown = shown.assign(flags=[relative(str(f)) for f in shown["flags"]])
+        if root and "flags" in shown:   # "duplicate of <path> (same ..." inside a flag: relative like the run column
+            shown = shown.assign(flags=[_DUPLICATE_OF.sub(
+                lambda mt: f"duplicate of {os.path.relpath(os.path.abspath(mt[1]), root)} (same setting", str(f))
+                for f in shown["flags"]])
         md.append((f"Paths relative to `{root}`.\n\n" if root else "")
                   + markdown_table(shown[[c for c in ("run", "status", "last_step", "n_points", "flags")
                                           if c in shown]], digits=0))

@@ -24,6 +24,7 @@ skips finished runs and resumes unfinished ones.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fnmatch
 import functools
 import hashlib
@@ -396,15 +397,18 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
     from metricrl.training import ConfigError, build_config, parse_overrides
 
     seen: dict[tuple, str | None] = {}
+    built: dict[tuple, Any] = {}   # the TrainConfig of each valid configuration (seed left at its default)
     bad: list[tuple[Run, str]] = []
+    keys = []
     for r in runs:
         k = tuple(a for a in r.args() if not a.startswith("seed="))
         if not here:
             # only a well-formed CUDA device: device=cudaa or cuda0 stay typos to refuse here
             k = tuple("device=cpu" if re.fullmatch(r"device=cuda(:\d+)?", a) else a for a in k)
+        keys.append(k)
         if k not in seen:
             try:
-                build_config(parse_overrides(list(k)))
+                built[k] = build_config(parse_overrides(list(k)))
                 seen[k] = None
             except ConfigError as e:
                 seen[k] = str(e)
@@ -415,7 +419,7 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
         more = f"\n  ... and {len(bad) - 5} more" if len(bad) > 5 else ""
         raise SweepError(f"{len(bad)} of {len(runs)} runs have an invalid config; nothing was launched:\n"
                          f"{shown}{more}")
-    stale = _stale_runs(runs, here)
+    stale = _stale_runs([(r, built[k]) for r, k in zip(runs, keys)])
     if stale:
         shown = "\n".join(f"  {r.run_dir}: {'; '.join(d)}" for r, d in stale[:5])
         more = f"\n  ... and {len(stale) - 5} more" if len(stale) > 5 else ""
@@ -427,26 +431,22 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
             "(get_preset(...).replace(name=...)), or pass root=<a new folder>; nothing was launched.")
 
 
-def _stale_runs(runs: list[Run], here: bool = True) -> list[tuple[Run, list[str]]]:
-    """Per distinct configuration (seeds share one), its first run that has a config.yaml: the differences
-    between that file and what `metricrl train` would resolve now (empty: up to date). ``here=False``: resolved
-    with device=cpu (device is a runtime key), since this machine may have no GPU for device=cuda."""
-    from metricrl.training import build_config, parse_overrides
+def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
+    """Per distinct configuration (``validate_runs``' TrainConfig, shared by its seeds), its first run that has a
+    config.yaml: the differences between that file and what `metricrl train` would resolve now (empty: up to
+    date). The configuration was resolved with device=cpu for runs bound for other machines (a runtime key)."""
     from metricrl.training.config import load_run_config, resolve_agent_spec, to_dict
     from metricrl.training.trainer import _run_differences
 
-    done: set[tuple] = set()
+    done: set[int] = set()
     stale = []
-    for r in runs:
-        k = tuple(a for a in r.args() if not a.startswith("seed="))
+    for r, base in runs:
         path = Path(r.run_dir) / "config.yaml"
-        if k in done or not path.is_file():
+        if id(base) in done or not path.is_file():
             continue
-        done.add(k)
-        args = r.args() if here else [
-            "device=cpu" if re.fullmatch(r"device=cuda(:\d+)?", a) else a for a in r.args()]
+        done.add(id(base))
         try:
-            cfg = build_config(parse_overrides([*args, f"out={r.run_dir}"]))
+            cfg = dataclasses.replace(base, seed=r.seed, out=str(r.run_dir))
             diffs = _run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
         except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
             continue

@@ -12,11 +12,13 @@ function returns one value per row.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 
+log = logging.getLogger("metricrl")
 _REGISTRIES: dict[str, dict[str, Callable]] = {"psi": {}, "reward": {}, "transition": {}}
 
 
@@ -37,18 +39,16 @@ def register_distance(kind: str, name: str, overwrite: bool = False) -> Callable
     def deco(fn: Callable) -> Callable:
         old = _REGISTRIES[kind].get(name)
         if old is not None and old is not fn:
-            import logging
-
             if name in _BUILTIN.get(kind, ()):
                 if not overwrite:
                     raise ValueError(f"{kind} distance {name!r} is built in (the paper's presets use it): register "
                                      "yours under a new name (overwrite=True replaces it for every preset)")
-                logging.getLogger("metricrl").warning(
+                log.warning(
                     "register_distance(%r, %r, overwrite=True) replaces a built-in distance: every preset that "
                     "uses it (and every run, whose config still names %r) now computes yours", kind, name, name)
             elif not overwrite and (getattr(old, "__module__", None), getattr(old, "__qualname__", None)) != (
                     getattr(fn, "__module__", None), getattr(fn, "__qualname__", None)):
-                logging.getLogger("metricrl").warning(
+                log.warning(
                     "%s distance %r is registered twice (%s.%s, then %s.%s): the second one is used", kind, name,
                     old.__module__, old.__qualname__, fn.__module__, fn.__qualname__)
         _REGISTRIES[kind][name] = fn
