@@ -175,6 +175,25 @@ def test_rollout_df_equals_denoising_factor_on_same_draws():
     assert fast.pos == pytest.approx(ref.pos, rel=1e-6) and fast.neg == pytest.approx(ref.neg, rel=1e-6)
 
 
+def test_negatives_gathered_in_small_chunks_give_the_same_df(monkeypatch):
+    """A large df_k gathers the (anchors, df_k, d) negatives chunk by chunk (40 GB at once for df_k = 1e6)."""
+    import metricrl.evaluation.rollout as R
+
+    torch.manual_seed(1)
+    lin = torch.nn.Linear(CLEAN + NOISE, 6)
+    ro = collect_rollout(wiggle_policy, FakeStateVec(num_envs=2, T=9))
+    whole, _ = rollout_df(lin, ro, FakeStateVec(), np.random.default_rng(5), df_k=4)
+    seen = []
+    acc_add = R.DFAccumulator.add_negatives
+    monkeypatch.setattr(R, "NEG_CHUNK_ELEMENTS", 4 * 6 * 5)   # 5 anchors' negatives at a time
+    monkeypatch.setattr(R.DFAccumulator, "add_negatives",
+                        lambda self, a, f: (seen.append(f.shape), acc_add(self, a, f)))
+    chunked, _ = rollout_df(lin, ro, FakeStateVec(), np.random.default_rng(5), df_k=4)
+    assert seen[0] == (5, 4, 6) and len(seen) == 4 and sum(s[0] for s in seen) == 18
+    assert chunked.pos == whole.pos                                   # same draws
+    assert chunked.neg == pytest.approx(whole.neg, rel=1e-12) and chunked.df == pytest.approx(whole.df, rel=1e-12)
+
+
 def test_eval_mode_and_training_flags_restored():
     net = torch.nn.Sequential(torch.nn.Linear(CLEAN + NOISE, 8), torch.nn.Dropout(0.9), torch.nn.Linear(8, 3))
     net.train()

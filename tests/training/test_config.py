@@ -271,3 +271,78 @@ def test_overlapping_media_folders_are_named_both_without_one_settings_prefix(tm
     msg = str(e.value)
     assert msg.startswith("distraction=images backgrounds: media_dir ") and "share 1 media file" in msg, msg
     assert "media_dir='" not in msg and "media_eval_dir='" not in msg, msg
+
+
+@pytest.mark.parametrize("args, match", [
+    # non-finite agent numbers passed the >= 0 checks, then diverged after the warm-up
+    (["agent.critic_lr=.inf"], "critic_lr must be a finite number, got inf"),
+    (["agent.init_temperature=.inf"], "init_temperature must be a finite number"),
+    (["agent=simsr", "agent.lambda_M=.inf"], "lambda_M must be a finite number"),
+    (["agent=dbc", "agent.sigma_min=.nan"], "sigma_min must be a finite number, got nan"),
+    (["agent.log_std_min=-.inf"], "log_std_min must be a finite number"),
+    # c_T >= 1 trained to the end on a metric loss of ~1e11
+    (["agent=simsr", "agent.c_T=1e12"], "c_T must be < 1 with a metric loss"),
+    (["agent=dbc", "agent.c_T=1"], "c_T must be < 1 with a metric loss"),
+    (["agent.name=[1]"], r"unknown preset '\[1\]'"),                       # was a TypeError traceback
+    # failed after every env was built, naming neither key
+    (["replay_capacity=8", "batch_size=8", "init_steps=8", "num_envs=10"],
+     "num_envs=10 is larger than replay_capacity=8"),
+    (["threads=100000"], "threads=100000 is more than 1024"),             # BLAS crashed, then a segfault
+    (["threads=1e12"], "threads=1000000000000 is more than 1024"),         # 'Overflow when unpacking long'
+    (["df_k=1000000"], "df_k=1000000 is more than 10,000"),               # 40 GB at the first evaluation
+    (["noise_dim=1000000000"], "noise_dim=1,000,000,000 is more than 10,000"),  # an OOM kill
+    (["obs=pixels", "num_frames=100000000"], "num_frames=100,000,000 is more than 20,000"),
+    (["window=[-10,-5]"], r"window=\[-10, -5\] starts below 0"),
+    (["action_repeat=1500"], "action_repeat=1500 is longer than an episode"),  # one overlong action per episode
+])
+def test_impossible_values_found_by_the_boundary_audit_are_refused(args, match):
+    with pytest.raises(ConfigError, match=match):
+        cfg(*args)
+
+
+def test_a_long_action_repeat_is_fine_with_its_own_episode_length():
+    assert cfg("action_repeat=1500", "max_episode_steps=2").action_repeat == 1500
+
+
+@pytest.mark.parametrize("text", ["0123", "yes", "on", "no", "12:30", "1e5", "0x10", "~/runs/a", "[a, b]", "true"])
+def test_text_keys_keep_the_text_as_typed(text):
+    # YAML made out=0123 the folder 83, out=yes 'True', 12:30 '750', [a, b] "['a', 'b']"
+    assert cfg(f"out={text}").out == text
+    assert parse_overrides([f"media_dir={text}"])["media_dir"] == text
+    assert parse_overrides([f"wandb_project={text}"])["wandb_project"] == text
+
+
+def test_text_keys_still_take_null_and_refuse_structures_from_a_file():
+    assert cfg("out=null").out is None and cfg("media_dir=None").media_dir is None
+    assert parse_overrides(["media_dir=~"])["media_dir"] == "~"   # a home folder, not YAML's null
+    with pytest.raises(ConfigError, match="out must be text or null, got True"):
+        build_config({"out": True})                                  # `out: yes` in a sweep file
+    with pytest.raises(ConfigError, match="media_dir must be text or null"):
+        build_config({"media_dir": ["a", "b"]})
+    assert build_config({"out": 83}).out == "83"                      # a number is still a name
+
+
+def test_agent_integer_fields_take_whole_floats_as_the_top_level_keys_do():
+    spec = resolve_agent_spec(cfg("agent.hidden_dim=1e3", "agent.feature_dim=2.0"))
+    assert spec.hidden_dim == 1000 and type(spec.hidden_dim) is int
+    assert spec.feature_dim == 2 and type(spec.feature_dim) is int
+    with pytest.raises(ConfigError, match="feature_dim must be an integer, got 2.5"):
+        cfg("agent.feature_dim=2.5")
+
+
+def test_the_default_capacity_holds_one_vector_step():
+    from metricrl.training.config import replay_capacity
+
+    c = cfg("steps=20", "num_envs=64", "init_steps=20", "batch_size=16")
+    assert replay_capacity(c) == 64                                   # was 20: refused after building 64 envs
+    assert replay_capacity(cfg("steps=5000", "num_envs=10")) == 5000
+
+
+def test_a_cuda_index_the_machine_does_not_have_is_named(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    with pytest.raises(ConfigError, match=r"device=cuda:2 but this machine has 2 CUDA devices \(cuda:0 to cuda:1\)"):
+        cfg("device=cuda:2")
+    assert cfg("device=cuda:1").device == "cuda:1"

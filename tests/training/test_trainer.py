@@ -175,7 +175,8 @@ def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monke
             (["distraction=images_gray", f"media_eval_dir={b}"], f"media_eval_dir={b} is set but media_dir is "
              "not: the training env uses the built-in offline images"),  # images: not "clips"
             (["distraction=video", f"media_dir={a}", f"media_eval_dir={b}"], None),
-            (["distraction=noise", f"media_dir={a}"], None),
+            (["distraction=noise", f"media_dir={a}"], f"media_dir={a} has no effect with distraction=noise "
+             "(media_dir shapes distraction=images, images_gray, video, video_gray)"),
             # settings of the other obs type (a sweep-wide override reaching every run) are warned, not refused
             (["obs=state", "distraction=gaussian", "media_dir=/no/such/folder"],
              "media_dir=/no/such/folder has no effect with obs=state (a pixel setting)"),
@@ -1397,3 +1398,58 @@ def test_the_same_command_twice_gives_the_same_numbers(tmp_path, agent):
     for name in ("eval.csv", "train.csv"):
         ra, rb = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(d / name)] for d in (a, b))
         assert ra == rb and len(ra) >= 2, name
+
+
+def test_settings_the_distraction_ignores_and_a_window_past_the_run_are_warned_about(tmp_path, monkeypatch, caplog):
+    import metricrl.training.trainer as T
+
+    class Stop(Exception):
+        pass
+
+    def stop(*a, **k):  # both warnings come before any env is built
+        raise Stop
+
+    monkeypatch.setattr(T, "pick_device", stop)
+    cases = [([*TINY, "distraction=none", "noise_dim=64"],
+              "noise_dim=64 has no effect with distraction=none (noise_dim shapes distraction=gaussian, "
+              "random_projection)"),
+             ([*TINY, "obs=pixels", "distraction=images", "pixel_noise_std=5", "num_frames=10"],
+              "num_frames=10, pixel_noise_std=5.0 have no effect with distraction=images (num_frames shapes "
+              "distraction=video, video_gray; pixel_noise_std shapes distraction=noise)"),
+             ([*TINY, "distraction=gaussian", "proj_std=2"], "proj_std=2.0 has no effect with distraction=gaussian"),
+             ([*TINY, "window=[1e9,2e9]"], "window=[1e+09, 2e+09] starts after this run's last step 80")]
+    for i, (args, expected) in enumerate(cases):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="metricrl"), pytest.raises(Stop):
+            Trainer(build_config(parse_overrides([*args, f"out={tmp_path / str(i)}"])))._build()
+        assert expected in caplog.text
+    caplog.clear()  # the paper's settings: no word
+    with caplog.at_level("WARNING", logger="metricrl"), pytest.raises(Stop):
+        Trainer(build_config(parse_overrides([*TINY, "distraction=random_projection", "proj_std=2", "noise_dim=8",
+                                              "window=[0,80]", f"out={tmp_path / 'ok'}"])))._build()
+    assert "no effect" not in caplog.text and "window" not in caplog.text
+
+
+@pytest.mark.parametrize("where, exc", [
+    ("make_vector", MemoryError("Unable to allocate 1.93 TiB for an array with shape (100000000, 84, 84, 3)")),
+    ("make_agent", RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't "
+                                "allocate memory: you tried to allocate 200000000000 bytes.")),
+])
+def test_running_out_of_memory_while_building_is_a_message_naming_the_settings(tmp_path, monkeypatch, where, exc):
+    import metricrl.agents
+    import metricrl.envs
+    from metricrl.training import ConfigError
+
+    T = metricrl.envs if where == "make_vector" else metricrl.agents   # imported where the trainer builds
+
+    def boom(*a, **k):
+        raise exc
+
+    monkeypatch.setattr(T, where, boom)
+    with pytest.raises(ConfigError) as e:
+        Trainer(build_config(parse_overrides([*TINY, f"out={tmp_path}"])))._build()
+    assert "out of memory building" in str(e.value)
+    assert ("num_frames" if where == "make_vector" else "agent.hidden_dim") in str(e.value)
+    monkeypatch.setattr(T, where, lambda *a, **k: (_ for _ in ()).throw(RuntimeError("mat1 and mat2 shapes")))
+    with pytest.raises(RuntimeError, match="mat1 and mat2"):  # other errors are not called memory
+        Trainer(build_config(parse_overrides([*TINY, f"out={tmp_path / 'b'}"])))._build()

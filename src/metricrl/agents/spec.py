@@ -8,6 +8,7 @@ fields are plain str / int / float / bool / None so that OmegaConf can hold them
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, fields
 
@@ -199,14 +200,22 @@ class MethodSpec:
             if kind is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)                                  # lambda_M=1 from a command line means 1.0
                 object.__setattr__(self, f.name, v)
+            elif kind is int and isinstance(v, float) and v.is_integer():
+                v = int(v)                                    # hidden_dim=1e3 (YAML's float) means 1000
+                object.__setattr__(self, f.name, v)
             if not (isinstance(v, kind) and (kind is bool or not isinstance(v, bool))):
                 bad(f"{f.name} must be {_KIND_WORDS[kind]}{' or null' if optional else ''}, got {v!r}")
+            if kind is float and not math.isfinite(v):        # inf / nan passed the range checks below
+                bad(f"{f.name} must be a finite number, got {v!r}")
         if not self.init_temperature > 0:
             bad(f"init_temperature must be positive (its log is learned), got {self.init_temperature!r}")
         for name in ("actor_lr", "critic_lr", "encoder_lr", "alpha_lr", "decoder_lr", "iso_lr",   # 0 freezes
                      "lambda_ZP", "lambda_RP", "lambda_SR", "lambda_M", "c_R", "c_T", "beta", "decoder_weight_decay"):
             if not getattr(self, name) >= 0:
                 bad(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.has_metric and not self.c_T < 1.0:
+            bad(f"c_T must be < 1 with a metric loss (the target c_R d_R + c_T d_T has a fixed point, the metric, "
+                f"only for c_T < 1; the paper uses the discount, 0.99), got {self.c_T!r}")
         if not 0.0 <= self.discount <= 1.0:
             bad(f"discount must lie in [0, 1], got {self.discount!r}")
         for name in ("actor_beta1", "critic_beta1", "alpha_beta1"):

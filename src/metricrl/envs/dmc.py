@@ -44,6 +44,13 @@ def is_int(v, low: int) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low
 
 
+#: upper bounds of size settings, far above the paper's, below what fills a machine's memory
+MAX_SIZES = {
+    "noise_dim": (10_000, "the paper uses up to 128; random_projection's matrix alone grows with the square"),
+    "num_frames": (20_000, "the paper uses 1,000; a frame bank keeps its num_frames 84x84 frames in memory"),
+}
+
+
 def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
     """Validate ``settings`` for (obs, distraction) and fill in the defaults."""
     if obs not in ("state", "pixels"):
@@ -79,6 +86,9 @@ def resolve_settings(obs: str, distraction: str, settings: dict) -> dict:
             extra = " or None (default: the env's seed)" if none_ok else ""
             raise ValueError(f"{key} ({what}) must be an integer >= {low}{extra}, got {v!r}")
         out[key] = int(v)
+        if key in MAX_SIZES and out[key] > MAX_SIZES[key][0]:  # before any array: 1e9 noise dims was an OOM kill
+            high, why = MAX_SIZES[key]
+            raise ValueError(f"{key}={out[key]:,} is more than {high:,} ({why})")
     if obs == "pixels":
         for key in ("media_dir", "media_eval_dir"):
             v = out[key]

@@ -118,6 +118,10 @@ def collect_rollout(
     )
 
 
+#: feature elements of the negatives gathered at once (float32, then float64 in the distance): ~100 MB
+NEG_CHUNK_ELEMENTS = 1 << 22
+
+
 def rollout_df(
     encoder: Callable[[torch.Tensor], torch.Tensor],
     rollout: Rollout,
@@ -156,7 +160,10 @@ def rollout_df(
         feats = encode(encoder, rollout.obs, batch_size, device)  # each rollout obs once
         dev = feats.device
         fa_all = feats[torch.from_numpy(anchor_idx).to(dev)]
-        acc.add_negatives(fa_all, feats[torch.from_numpy(neg_idx).to(dev)])
+        neg_t = torch.from_numpy(neg_idx).to(dev)
+        step = max(1, NEG_CHUNK_ELEMENTS // (df_k * feats.shape[1]))  # the gathered (c, K, d) negatives stay small
+        for s in range(0, anchor_idx.size, step):               # (a paper-sized eval is one chunk)
+            acc.add_negatives(fa_all[s : s + step], feats[neg_t[s : s + step]])
         for s in range(0, anchor_idx.size, chunk_size):
             idx = anchor_idx[s : s + chunk_size]
             pos = venv.emit(rollout.clean_obs[idx], df_k, rng)  # (c, K, *obs_shape)

@@ -182,6 +182,11 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+#: top-level keys whose values are text (names, folders): never read as YAML numbers, booleans or lists
+_TEXT_KEYS = frozenset(f.name for f in fields(TrainConfig) if str(f.type).startswith("str"))
+_NULL_TEXT = frozenset({"null", "Null", "NULL", "None"})
+
+
 def parse_overrides(args: list[str]) -> dict[str, Any]:
     """`["agent=dbc", "agent.lambda_M=0.3", "seed=2"]` -> nested dict of overrides."""
     out: dict[str, Any] = {}
@@ -191,15 +196,16 @@ def parse_overrides(args: list[str]) -> dict[str, Any]:
             raise ConfigError(f"expected key=value, got {arg!r} (e.g. task=cheetah/run)")
         key, _, text = arg.partition("=")
         key = key.strip().lstrip("+")
-        value = _parse_value(text)
+        # text keys take the text as typed: YAML would make out=0123 the folder 83, out=yes 'True', 12:30 '750'
+        value = text if key in _TEXT_KEYS and text not in _NULL_TEXT else _parse_value(text)
         if key in given and given[key] != text:  # out=A ... out=B: say which one is used
             import logging
 
             logging.getLogger("metricrl").warning("%s is given twice (%s=%s, then %s=%s): the last one is used",
                                                   key, key, given[key], key, text)
         given[key] = text
-        if key == "agent":
-            out.setdefault("agent", {})["name"] = str(value)
+        if key in ("agent", "agent.name"):
+            out.setdefault("agent", {})["name"] = text   # a preset name as typed (agent.name=[1] raised TypeError)
         elif key.startswith("agent."):
             out.setdefault("agent", {})[key[len("agent."):]] = value
         else:
@@ -237,6 +243,8 @@ def _coerce(name: str, value: Any) -> Any:
             raise ConfigError(f"{name} must be a list like [lo,hi]{or_null}, got {value!r}")
         return list(value)
     if ftype.startswith("str"):
+        if isinstance(value, (bool, list, tuple, dict)):  # from a sweep file: `out: yes` is True, not a folder
+            raise ConfigError(f"{name} must be text{or_null}, got {value!r} (quote it in a YAML file)")
         return str(value)
     return value
 
@@ -273,7 +281,7 @@ def replay_capacity(cfg: TrainConfig) -> int:
     buffer). A pilot meant to be extended passes its final capacity: the cap would keep the pilot's."""
     if cfg.replay_capacity is not None:
         return int(cfg.replay_capacity)
-    return min(DEFAULT_REPLAY_CAPACITY, max(cfg.steps, cfg.batch_size))
+    return min(DEFAULT_REPLAY_CAPACITY, max(cfg.steps, cfg.batch_size, cfg.num_envs))
 
 
 def resolve_agent_spec(cfg: TrainConfig):
@@ -284,6 +292,8 @@ def resolve_agent_spec(cfg: TrainConfig):
     name = agent.pop("name", None)
     if not name:
         raise ConfigError("agent is missing: pass agent=<preset> (see `metricrl presets`)")
+    if not isinstance(name, str):
+        raise ConfigError(f"agent must be a preset name (text), got {name!r} (see `metricrl presets`)")
     try:
         spec = get_preset(name)
     except (KeyError, ValueError) as e:
@@ -306,6 +316,8 @@ def resolve_agent_spec(cfg: TrainConfig):
 
 
 MAX_SEED = 2 ** 31 - 1
+MAX_THREADS = 1024
+MAX_DF_K = 10_000
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -327,6 +339,11 @@ def validate(cfg: TrainConfig) -> None:
 
         if not torch.cuda.is_available():
             raise ConfigError(f"device={cfg.device} but no CUDA device is available; use device=cpu or auto")
+        index = int(cfg.device.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            n = torch.cuda.device_count()
+            raise ConfigError(f"device={cfg.device} but this machine has {n} CUDA device{'s' if n != 1 else ''} "
+                              f"(cuda:0{f' to cuda:{n - 1}' if n > 1 else ''}); pass one of them, or device=cuda")
     try:
         get_task(cfg.task)
     except (KeyError, ValueError) as e:
@@ -344,6 +361,13 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"df=true with eval_episodes={cfg.eval_episodes} x max_episode_steps="
                           f"{cfg.max_episode_steps}: the DF needs at least 2 eval observations (its negatives are the "
                           "rollout's other observations); pass df=false or more steps / episodes")
+    if cfg.df_k > MAX_DF_K:  # per anchor: df_k emitted positives at once, and an (anchors, df_k) index array
+        raise ConfigError(f"df_k={cfg.df_k} is more than {MAX_DF_K:,} positives and negatives per anchor (the paper "
+                          "uses 16): the DF's per-anchor arrays would outgrow memory at the first evaluation; "
+                          f"pass df_k=16, or at most {MAX_DF_K:,}")
+    if cfg.threads > MAX_THREADS:  # checked here without the machine's core count: a sweep checks on a login node
+        raise ConfigError(f"threads={cfg.threads} is more than {MAX_THREADS}: torch cannot start that many (BLAS "
+                          "crashes); pass threads=0 (auto) or at most the machine's core count")
     if cfg.seed > MAX_SEED:  # torch and the env seeds (seed + offsets) overflow a 64-bit integer further up
         raise ConfigError(f"seed must be at most {MAX_SEED:,} (2**31 - 1), got {cfg.seed}")
     if not (math.isfinite(cfg.replay_ratio) and cfg.replay_ratio >= 0):  # inf / nan failed at the first update
@@ -359,6 +383,9 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.replay_capacity is not None and cfg.batch_size > cfg.replay_capacity:
         raise ConfigError(f"batch_size={cfg.batch_size} is larger than replay_capacity={cfg.replay_capacity}; "
                           "lower batch_size or raise replay_capacity")
+    if replay_capacity(cfg) < cfg.num_envs:   # each vector step writes num_envs slots of the ring at once
+        raise ConfigError(f"num_envs={cfg.num_envs} is larger than replay_capacity={replay_capacity(cfg)}: one "
+                          "vector step stores num_envs transitions at once; lower num_envs or raise replay_capacity")
     if cfg.init_steps < cfg.batch_size and cfg.init_steps < cfg.steps:
         raise ConfigError(f"init_steps={cfg.init_steps} must be at least batch_size={cfg.batch_size} "
                           "so that the first update has a full batch")
@@ -369,6 +396,13 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"window must be [lo, hi], two numbers (transitions) with lo <= hi, got {cfg.window}")
     if cfg.action_repeat is not None and cfg.action_repeat <= 0:
         raise ConfigError(f"action_repeat must be positive, got {cfg.action_repeat}")
+    if cfg.action_repeat is not None and cfg.action_repeat > 1000 and cfg.max_episode_steps is None:
+        raise ConfigError(f"action_repeat={cfg.action_repeat} is longer than an episode (1000 control steps): each "
+                          "episode would be one action that overruns the time limit; pass an action_repeat of at "
+                          "most 1000 (the paper's: 2, 4 or 8), or max_episode_steps= with it")
+    if cfg.window is not None and cfg.window[0] < 0:
+        raise ConfigError(f"window=[{cfg.window[0]}, {cfg.window[1]}] starts below 0: it counts transitions from the "
+                          "start of the run; pass window=[lo, hi] with 0 <= lo <= hi")
     from metricrl.envs.dmc import resolve_settings
 
     try:  # the env's own checks (noise / projection ranges, ...): sweeps validate here, before any env exists
@@ -458,6 +492,23 @@ def inert_env_settings(cfg: TrainConfig) -> list[str]:
     keys = PIXEL_ONLY_KEYS if cfg.obs == "state" else STATE_ONLY_KEYS
     defaults = TrainConfig()
     return [k for k in keys if getattr(cfg, k) != getattr(defaults, k)]
+
+
+def distraction_uses(distraction: str) -> dict[str, bool]:
+    """Whether each env setting shapes the observations under ``distraction`` (of its own obs type)."""
+    d = str(distraction)
+    return {"pixel_noise_std": d == "noise", "num_frames": d.startswith("video"),
+            "media_dir": d.startswith(("images", "video")), "media_eval_dir": d.startswith(("images", "video")),
+            "proj_std": d == "random_projection", "noise_dim": d != "none", "noise_std": d != "none",
+            "noise_mean": d != "none"}
+
+
+def idle_distraction_settings(cfg: TrainConfig) -> list[str]:
+    """Settings of this run's obs type changed from their defaults that its distraction does not use
+    (noise_dim with distraction=none, num_frames with images, ...): warned about, as inert_env_settings."""
+    keys = STATE_ONLY_KEYS if cfg.obs == "state" else PIXEL_ONLY_KEYS
+    uses, defaults = distraction_uses(cfg.distraction), TrainConfig()
+    return [k for k in keys if k in uses and not uses[k] and getattr(cfg, k) != getattr(defaults, k)]
 
 
 def env_settings(cfg: TrainConfig) -> dict[str, Any]:

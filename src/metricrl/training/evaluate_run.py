@@ -21,7 +21,7 @@ import torch
 from metricrl import yamlio
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import MEDIA_KEYS, RUNTIME_KEYS, ConfigError, TrainConfig, build_config, \
-    env_settings, load_run_config, recorded_media, resolve_agent_spec, run_locked
+    distraction_uses, env_settings, load_run_config, recorded_media, resolve_agent_spec, run_locked
 
 log = logging.getLogger("metricrl")
 
@@ -128,11 +128,7 @@ def run_config(run_dir: str | Path, overrides: dict[str, Any] | None = None) -> 
         cfg = build_config({**saved, **overrides, "out": str(run_dir)})
     except ConfigError as e:
         raise ConfigError(f"{e}{_media_hint(saved, overrides) if 'media' in str(e) else ''}") from e
-    d = str(cfg.distraction)
-    uses = {"pixel_noise_std": d == "noise", "num_frames": d.startswith("video"),
-            "media_dir": d.startswith(("images", "video")), "media_eval_dir": d.startswith(("images", "video")),
-            "proj_std": d == "random_projection", "noise_dim": d != "none", "noise_std": d != "none",
-            "noise_mean": d != "none"}
+    d, uses = str(cfg.distraction), distraction_uses(cfg.distraction)
     idle = sorted(k for k in overrides if k in uses and not uses[k])
     if idle:  # e.g. pixel_noise_std=2 on a video run: the same numbers, recorded as a change
         raise ConfigError(f"{', '.join(idle)} {'has' if len(idle) == 1 else 'have'} no effect with "

@@ -27,9 +27,9 @@ import yaml
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, default_out, default_window, env_settings,
-    inert_env_settings, last_step, load_run_config, media_abspaths, recorded_media, replay_capacity,
-    resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
+    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, default_out, default_window,
+    distraction_uses, env_settings, idle_distraction_settings, inert_env_settings, last_step, load_run_config,
+    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
 )
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 
@@ -335,11 +335,24 @@ class Trainer:
         if last_step(cfg.steps, cfg.num_envs) < cfg.init_steps:
             log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
                         "makes no gradient update", cfg.init_steps, cfg.steps)
+        if cfg.window is not None and cfg.window[0] > last_step(cfg.steps, cfg.num_envs):
+            log.warning("window=[%g, %g] starts after this run's last step %d: no evaluation falls in it, so "
+                        "summary.json has no score (fine for a run you will extend with a larger steps=)",
+                        cfg.window[0], cfg.window[1], last_step(cfg.steps, cfg.num_envs))
         inert_env = inert_env_settings(cfg)
         if inert_env:
             kind, one = "pixel" if cfg.obs == "state" else "state", len(inert_env) == 1
             log.warning("%s %s no effect with obs=%s (%s)", ", ".join(f"{k}={getattr(cfg, k)}" for k in inert_env),
                         "has" if one else "have", cfg.obs, f"a {kind} setting" if one else f"{kind} settings")
+        idle = idle_distraction_settings(cfg)
+        if idle:  # noise_dim=64 with distraction=none: the run trains on clean observations
+            from metricrl import envs
+
+            kinds = envs.STATE_DISTRACTIONS if cfg.obs == "state" else envs.PIXEL_DISTRACTIONS
+            log.warning("%s %s no effect with distraction=%s (%s)", ", ".join(
+                f"{k}={getattr(cfg, k)}" for k in idle), "has" if len(idle) == 1 else "have", cfg.distraction,
+                "; ".join(f"{k} shapes distraction={', '.join(d for d in kinds if distraction_uses(d)[k])}"
+                          for k in idle))
         if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")):
             unpaired = None
             if cfg.media_dir is not None and cfg.media_eval_dir is None:
@@ -357,9 +370,10 @@ class Trainer:
         self.task = get_task(cfg.task)
         settings = env_settings(cfg)
         self.action_repeat = cfg.action_repeat or self.task.action_repeat
-        self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
-                               num_envs=cfg.num_envs, split="train", **settings)
-        self.eval_id, self.eval_ood = make_eval_envs(cfg, settings)
+        with _out_of_memory("the envs", "num_envs, eval_episodes, noise_dim or num_frames"):
+            self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
+                                   num_envs=cfg.num_envs, split="train", **settings)
+            self.eval_id, self.eval_ood = make_eval_envs(cfg, settings)
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
         per_episode = cfg.num_envs * self.episode_len
@@ -370,8 +384,10 @@ class Trainer:
                         "vary; pass eval_every=<a multiple of %d> for evenly spaced evaluations", per_episode,
                         cfg.num_envs, self.eval_every, "" if cfg.eval_every else " (the default: 50 episodes)",
                         per_episode)
-        self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
-                                action_repeat=self.action_repeat, device=str(self.device), precision=cfg.precision)
+        with _out_of_memory("the agent's networks", "agent.hidden_dim, agent.feature_dim or agent.model_hidden_dim"):
+            self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
+                                    action_repeat=self.action_repeat, device=str(self.device),
+                                    precision=cfg.precision)
         if cfg.precision == "bf16":
             log.warning("precision=bf16 is experimental: the pixel encoder runs in bfloat16 and learned slower than "
                         "fp32 in a 3-seed check (docs/agents.md \"Precision\"); compare with fp32 before "
@@ -1131,6 +1147,22 @@ def _signal_name(signum: int) -> str:
     except ValueError:
         return f"signal {signum}"
     return {"SIGINT": "SIGINT (Ctrl-C)", "SIGHUP": "SIGHUP (terminal closed)"}.get(name, name)
+
+
+@contextlib.contextmanager
+def _out_of_memory(what: str, keys: str):
+    """A MemoryError (numpy) or torch's "can't allocate memory" while building ``what``: a ConfigError naming
+    the settings that size it, not a traceback."""
+    try:
+        yield
+    except MemoryError as e:
+        raise ConfigError(f"out of memory building {what} ({str(e).splitlines()[0] if str(e) else 'MemoryError'}): "
+                          f"lower {keys}") from None
+    except RuntimeError as e:
+        if "alloc" not in str(e).lower():
+            raise
+        first = next((ln.strip() for ln in str(e).splitlines() if "alloc" in ln.lower()), str(e))
+        raise ConfigError(f"out of memory building {what} ({first}): lower {keys}") from None
 
 
 def train(cfg: TrainConfig) -> Path:
