@@ -181,6 +181,15 @@ def cmd_evaluate(args: list[str]) -> int:
                 raise ConfigError(f"json={out}: cannot create the folder {where} ({e.strerror})") from None
             if not os.access(where, os.W_OK):
                 raise ConfigError(f"json={out}: the folder {where} is not writable; pass another json= path")
+            target = Path(out).resolve()
+            run = Path(run_dir).expanduser().resolve()
+            own = target.is_relative_to(run / "checkpoint") or (
+                target.is_file() and target.is_relative_to(run) and not target.is_relative_to(run / "evaluations"))
+            if own or (target.is_file() and target.suffix.lower() != ".json"):
+                # json=<run>/eval.csv replaced the learning history, and killed the training writing it
+                what = "a file of the run" if own else "a file that is not JSON"
+                raise ConfigError(f"json={out} would overwrite {what}; pass a new .json path, a folder, or leave "
+                                  f"json= out (the result then goes to {Path(run_dir) / 'evaluations'})")
         _setup_logging(bool(ov.get("quiet", True)))
         ov.pop("quiet", None)
         row = evaluate_run(run_dir, ov, eval_seed)

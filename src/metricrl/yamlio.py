@@ -29,12 +29,43 @@ class _PyLoader(yaml.SafeLoader):
 _PyLoader.yaml_implicit_resolvers = Loader.yaml_implicit_resolvers
 
 
-def load(text: str) -> Any:
-    """``yaml.safe_load`` with :class:`Loader`."""
+class _Unique:
+    """Refuses a key given twice in one mapping (YAML keeps the last silently: `grid: {agent: [sac], agent:
+    [simsr]}` ran only simsr)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict = {}
+            for key_node, _ in node.value:
+                try:
+                    key = self.construct_object(key_node, deep=True)
+                    hash(key)
+                except (TypeError, yaml.YAMLError):
+                    continue   # an unhashable or odd key: the base constructor says what is wrong with it
+                if key in seen and key != "<<":
+                    raise yaml.constructor.ConstructorError(
+                        "while constructing a mapping", node.start_mark,
+                        f"found the key {key!r} twice (first on line {seen[key] + 1}): YAML would keep the last one "
+                        "silently; merge the two", key_node.start_mark)
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep)
+
+
+class UniqueLoader(_Unique, Loader):
+    pass
+
+
+class _PyUniqueLoader(_Unique, _PyLoader):
+    pass
+
+
+def load(text: str, unique_keys: bool = False) -> Any:
+    """``yaml.safe_load`` with :class:`Loader`; ``unique_keys``: a key twice in one mapping is a YAMLError
+    (hand-written files such as sweeps)."""
     try:
-        return yaml.load(text, Loader=Loader)
+        return yaml.load(text, Loader=UniqueLoader if unique_keys else Loader)
     except UnicodeEncodeError:
-        return yaml.load(text, Loader=_PyLoader)
+        return yaml.load(text, Loader=_PyUniqueLoader if unique_keys else _PyLoader)
 
 
-__all__ = ["Loader", "load"]
+__all__ = ["Loader", "UniqueLoader", "load"]

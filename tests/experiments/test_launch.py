@@ -291,6 +291,35 @@ def test_ray_local_cluster(tiny, ray_cluster):
     assert ray_cluster.is_initialized()  # an existing cluster is not shut down by the launcher
 
 
+def test_ray_refuses_runs_larger_than_its_cluster_instead_of_queueing_them_forever(tiny, ray_cluster):
+    """threads=4 on a 2-CPU local cluster (ray.num_cpus_per_run defaults to threads) hung silently."""
+    from metricrl.experiments.launch import LaunchError, check_launcher_options
+
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    for opts, match in (({"num_cpus_per_run": 4}, r"asks Ray for 4 CPU\(s\) .* the local Ray cluster has 2"),
+                        ({"num_gpus_per_run": 1}, r"asks Ray for 1 GPU\(s\) .* has 0: no run would ever start")):
+        with pytest.raises(LaunchError, match=match):
+            launch_sweep(runs, "tiny", root, "ray", train_cmd=TRAIN_CMD, timeout=60, progress=False, options=opts)
+    assert not any(Path(r.run_dir).exists() for r in runs)
+    with pytest.raises(LaunchError, match="raise ray.num_cpus"):   # the dry run's pre-check, before any Ray
+        check_launcher_options("ray", {"num_cpus": "2"}, threads=4)
+    check_launcher_options("ray", {"num_cpus": "4"}, threads=4)
+    check_launcher_options("ray", {"address": "auto"}, threads=64)  # a remote cluster: checked once connected
+
+
+def test_a_stop_signal_keeps_its_name_when_ray_turns_it_into_a_plain_keyboardinterrupt():
+    from metricrl.experiments import launch as L
+    from metricrl.experiments.sweeps import _signals_as_ctrl_c
+
+    with _signals_as_ctrl_c():
+        assert L._stop_label(KeyboardInterrupt()) == "Ctrl-C"
+        L.Stopped("SIGTERM")                     # what the handler raises, inside ray.wait
+        assert L._stop_label(KeyboardInterrupt()) == "SIGTERM"   # it printed 'Ctrl-C: stopping 1 Ray task(s)'
+    with _signals_as_ctrl_c():                   # the next sweep starts afresh
+        assert L._stop_label(KeyboardInterrupt()) == "Ctrl-C"
+
+
 def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster, monkeypatch):
     """A worker's working directory is its raylet's, not the driver's: root=runs must still mean ./runs here."""
     sweep, root = tiny

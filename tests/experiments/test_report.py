@@ -1548,3 +1548,35 @@ def test_the_task_levels_table_lists_state_tasks_before_pixel_tasks_as_the_paper
             for m, v in (("sac", 500.0), ("simsr", 900.0)) for sd in (1, 2)]
     lv = rp.task_levels_table(rp.per_task_table(recs, ["return_id"]))
     assert lv.obs.tolist() == ["state", "pixels"]
+
+
+@pytest.mark.parametrize("csv_text, match", [
+    ("method,obs,ms\nsac,state,abc\n", r"line 2 \(sac, state, abc\) needs ms, a finite number > 0"),  # a traceback
+    ("method,obs,ms\nsac,state,-2\nsimsr,state,4\n", "needs ms, a finite number > 0"),   # ratio -2.5, silently
+    ("method,obs,ms\nsac,state,0\n", "needs ms"),
+    ("method,obs,ms\nsac,state,nan\nsac,state,inf\n", r"needs ms, a finite number > 0 \(2 such rows\)"),
+    ("method,obs,ms\nsac,stat,5\n", "has obs 'stat', not state or pixels"),            # a new obs, silently
+    ("", "not a CSV with columns method, obs, ms"),                                      # named neither flag nor file
+])
+def test_update_times_rows_are_checked_before_any_file(tmp_path, csv_text, match):
+    make_run(tmp_path / "runs" / "s1", steps=1000, evals=[(1000, 1, 0.5)])
+    (tmp_path / "t.csv").write_text(csv_text)
+    with pytest.raises(ValueError, match=match):
+        rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], update_times=tmp_path / "t.csv")
+    assert not (tmp_path / "rep").exists()      # not even an empty figures/ folder
+
+
+def test_huge_resample_counts_a_nan_window_an_empty_out_and_a_missing_sweep_root_are_refused(tmp_path, capsys,
+                                                                                             monkeypatch):
+    make_run(tmp_path / "runs" / "s1", steps=1000, evals=[(1000, 1, 0.5)])
+    for kw in (dict(reps=99999999999), dict(poi_reps=10 ** 7)):     # 745 GiB after every run was read
+        with pytest.raises(ValueError, match="more than 1,000,000 bootstrap resamples"):
+            rp.build_report([tmp_path / "runs"], tmp_path / "rep", metrics=["return_id"], **kw)
+    runs = str(tmp_path / "runs")
+    assert rp.main_report([runs, "--out", str(tmp_path / "rep"), "--window", "nan", "nan"]) == 2
+    assert "LO and HI must be finite" in capsys.readouterr().err
+    monkeypatch.chdir(tmp_path)
+    assert rp.main_report([runs, "--out", ""]) == 2 and "--out is empty" in capsys.readouterr().err
+    assert rp.main_report([runs, "--out", "rep", "--sweep", "state_noise_std", "--root", "nosuchroot"]) == 2
+    assert "--root nosuchroot is not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "report.md").exists()

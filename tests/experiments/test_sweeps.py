@@ -351,3 +351,72 @@ def test_a_preset_edited_since_its_runs_were_made_stops_the_sweep(tmp_path, caps
     assert main_sweep([*args, "device=cuda", "launcher=slurm"]) == 2
     assert "agent.lambda_M: 0.5 -> 0.1" in capsys.readouterr().err
     assert main_sweep([str(f), f"root={tmp_path / 'new'}", "dry_run=true", "progress=false"]) == 0   # a new root
+
+
+@pytest.mark.parametrize("seeds, shown", [("seeds=-1", "got -1"), ("seeds=2147483648", "got 2147483648"),
+                                          ("grid", "got -2")])
+def test_seeds_outside_the_trainers_range_are_refused_before_anything_is_launched(tmp_path, capsys, seeds, shown):
+    """validate_runs checked each configuration without its seed: every run then failed with 'seed must be >= 0'."""
+    f = tmp_path / "s.yaml"
+    f.write_text("base: {obs: state, distraction: gaussian, task: cartpole/balance, steps: 300}\n"
+                 + ("grid: {agent: [sac], seed: [-2, 5]}\n" if seeds == "grid" else "grid: {agent: [sac, simsr]}\n"))
+    extra = [] if seeds == "grid" else [seeds]
+    for dry in ([], ["dry_run=true"]):
+        assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "progress=false", *extra, *dry]) == 2
+        err = capsys.readouterr().err
+        assert "nothing was launched" in err and "seed must be an integer in 0..2,147,483,647" in err and shown in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_seed_range_too_long_to_list_is_refused_at_once():
+    with pytest.raises(SweepError, match="range '1-3000000' holds 3,000,000 seeds, more than 10,000"):
+        sw.parse_seeds("1-3000000")
+    assert len(sw.parse_seeds("1-10000")) == 10_000
+
+
+def test_sweep_files_and_settings_that_failed_every_run_or_silently_changed_it_are_refused(tmp_path, capsys,
+                                                                                           monkeypatch):
+    """From a sweep boundary audit: each of these launched every run (which all failed the same way), or ran
+    something other than the file says, or wrote outside root=."""
+    ok = "base: {obs: state, distraction: gaussian, task: cartpole/balance, steps: 300}\ngrid: {agent: [sac]}\n"
+    cases = [
+        ("grid: {agent: [sac], agent: [simsr]}\n", [], "found the key 'agent' twice"),   # ran simsr only
+        (ok + "grid: {agent: [simsr]}\n", [], "found the key 'grid' twice"),
+        ("name: ../../x\n" + ok, [], "name: '../../x' names a folder under root=, so it must be a plain"),
+        ("group: '..'\n" + ok, [], "group: '..' names a folder"),
+        (ok.replace("steps: 300", "steps: 300, threads: 4"), [], "threads in the sweep's runs: the sweep sets it"),
+        (ok, ["out=/tmp/somewhere"], "out in the sweep's runs"),
+        (ok, [f"root={tmp_path / 'afile'}"], "is a file, not a folder"),
+        (ok, [f"root={tmp_path / 'afile' / 'below'}"], "is a file, not a folder"),
+        (ok, ["train_cmd="], "train_cmd is empty"),
+        (ok, ["train_cmd=no_such_program_here --x"], "train_cmd: 'no_such_program_here' is not a program"),
+    ]
+    (tmp_path / "afile").write_text("x")
+    for i, (text, extra, match) in enumerate(cases):
+        f = tmp_path / f"s{i}.yaml"
+        f.write_text(text)
+        for dry in ([], ["dry_run=true"]):
+            args = [str(f), "progress=false", *extra, *dry]
+            if not any(a.startswith("root=") for a in extra):
+                args.append(f"root={tmp_path / 'runs'}")
+            assert main_sweep(args) == 2, (text, extra)
+            assert match in capsys.readouterr().err, (text, extra)
+    assert not (tmp_path / "runs").exists()
+    monkeypatch.setenv("METRICRL_TRAIN_CMD", "no_such_program_here train")
+    f = tmp_path / "ok.yaml"
+    f.write_text(ok)
+    assert main_sweep([str(f), f"root={tmp_path / 'runs'}", "dry_run=true"]) == 2
+    assert "'no_such_program_here' is not a program" in capsys.readouterr().err
+
+
+def test_a_folder_named_like_a_sweep_does_not_hide_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "state_noise_std").mkdir()
+    assert len(load_sweep("state_noise_std").task_configurations()) == 100
+
+
+def test_a_binary_sweep_file_is_named(tmp_path):
+    f = tmp_path / "b.yaml"
+    f.write_bytes(b"\x00\xff\xfe garbage")
+    with pytest.raises(SweepError, match=r"b.yaml is not a text \(UTF-8\) YAML file"):
+        load_sweep(str(f))

@@ -293,6 +293,8 @@ def test_overlapping_media_folders_are_named_both_without_one_settings_prefix(tm
     (["noise_dim=1000000000"], "noise_dim=1,000,000,000 is more than 10,000"),  # an OOM kill
     (["obs=pixels", "num_frames=100000000"], "num_frames=100,000,000 is more than 20,000"),
     (["window=[-10,-5]"], r"window=\[-10, -5\] starts below 0"),
+    (["eval_episodes=1e12"], "eval_episodes=1000000000000 is more than 1024"),  # built envs until memory ran out
+    (["num_envs=5000"], "num_envs=5000 is more than 1024"),
     (["action_repeat=1500"], "action_repeat=1500 is longer than an episode"),  # one overlong action per episode
 ])
 def test_impossible_values_found_by_the_boundary_audit_are_refused(args, match):

@@ -352,3 +352,30 @@ def test_a_setting_the_runs_distraction_does_not_read_is_refused(run_dir, pixel_
 
     assert run_config(pixel_run / "run", {"distraction": "noise", "pixel_noise_std": 2.0}).pixel_noise_std == 2.0
     assert run_config(run_dir, {"noise_std": 2.0}).noise_std == 2.0
+
+
+def test_json_onto_a_file_of_the_run_or_a_non_json_file_is_refused_before_the_evaluation(run_dir, tmp_path,
+                                                                                          monkeypatch, capsys):
+    """json=<run>/eval.csv replaced the learning history with the result (and killed a training writing it)."""
+    from metricrl import cli
+    from metricrl.training import evaluate_run as E
+
+    def never(*a, **k):
+        raise AssertionError("evaluated")
+
+    monkeypatch.setattr(E, "evaluate_run", never)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    (tmp_path / "notes.txt").write_text("mine")
+    for target in (run_dir / "eval.csv", run_dir / "summary.json", run_dir / "config.yaml",
+                   run_dir / "checkpoint" / "new.json", tmp_path / "notes.txt"):
+        assert cli.main(["evaluate", str(run_dir), f"json={target}"]) == 2, target
+        err = capsys.readouterr().err
+        assert f"json={target} would overwrite" in err and "pass a new .json path" in err
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    row = {"step": 80, "changed": {}, "eval_seed": 0, "return_id": 1.5, "eval_seconds": 0.1}
+    monkeypatch.setattr(E, "evaluate_run", lambda *a, **k: dict(row))   # these still go
+    for target in (run_dir / "evaluations" / "mine.json", run_dir / "noise8.json", tmp_path / "old.json"):
+        (tmp_path / "old.json").write_text("{}")
+        assert cli.main(["evaluate", str(run_dir), f"json={target}"]) == 0, target
+        assert json.loads(target.read_text()) == row

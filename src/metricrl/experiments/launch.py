@@ -42,10 +42,16 @@ class Stopped(KeyboardInterrupt):
     def __init__(self, label: str):
         super().__init__(label)
         self.label = label
+        global _LAST_STOP
+        _LAST_STOP = label
+
+
+#: the label of the last Stopped raised: ray.wait turns the handler's Stopped into a plain KeyboardInterrupt
+_LAST_STOP: str | None = None
 
 
 def _stop_label(e: BaseException) -> str:
-    return getattr(e, "label", "Ctrl-C")
+    return getattr(e, "label", None) or _LAST_STOP or "Ctrl-C"
 
 
 class LaunchError(RuntimeError):
@@ -481,7 +487,9 @@ def check_launcher_options(launcher: str, options: dict | None, threads: int = 1
         if runs and opts["mem"] != "auto":
             _check_memory(runs, opts["mem"])
     elif launcher == "ray":
-        ray_options(options, threads)
+        opts = ray_options(options, threads)
+        if not opts["address"] and opts["num_cpus_per_run"] > opts["num_cpus"]:
+            raise LaunchError(_ray_too_big("CPU", opts["num_cpus_per_run"], opts["num_cpus"], local=True))
     elif options:
         raise LaunchError(f"launcher={launcher} takes no {launcher}.* options, got "
                           f"{', '.join(f'{launcher}.{k}' for k in options)}")
@@ -666,6 +674,15 @@ def _ray_execute(cmd, run_dir, threads, timeout, cwd=None):
                    cwd=cwd if cwd and os.path.isdir(cwd) else None)
 
 
+def _ray_too_big(kind: str, need: float, have: float, local: bool) -> str:
+    key = "num_cpus_per_run" if kind == "CPU" else "num_gpus_per_run"
+    fix = (f"lower ray.{key} (default: threads) or raise ray.num_cpus" if kind == "CPU" and local
+           else f"lower ray.{key}" + ("" if local else ", or add such a node to the cluster"))
+    where = "the local Ray cluster" if local else "the Ray cluster"
+    return (f"each run asks Ray for {need:g} {kind}(s) (ray.{key}) but {where} has {have:g}: "
+            f"{'no run would ever start' if local else 'the runs wait until the cluster has such a node'}; {fix}")
+
+
 def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
                progress: bool = True, options: dict | None = None, **_: Any) -> list[Outcome]:
     """Through Ray. Options (``ray.<key>=``): address (an existing cluster, e.g. ``auto`` or
@@ -696,6 +713,13 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
             # ray.init replaced it with a sys.exit; `metricrl sweep`'s SIGTERM = Ctrl-C (checkpoint the trainers)
             signal.signal(signal.SIGTERM, on_term)
     try:
+        have = ray.cluster_resources()
+        for kind, need in (("CPU", opts["num_cpus_per_run"]), ("GPU", opts["num_gpus_per_run"])):
+            if need > have.get(kind, 0):   # Ray queues such a task forever, silently
+                msg = _ray_too_big(kind, need, have.get(kind, 0), local=not opts["address"])
+                if not opts["address"]:
+                    raise LaunchError(msg)
+                print(f"metricrl sweep: warning: {msg}", file=sys.stderr)
         task = ray.remote(_ray_execute).options(
             num_cpus=opts["num_cpus_per_run"], num_gpus=opts["num_gpus_per_run"], max_retries=0)
         resumed = {r.run_dir: run_state(r.run_dir) != "new" for r in runs}

@@ -891,14 +891,30 @@ def ln_table(per_task: pd.DataFrame) -> pd.DataFrame:
     return out.iloc[order].reset_index(drop=True)
 
 
+MAX_REPS = 1_000_000
+
+
 def update_time_table(path: str | Path) -> pd.DataFrame:
     """From a CSV with columns method, obs, ms (ms per model update; repeats are averaged): the multiple of
     SAC's time per obs, with the paper's tab:model_update_time ratio."""
-    df = pd.read_csv(path)
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as e:
+        raise ValueError(f"--update-times {path}: not a CSV with columns method, obs, ms ({e})") from None
     missing = {"method", "obs", "ms"} - set(df.columns)
     if missing:
         raise ValueError(f"{path}: update-time CSV needs columns method, obs, ms (missing {sorted(missing)})")
     df["obs"] = df["obs"].replace({"pixel": "pixels"})
+    ms = pd.to_numeric(df["ms"], errors="coerce")
+    bad = df[~(np.isfinite(ms) & (ms > 0)) | ~df["obs"].isin(["state", "pixels"])]
+    if len(bad):  # text ms was a pandas traceback; -2 / 0 / nan / inf and obs=stat gave wrong or blank ratios
+        r = bad.iloc[0]
+        why = (f"has obs {r['obs']!r}, not state or pixels" if r["obs"] not in ("state", "pixels")
+               else "needs ms, a finite number > 0")
+        more = f" ({len(bad)} such rows)" if len(bad) > 1 else ""
+        raise ValueError(f"--update-times {path}: line {int(bad.index[0]) + 2} ({r['method']}, {r['obs']}, "
+                         f"{r['ms']}) {why}{more}")
+    df["ms"] = ms
     if "precision" in df and (df["precision"] == "fp32").any():
         df = df[df["precision"] == "fp32"]    # the paper's numerics (bench_update.py --csv also writes bf16 rows)
     g = df.groupby(["obs", "method"], as_index=False)["ms"].mean()
@@ -1631,7 +1647,6 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
     ``baseline``: the probability of improvement's baseline method, which must be one of the methods reported (a
     setting without it falls back to the first method there); None: ``sac``, else the first method."""
     out = Path(out)
-    (out / "figures").mkdir(parents=True, exist_ok=True)
     requested = bool(metrics)  # --metric: say on stderr why one has nothing to report
     metrics = list(metrics or METRICS)
     unknown = set(metrics) - set(METRICS)
@@ -1643,8 +1658,14 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"--{name.replace('_', '-')} {v}: the number of bootstrap resamples must be an "
                              "integer >= 0 (0: no CI)")
+        if v > MAX_REPS:  # 1e11 ran out of memory (745 GiB) after every run was read
+            raise ValueError(f"--{name.replace('_', '-')} {v}: more than {MAX_REPS:,} bootstrap resamples (the "
+                             "defaults, 2000 / 500, give CI ends to about 1 %); pass fewer")
+    if window is not None and not all(math.isfinite(float(x)) for x in window):
+        raise ValueError(f"window {tuple(window)}: LO and HI must be finite numbers of steps")
     # checked before any file is written: a bad CSV would otherwise leave a report without report.md
     ut = update_time_table(update_times) if update_times else pd.DataFrame()
+    (out / "figures").mkdir(parents=True, exist_ok=True)
     records: list[RunRecord] = []
     curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
     bad: list[tuple[str, str]] = []
@@ -2307,6 +2328,14 @@ def main_report(argv: list[str]) -> int:
     missing = [d for d in args.dirs if not Path(d).exists()]
     if missing:  # a typo in a path is not an empty study
         print(f"metricrl report: no such folder: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    if not args.out.strip():  # --out '' wrote the report into the working folder
+        print("metricrl report: --out is empty; pass the folder to write the report into, e.g. --out report/",
+              file=sys.stderr)
+        return 2
+    if args.sweep and not Path(args.root).expanduser().is_dir():  # every run 'missing': a typo in --root
+        print(f"metricrl report: --root {args.root} is not a folder; pass the root= the sweep was launched with",
+              file=sys.stderr)
         return 2
     expected: list[str] = []
     try:

@@ -30,8 +30,10 @@ import functools
 import hashlib
 import itertools
 import json
+import os
 import re
 import shlex
+import shutil
 import signal
 import sys
 import threading
@@ -43,7 +45,7 @@ import yaml
 
 from metricrl import yamlio
 from metricrl.envs.distractions import uses_offline_media
-from metricrl.training.config import DEFAULT_DISTRACTION, TrainConfig
+from metricrl.training.config import DEFAULT_DISTRACTION, MAX_SEED, TrainConfig
 from metricrl.training.config import RUNTIME_KEYS as _TRAIN_RUNTIME_KEYS
 
 SWEEP_DIR = Path(__file__).with_name("sweeps")
@@ -141,6 +143,9 @@ def fmt(value: Any) -> str:
     return str(value)
 
 
+MAX_SEEDS_PER_RANGE = 10_000
+
+
 def parse_seeds(spec: Any) -> list[int]:
     """``[1, 2]``, ``3`` (just seed 3), ``"1-12"`` (inclusive range) or ``"1,4,7"``."""
     if isinstance(spec, bool):
@@ -169,6 +174,9 @@ def parse_seeds(spec: Any) -> list[int]:
                     raise SweepError(f"seeds: cannot parse range {part!r} (use e.g. 1-12)") from e
                 if b < a:
                     raise SweepError(f"seeds: empty range {part!r}")
+                if b - a >= MAX_SEEDS_PER_RANGE:   # 1-3000000 expanded for minutes before any check
+                    raise SweepError(f"seeds: range {part!r} holds {b - a + 1:,} seeds, more than "
+                                     f"{MAX_SEEDS_PER_RANGE:,}; the paper uses 1-12 (5 for pixels)")
                 out.extend(range(a, b + 1))
             else:
                 try:
@@ -339,7 +347,7 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
     """A named sweep (``state_noise_std``) or a YAML file path."""
     text = str(name_or_path)
     path = Path(text)
-    if not (text.endswith((".yaml", ".yml")) or path.exists()):
+    if not (text.endswith((".yaml", ".yml")) or path.is_file()):  # a folder named state_noise_std: the sweep
         known = named_sweeps()
         if text not in known:
             raise SweepError(f"unknown sweep {text!r}; named sweeps: {', '.join(known)} (or pass a .yaml path)")
@@ -349,9 +357,11 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
     if path.resolve() in _stack:
         raise SweepError(f"sweep {path} includes itself")
     try:
-        data = yamlio.load(path.read_text()) or {}
+        data = yamlio.load(path.read_text(), unique_keys=True) or {}
     except yaml.YAMLError as e:
         raise SweepError(f"{path}: invalid YAML: {e}") from e
+    except UnicodeDecodeError as e:
+        raise SweepError(f"{path} is not a text (UTF-8) YAML file ({e.reason} at byte {e.start})") from None
     if not isinstance(data, dict):
         raise SweepError(f"{path}: a sweep file is a mapping (base/grid/zip/include/seeds or sweeps)")
     allowed = {"name", "description", "group", "base", "grid", "zip", "include", "seeds", "sweeps"}
@@ -359,6 +369,11 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
     if unknown:
         raise SweepError(f"{path}: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     name = str(data.get("name", path.stem))
+    for key in ("name", "group"):  # folders under root: name: ../../x wrote the summary outside it
+        v = data.get(key)
+        if v is not None and (not str(v).strip() or str(v).strip() in (".", "..") or any(c in str(v) for c in "/\\")):
+            raise SweepError(f"{path}: {key}: {v!r} names a folder under root=, so it must be a plain folder name "
+                             "(no '/', not '.' or '..'), e.g. my_sweep")
     if "sweeps" in data:
         refs = data["sweeps"]
         if isinstance(refs, str):
@@ -390,6 +405,10 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
 
 
 # ----------------------------------------------------------------------------- validation
+def _seed_ok(seed: Any) -> bool:
+    return isinstance(seed, int) and not isinstance(seed, bool) and 0 <= seed <= MAX_SEED
+
+
 def validate_runs(runs: list[Run], here: bool = True) -> None:
     """Check every run's config as `metricrl train` would, before anything is launched: one check per distinct
     configuration (seeds share one). Raises SweepError naming the failing runs and the problem. ``here=False``:
@@ -414,6 +433,8 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
                 seen[k] = str(e)
         if seen[k] is not None:
             bad.append((r, seen[k]))
+        elif not _seed_ok(sd := r.overrides.get("seed", 0)):  # left out of k: checked per run
+            bad.append((r, f"seed must be an integer in 0..{MAX_SEED:,} (2**31 - 1), got {sd!r}"))
     if bad:
         shown = "\n".join(f"  {r.run_dir}: {msg}" for r, msg in bad[:5])
         more = f"\n  ... and {len(bad) - 5} more" if len(bad) > 5 else ""
@@ -624,6 +645,9 @@ def _signals_as_ctrl_c():
 
         raise Stopped(signal.Signals(signum).name)
 
+    from metricrl.experiments import launch
+
+    launch._LAST_STOP = None   # a Ctrl-C of this sweep is not named after an earlier sweep's SIGTERM
     old = {}
     for sig in (signal.SIGTERM, signal.SIGHUP):
         if signal.getsignal(sig) != signal.SIG_IGN:
@@ -633,6 +657,21 @@ def _signals_as_ctrl_c():
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
+
+
+_SWEEP_OWNED = ("out", "threads")
+_SWEEP_OWNED_WHY = "out: each run's folder under root=; threads: the sweep's threads= setting, default 1"
+
+
+def _check_root(root: Path) -> None:
+    """root= must be, or be creatable as, a writable folder: a file there failed every run, then a traceback."""
+    p = root
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if p.exists() and not p.is_dir():
+        raise SweepError(f"root={root}: {p} is a file, not a folder; pass root=<a folder> for the sweep's runs")
+    if p.exists() and not os.access(p, os.W_OK | os.X_OK):
+        raise SweepError(f"root={root}: the folder {p} is not writable; pass root=<a folder you can write>")
 
 
 def main_sweep(argv: list[str]) -> int:
@@ -673,6 +712,23 @@ def main_sweep(argv: list[str]) -> int:
             launch_mod.check_launcher_options(launcher, sub, threads, runs)
         except launch_mod.LaunchError as e:
             raise SweepError(str(e)) from None
+        _check_root(root)
+        fixed = sorted({k for r in runs for k in r.overrides if k in _SWEEP_OWNED})
+        if fixed:  # the launcher sets them for every run: a sweep file's out: / threads: was dropped silently
+            it = "it" if len(fixed) == 1 else "them"
+            raise SweepError(f"{', '.join(fixed)} in the sweep's runs: the sweep sets {it} for every run "
+                             f"({_SWEEP_OWNED_WHY}); remove {it} from the sweep file or the command line")
+        here_runs = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
+                     or (launcher == "slurm" and sub.get("cluster") in ("local", "debug")))
+        cmd = train_cmd if train_cmd is not None else launch_mod.default_train_cmd()
+        if not cmd:
+            raise SweepError("train_cmd is empty: pass the command that trains one run (default: metricrl train), "
+                             "or leave train_cmd= out")
+        runnable = os.path.isfile(cmd[0]) and os.access(cmd[0], os.X_OK) or shutil.which(cmd[0]) is not None
+        if here_runs and not runnable:   # every run failed with 'the task or job was lost'
+            raise SweepError(f"train_cmd: {cmd[0]!r} is not a program found on PATH (nor an executable file); "
+                             "pass its full path, or leave train_cmd= (and METRICRL_TRAIN_CMD) unset for "
+                             "metricrl train")
         if train_cmd is None and launch_mod.default_train_cmd() == list(launch_mod.DEFAULT_TRAIN_CMD):
             # the default `metricrl train` (no METRICRL_TRAIN_CMD): its config rules are known here
             # device=cuda from a login node without a GPU is fine when the runs train on the cluster's nodes

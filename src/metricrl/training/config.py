@@ -318,6 +318,7 @@ def resolve_agent_spec(cfg: TrainConfig):
 MAX_SEED = 2 ** 31 - 1
 MAX_THREADS = 1024
 MAX_DF_K = 10_000
+MAX_ENVS = 1024
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -361,6 +362,10 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"df=true with eval_episodes={cfg.eval_episodes} x max_episode_steps="
                           f"{cfg.max_episode_steps}: the DF needs at least 2 eval observations (its negatives are the "
                           "rollout's other observations); pass df=false or more steps / episodes")
+    for key in ("num_envs", "eval_episodes"):   # one env each: eval_episodes=1e12 built envs until memory ran out
+        if getattr(cfg, key) > MAX_ENVS:
+            raise ConfigError(f"{key}={getattr(cfg, key)} is more than {MAX_ENVS} (one environment each; the paper "
+                              f"uses 10); pass at most {MAX_ENVS}")
     if cfg.df_k > MAX_DF_K:  # per anchor: df_k emitted positives at once, and an (anchors, df_k) index array
         raise ConfigError(f"df_k={cfg.df_k} is more than {MAX_DF_K:,} positives and negatives per anchor (the paper "
                           "uses 16): the DF's per-anchor arrays would outgrow memory at the first evaluation; "
