@@ -1580,3 +1580,12 @@ def test_huge_resample_counts_a_nan_window_an_empty_out_and_a_missing_sweep_root
     assert rp.main_report([runs, "--out", "rep", "--sweep", "state_noise_std", "--root", "nosuchroot"]) == 2
     assert "--root nosuchroot is not a folder" in capsys.readouterr().err
     assert not (tmp_path / "rep").exists() and not (tmp_path / "report.md").exists()
+
+
+def test_a_sweep_override_the_trainer_does_not_know_is_refused(tmp_path, capsys):
+    """--sweep ... bogus=1 reported every run as missing, exit 0."""
+    make_run(tmp_path / "runs" / "s1", steps=1000, evals=[(1000, 1, 0.5)])
+    (tmp_path / "root").mkdir()
+    assert rp.main_report([str(tmp_path / "runs"), "--out", str(tmp_path / "rep"), "--sweep", "state_noise_std",
+                           "bogus=1", "--root", str(tmp_path / "root")]) == 2
+    assert "its runs have an invalid config (unknown config key 'bogus'" in capsys.readouterr().err

@@ -420,3 +420,12 @@ def test_a_binary_sweep_file_is_named(tmp_path):
     f.write_bytes(b"\x00\xff\xfe garbage")
     with pytest.raises(SweepError, match=r"b.yaml is not a text \(UTF-8\) YAML file"):
         load_sweep(str(f))
+
+
+def test_a_sweep_file_that_defines_no_runs_is_refused(tmp_path):
+    """An empty file launched one run of every trainer default (cheetah/run, 2.5M steps)."""
+    f = tmp_path / "e.yaml"
+    for text in ("", "seeds: [1, 2]\n", "description: todo\ngrid: {}\n"):
+        f.write_text(text)
+        with pytest.raises(SweepError, match="the sweep defines no runs"):
+            load_sweep(str(f))

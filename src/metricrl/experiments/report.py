@@ -2342,7 +2342,15 @@ def main_report(argv: list[str]) -> int:
         if args.sweep:
             from metricrl.experiments.sweeps import resolve_runs
 
-            expected = [str(r.run_dir) for r in resolve_runs(args.sweep, args.root)[1]]
+            sweep_runs = resolve_runs(args.sweep, args.root)[1]
+            if sweep_runs:  # a mistyped override (bogus=1) listed every run as missing
+                from metricrl.training import ConfigError, build_config, parse_overrides
+
+                try:
+                    build_config(parse_overrides([a for a in sweep_runs[0].args() if not a.startswith("seed=")]))
+                except ConfigError as e:
+                    raise ValueError(f"--sweep {' '.join(args.sweep)}: its runs have an invalid config ({e})") from None
+            expected = [str(r.run_dir) for r in sweep_runs]
         if not expected and not find_run_dirs(args.dirs):  # nothing to report: say so, write no empty report
             print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}; "
                   "pass the folder your runs were written to (train's out=, sweep's root=)", file=sys.stderr)

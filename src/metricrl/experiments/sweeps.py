@@ -390,6 +390,9 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
             ref = str(path.parent / p) if str(part).endswith((".yaml", ".yml")) and not p.is_absolute() else part
             parts.append(load_sweep(ref, _stack + (path.resolve(),)))
         return Sweep(name=name, description=str(data.get("description", "")), sweeps=parts, path=path)
+    if not any(data.get(k) for k in ("base", "grid", "zip", "include")):  # one run of every default: 2.5M steps
+        raise SweepError(f"{path}: the sweep defines no runs: give it base:, grid:, zip: or include: (e.g. "
+                         "grid: {task: [cartpole/balance], agent: [sac, simsr]})")
     for key in ("base", "grid"):
         if not isinstance(data.get(key, {}) or {}, dict):
             raise SweepError(f"{path}: {key!r} must be a mapping of key -> value(s)")
