@@ -1589,3 +1589,11 @@ def test_a_sweep_override_the_trainer_does_not_know_is_refused(tmp_path, capsys)
     assert rp.main_report([str(tmp_path / "runs"), "--out", str(tmp_path / "rep"), "--sweep", "state_noise_std",
                            "bogus=1", "--root", str(tmp_path / "root")]) == 2
     assert "its runs have an invalid config (unknown config key 'bogus'" in capsys.readouterr().err
+
+
+def test_a_report_into_a_run_folder_is_refused(tmp_path):
+    make_run(tmp_path / "runs" / "s1", steps=1000, evals=[(1000, 1, 0.5)])
+    before = sorted(p.name for p in (tmp_path / "runs" / "s1").iterdir())
+    with pytest.raises(ValueError, match="is a run folder .* e.g. --out .*s1/report"):
+        rp.build_report([tmp_path / "runs"], tmp_path / "runs" / "s1", metrics=["return_id"], figures=False)
+    assert sorted(p.name for p in (tmp_path / "runs" / "s1").iterdir()) == before

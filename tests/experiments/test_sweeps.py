@@ -429,3 +429,10 @@ def test_a_sweep_file_that_defines_no_runs_is_refused(tmp_path):
         f.write_text(text)
         with pytest.raises(SweepError, match="the sweep defines no runs"):
             load_sweep(str(f))
+
+
+def test_a_meta_sweep_with_an_empty_part_name_is_refused(tmp_path):
+    f = tmp_path / "m.yaml"
+    f.write_text("sweeps: ''\n")          # said 'sweep file . does not exist'
+    with pytest.raises(SweepError, match="'sweeps' must be a non-empty list"):
+        load_sweep(str(f))

@@ -1665,6 +1665,9 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
         raise ValueError(f"window {tuple(window)}: LO and HI must be finite numbers of steps")
     # checked before any file is written: a bad CSV would otherwise leave a report without report.md
     ut = update_time_table(update_times) if update_times else pd.DataFrame()
+    if (out / "config.yaml").is_file():  # its report.md, CSVs and figures/ would mix with the run's own files
+        raise ValueError(f"--out {out} is a run folder (it holds config.yaml); pass another folder, e.g. "
+                         f"--out {out / 'report'}")
     (out / "figures").mkdir(parents=True, exist_ok=True)
     records: list[RunRecord] = []
     curves_src: list[tuple[RunRecord, pd.DataFrame]] = []
@@ -2333,10 +2336,7 @@ def main_report(argv: list[str]) -> int:
         print("metricrl report: --out is empty; pass the folder to write the report into, e.g. --out report/",
               file=sys.stderr)
         return 2
-    if args.sweep and not Path(args.root).expanduser().is_dir():  # every run 'missing': a typo in --root
-        print(f"metricrl report: --root {args.root} is not a folder; pass the root= the sweep was launched with",
-              file=sys.stderr)
-        return 2
+
     expected: list[str] = []
     try:
         if args.sweep:
@@ -2350,6 +2350,8 @@ def main_report(argv: list[str]) -> int:
                     build_config(parse_overrides([a for a in sweep_runs[0].args() if not a.startswith("seed=")]))
                 except ConfigError as e:
                     raise ValueError(f"--sweep {' '.join(args.sweep)}: its runs have an invalid config ({e})") from None
+            if not Path(args.root).expanduser().is_dir():  # every run 'missing': a typo in --root
+                raise ValueError(f"--root {args.root} is not a folder; pass the root= the sweep was launched with")
             expected = [str(r.run_dir) for r in sweep_runs]
         if not expected and not find_run_dirs(args.dirs):  # nothing to report: say so, write no empty report
             print(f"metricrl report: no run directories (folders with config.yaml) under {' '.join(args.dirs)}; "

@@ -378,7 +378,7 @@ def load_sweep(name_or_path: str | Path, _stack: tuple = ()) -> Sweep:
         refs = data["sweeps"]
         if isinstance(refs, str):
             refs = [refs]
-        if not (isinstance(refs, list) and refs and all(isinstance(r, str) for r in refs)):
+        if not (isinstance(refs, list) and refs and all(isinstance(r, str) and r.strip() for r in refs)):
             raise SweepError(f"{path}: 'sweeps' must be a non-empty list of sweep names or .yaml files, got {refs!r}")
         other = sorted(set(data) - {"name", "description", "sweeps"})
         if other:
