@@ -389,6 +389,7 @@ def test_sweep_files_and_settings_that_failed_every_run_or_silently_changed_it_a
         (ok, [f"root={tmp_path / 'afile'}"], "is a file, not a folder"),
         (ok, [f"root={tmp_path / 'afile' / 'below'}"], "is a file, not a folder"),
         (ok, ["train_cmd="], "train_cmd is empty"),
+        (ok, ["root="], "root= is empty"),                                   # ran in the working folder
         (ok, ["train_cmd=no_such_program_here --x"], "train_cmd: 'no_such_program_here' is not a program"),
     ]
     (tmp_path / "afile").write_text("x")

@@ -701,6 +701,8 @@ def main_sweep(argv: list[str]) -> int:
         timeout = _float(settings["timeout"]) if "timeout" in settings else None
         if timeout is not None and not timeout > 0:
             raise SweepError(f"timeout={settings['timeout']!r}: expected a number of seconds > 0")
+        if not str(settings.get("root", "runs")).strip():  # root= (empty) put every run in the working folder
+            raise SweepError("root= is empty: pass the folder for the sweep's runs (default: runs)")
         root = Path(settings.get("root", "runs")).expanduser()
         train_cmd = shlex.split(settings["train_cmd"]) if "train_cmd" in settings else None
         launcher = settings.get("launcher", "local")
