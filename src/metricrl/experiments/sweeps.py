@@ -723,6 +723,7 @@ def main_sweep(argv: list[str]) -> int:
             it = "it" if len(fixed) == 1 else "them"
             raise SweepError(f"{', '.join(fixed)} in the sweep's runs: the sweep sets {it} for every run "
                              f"({_SWEEP_OWNED_WHY}); remove {it} from the sweep file or the command line")
+        # whether the runs train on this machine (a local pool, a local Ray cluster, submitit's local / debug)
         here_runs = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
                      or (launcher == "slurm" and sub.get("cluster") in ("local", "debug")))
         cmd = train_cmd if train_cmd is not None else launch_mod.default_train_cmd()
@@ -737,9 +738,7 @@ def main_sweep(argv: list[str]) -> int:
         if train_cmd is None and launch_mod.default_train_cmd() == list(launch_mod.DEFAULT_TRAIN_CMD):
             # the default `metricrl train` (no METRICRL_TRAIN_CMD): its config rules are known here
             # device=cuda from a login node without a GPU is fine when the runs train on the cluster's nodes
-            here = (launcher == "local" or (launcher == "ray" and not sub.get("address"))
-                    or (launcher == "slurm" and sub.get("cluster") in ("local", "debug")))
-            validate_runs(runs, here=here)
+            validate_runs(runs, here=here_runs)
     except (SweepError, ValueError) as e:
         print(f"metricrl sweep: {e}", file=sys.stderr)
         return 2
