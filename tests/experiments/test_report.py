@@ -11,6 +11,7 @@ import pytest
 import yaml
 from scipy import stats
 
+from metricrl.experiments import paper_numbers
 from metricrl.experiments import report as rp
 from metricrl.experiments.launch import launch_sweep
 from metricrl.experiments.sweeps import load_sweep
@@ -82,7 +83,7 @@ def test_seed_mean_ci_and_aggregate(tmp_path):
     vals = _synthetic(tmp_path)
     records = [rp.load_run(d)[0] for d in rp.find_run_dirs([tmp_path / "runs"])]
     assert len(records) == 12
-    rp._label_methods(records)
+    rp.runs._label_methods(records)
     pt = rp.per_task_table(records, ["return_id"]).set_index(["task", "method"])
     for (task, agent), vs in vals.items():
         x = np.array(vs, float)
@@ -218,7 +219,7 @@ def test_poi_bootstrap_ci_matches_rliable_and_is_deterministic(monkeypatch):
     # several chunks of resamples give the same draws and bounds as one
     x, y = _poi_examples()[1]
     one = rp.rliable_poi(x, y, reps=500, seed=1)
-    monkeypatch.setattr(rp, "_POI_CHUNK", 7 * (6 + 3) * 4)   # 7 resamples per chunk, a short last one
+    monkeypatch.setattr(rp.stats, "_POI_CHUNK", 7 * (6 + 3) * 4)   # 7 resamples per chunk, a short last one
     assert rp.rliable_poi(x, y, reps=500, seed=1) == one
     monkeypatch.undo()
     # against rliable's bootstrap with other draws (another global seed): within Monte-Carlo noise. Tolerance per
@@ -272,7 +273,7 @@ def test_aggregate_bootstrap_matches_rliable_and_is_deterministic(monkeypatch):
     # chunks of resamples give the same draws as one; the global np.random is neither used nor touched
     mat = mats[1]
     one = rp.rliable_aggregate(mat, reps=500, seed=1)
-    monkeypatch.setattr(rp, "_POI_CHUNK", 7 * mat.size)                 # 7 resamples per chunk, a short last one
+    monkeypatch.setattr(rp.stats, "_POI_CHUNK", 7 * mat.size)                 # 7 resamples per chunk, a short last one
     state = np.random.get_state()[1].copy()
     assert rp.rliable_aggregate(mat, reps=500, seed=1) == one
     assert (np.random.get_state()[1] == state).all()
@@ -304,7 +305,7 @@ def test_poi_edge_cases_and_memory(monkeypatch):
     finally:
         tracemalloc.stop()
     assert peak < 100 * 2 ** 20 and lo < p < hi
-    monkeypatch.setitem(rp._RLIABLE, "mods", None)                  # as before: no rliable, no PoI
+    monkeypatch.setitem(rp.stats._RLIABLE, "mods", None)                  # as before: no rliable, no PoI
     assert all(math.isnan(v) for v in rp.rliable_poi(x, y, reps=10))
 
 
@@ -327,8 +328,8 @@ def test_t_bands_equal_per_point_t_interval():
 
 def test_without_rliable(tmp_path, monkeypatch):
     _synthetic(tmp_path)
-    monkeypatch.setitem(rp._RLIABLE, "mods", None)
-    monkeypatch.setitem(rp._RLIABLE, "error", "ImportError: test")
+    monkeypatch.setitem(rp.stats._RLIABLE, "mods", None)
+    monkeypatch.setitem(rp.stats._RLIABLE, "error", "ImportError: test")
     out = tmp_path / "rep"
     assert rp.main_report([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--metric", "return_id"]) == 0
     md = (out / "report.md").read_text()
@@ -459,7 +460,7 @@ def test_method_label_from_varying_agent_fields(tmp_path):
         if r.agent == "dbc":
             r.agent_fields["lambda_M"] = 0.5 if "0.5" in r.path else 0.3
             r.agent_fields["description"] = f"DBC, edited for seed {r.seed}"   # prose: must not split a method
-    ignored = rp._label_methods(recs)
+    ignored = rp.runs._label_methods(recs)
     assert {r.method for r in recs} == {"dbc[lambda_M=0.5]", "dbc[lambda_M=0.3]", "sac"}
     assert ignored["dbc"] == {"description": "a label, not behaviour"}
 
@@ -468,7 +469,7 @@ def test_ctrl_c_during_a_report_exits_130_with_a_message(tmp_path, monkeypatch, 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(rp, "build_report", interrupted)
+    monkeypatch.setattr(rp.cli, "build_report", interrupted)
     make_run(tmp_path / "r", evals=[(2_000_000, 1, 0)])
     assert rp.main_report([str(tmp_path), "--out", str(tmp_path / "o")]) == 130
     assert "interrupted" in capsys.readouterr().err
@@ -555,7 +556,7 @@ def test_a_repeated_eval_step_is_scored_once_and_flagged(tmp_path):
 def test_curves_of_seeds_with_different_eval_steps_are_aligned():
     a = pd.DataFrame({"step": [100, 200, 300, 400], "return_id": [10.0, 20.0, 30.0, 40.0]})
     b = pd.DataFrame({"step": [150, 300, 450], "return_id": [15.0, 30.0, 45.0]})
-    steps, vals = rp._align_curves([a, b], "return_id")
+    steps, vals = rp.figures._align_curves([a, b], "return_id")
     assert list(steps) == [100, 150, 200, 300, 400, 450]
     # both seeds lie on y = x / 10: the mean must too (it alternated between one seed and the other)
     mean = np.nanmean(vals, axis=0)
@@ -602,29 +603,29 @@ def test_bar_figures_say_how_many_runs_a_bar_stands_for(tmp_path, monkeypatch):
                 tmp_path / "b.png")   # mid-sweep: each bar's own count
     assert titles[-1].endswith("; [n]: runs per bar"), titles
     ticks = []
-    real_ticks = rp._plt().Axes.set_xticks
-    monkeypatch.setattr(rp._plt().Axes, "set_xticks", lambda self, x, labels=None, **k: ticks.append(list(labels))
+    real_ticks = rp.figures._plt().Axes.set_xticks
+    monkeypatch.setattr(rp.figures._plt().Axes, "set_xticks", lambda self, x, labels=None, **k: ticks.append(list(labels))
                         or real_ticks(self, x, labels, **k))
     rp.fig_bars(agg(lambda m: 12 if m == "sac" else 7), "return_id", "state", ["state/a"], tmp_path / "c.png")
     assert ticks == [["sac [12]", "simsr [7]"]]
     _png_ok(tmp_path / "b.png")
     iv = agg(lambda m: 12 if m == "sac" else 7).assign(iqm=1.0, iqm_lo=0.5, iqm_hi=1.5)
-    real_y = rp._plt().Axes.set_yticks
+    real_y = rp.figures._plt().Axes.set_yticks
     yt = []
-    monkeypatch.setattr(rp._plt().Axes, "set_yticks", lambda self, y, labels=None, **k: yt.append(list(labels))
+    monkeypatch.setattr(rp.figures._plt().Axes, "set_yticks", lambda self, y, labels=None, **k: yt.append(list(labels))
                         or real_y(self, y, labels, **k))
     rp.fig_intervals(iv, "return_id", "state", ["state/a"], tmp_path / "d.png")
     assert titles[-1].endswith("point estimate; [n]: runs per interval)") and yt[0] == ["sac [12]", "simsr [7]"]
     rp.fig_intervals(iv.assign(n_runs=12), "return_id", "state", ["state/a"], tmp_path / "e.png")
     assert titles[-1].endswith("; 12 runs over 4 tasks per interval)") and yt[-1] == ["sac", "simsr"]
-    assert rp._run_counts(iv.assign(n_runs=1, n_tasks=1), "bar") == (False, "; 1 run over 1 task per bar")
+    assert rp.figures._run_counts(iv.assign(n_runs=1, n_tasks=1), "bar") == (False, "; 1 run over 1 task per bar")
 
 
 def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypatch):
     agg = pd.DataFrame([dict(setting=s, method=m, metric="return_ood", mean=100.0, ci_lo=90.0, ci_hi=110.0)
                         for s in ("pixels/video", "pixels/images") for m in ("sac", "simsr")])
     panels = []
-    plt = rp._plt()
+    plt = rp.figures._plt()
     real = plt.subplots
 
     def spy(*a, **k):
@@ -640,17 +641,17 @@ def test_bars_have_a_panel_only_for_settings_with_the_metric(tmp_path, monkeypat
 
 
 def test_a_method_has_the_same_colour_in_every_figure():
-    a = rp._colors(["sac", "sac-ln", "dbc", "simsr"])
-    b = rp._colors(["simsr", "sac", "dbc[lambda_M=0.3]", "dbc[lambda_M=0.5]"])
+    a = rp.figures._colors(["sac", "sac-ln", "dbc", "simsr"])
+    b = rp.figures._colors(["simsr", "sac", "dbc[lambda_M=0.3]", "dbc[lambda_M=0.5]"])
     assert a["sac"] == b["sac"] and a["simsr"] == b["simsr"]
     assert len({a["sac"], a["sac-ln"], a["dbc"], a["simsr"], b["dbc[lambda_M=0.3]"], b["dbc[lambda_M=0.5]"]}) == 6
     # a user's method keeps its colour whatever else is drawn beside it (before: the next free one, by position)
-    assert rp._colors(["sac", "my-method"])["my-method"] == rp._colors(["my-method"])["my-method"] == \
-        rp._colors(["simsr", "dbc", "my-method"])["my-method"]
+    assert rp.figures._colors(["sac", "my-method"])["my-method"] == rp.figures._colors(["my-method"])["my-method"] == \
+        rp.figures._colors(["simsr", "dbc", "my-method"])["my-method"]
     # the isolated rows of Fig. 5.3compared: each phi_tilde objective in its metric's colour in every row
-    rows = [rp._colors(["sac-ln", "isolated-dbc", "isolated-mico", "isolated-simsr", "isolated-zp"]),
-            rp._colors(["sac-ln", "isolated-dbc-ln", "isolated-mico-ln", "isolated-simsr-ln", "isolated-zp-ln"]),
-            rp._colors(["sac-ln", "isolated-mico-zp-ln", "isolated-simsr-zp-ln"])]
+    rows = [rp.figures._colors(["sac-ln", "isolated-dbc", "isolated-mico", "isolated-simsr", "isolated-zp"]),
+            rp.figures._colors(["sac-ln", "isolated-dbc-ln", "isolated-mico-ln", "isolated-simsr-ln", "isolated-zp-ln"]),
+            rp.figures._colors(["sac-ln", "isolated-mico-zp-ln", "isolated-simsr-zp-ln"])]
     assert rows[0]["isolated-mico"] == rows[1]["isolated-mico-ln"] == rows[2]["isolated-mico-zp-ln"] == a_mico()
     assert rows[2]["isolated-simsr-zp-ln"] == a["simsr"] != rows[2]["isolated-mico-zp-ln"]
     assert len(set(rows[0].values())) == 5
@@ -677,17 +678,17 @@ def test_the_seven_methods_stay_apart_for_colour_blind_readers():
         f = np.where(t > (6 / 29) ** 3, np.cbrt(t), t / (3 * (6 / 29) ** 2) + 4 / 29)
         return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
 
-    colors = rp._colors([*rp.paper.METHODS, *(m + "-ln" for m in rp.paper.METHODS)])
+    colors = rp.figures._colors([*paper_numbers.METHODS, *(m + "-ln" for m in paper_numbers.METHODS)])
     for kind, m in sim.items():
-        for a, b in itertools.combinations(rp.paper.METHODS, 2):
+        for a, b in itertools.combinations(paper_numbers.METHODS, 2):
             d = np.linalg.norm(lab(colors[a], m) - lab(colors[b], m))
             assert d > 15, (kind, a, b, round(float(d), 1))
-    for base in rp.paper.METHODS:   # the -ln variant: the same hue, lighter
+    for base in paper_numbers.METHODS:   # the -ln variant: the same hue, lighter
         assert sum(colors[base + "-ln"][:3]) > sum(colors[base][:3])
 
 
 def a_mico():
-    return rp._colors(["mico"])["mico"]
+    return rp.figures._colors(["mico"])["mico"]
 
 
 def test_runs_table_does_not_compare_records(tmp_path, monkeypatch):
@@ -844,7 +845,7 @@ def test_levels_use_the_compared_methods_and_ln_pairs_skip_isolated():
 def test_fig51_rows_split_the_sigma_and_m_sweeps():
     params = {f"s{sd}-{m}": {"obs": "state", "distraction": "gaussian", "noise_std": sd, "noise_dim": m}
               for sd, m in ((0.2, 32), (1.0, 32), (8.0, 32), (1.0, 2), (1.0, 128), (4.0, 64))}
-    rows = rp._setting_rows(list(params), params)
+    rows = rp.groups._setting_rows(list(params), params)
     assert rows == [["s0.2-32", "s1.0-32", "s8.0-32"], ["s1.0-2", "s1.0-32", "s1.0-128"], ["s4.0-64"]]
 
 
@@ -1129,7 +1130,7 @@ def test_relative_run_folders_with_absolute_missing_runs_keep_their_common_root(
     attention = md.split("## Runs needing attention", 1)[1].split("All runs with status", 1)[0]
     rows = [line.split("|")[1].strip() for line in attention.splitlines() if line.startswith("| sac-")]
     assert rows == ["sac-1", "sac-2", "sac-3"] and str(tmp_path) not in attention
-    assert rp._common_root(["/abs/x/run1", "/abs/y/run2"]) == "/abs"  # outside the working directory: absolute
+    assert rp.document._common_root(["/abs/x/run1", "/abs/y/run2"]) == "/abs"  # outside the working directory: absolute
 
 
 def test_a_baseline_that_names_no_method_is_an_error_listing_the_methods(tmp_path, capsys):
@@ -1251,7 +1252,7 @@ def test_long_setting_labels_do_not_collide_in_panel_titles(tmp_path, monkeypatc
                         for s in settings for i, m in enumerate(("sac", "simsr"))])
     poi = pd.DataFrame([dict(setting=s, metric="return_id", group="", method="simsr", baseline="sac", poi=0.6,
                              poi_lo=0.4, poi_hi=0.8) for s in settings])
-    plt = rp._plt()
+    plt = rp.figures._plt()
     figs, close = [], plt.close
     monkeypatch.setattr(plt, "close", figs.append)  # keep the figures to measure them
     rp.fig_bars(agg, "return_id", "state-gaussian", settings, tmp_path / "bars.png")
@@ -1274,13 +1275,13 @@ def test_long_setting_labels_do_not_collide_in_panel_titles(tmp_path, monkeypatc
 
 
 def test_a_narrow_panel_title_shrinks_its_font_rather_than_cut_a_word():
-    plt = rp._plt()
+    plt = rp.figures._plt()
     fig = plt.figure(figsize=(8, 2))
     narrow = fig.add_axes([0.1, 0.1, 0.08, 0.7])  # 0.64 in: 9 characters at 8 pt
     wide = fig.add_axes([0.3, 0.1, 0.6, 0.7])
     text = "gaussian std=1 dim=32 init_updates=100 num_envs=2"
-    rp._set_title(narrow, text)
-    rp._set_title(wide, text)
+    rp.figures._set_title(narrow, text)
+    rp.figures._set_title(wide, text)
     for ax in (narrow, wide):  # every line holds whole words of the label, in order
         assert ax.get_title().replace("\n", " ").split() == text.split()
     assert narrow.title.get_fontsize() < 8 and wide.title.get_fontsize() == 8
@@ -1324,9 +1325,10 @@ def test_a_groups_reference_method_is_compared_on_the_groups_own_tasks_only(tmp_
                 make_run(tmp_path / "runs" / f"piso_{seed}", agent="isolated-simsr", evals=[(2_000_000, 500.0, 0.3, 480)],
                          **kw)
     bars, curves = [], []
-    monkeypatch.setattr(rp, "fig_bars", lambda agg, metric, title, settings, path, **kw: bars.append((path.name, agg)))
+    for mod in (rp.build, rp.figures):   # build draws the bars, figures.fig_gap too
+        monkeypatch.setattr(mod, "fig_bars", lambda agg, metric, title, settings, path, **kw: bars.append((path.name, agg)))
     real_curves = rp.fig_curves
-    monkeypatch.setattr(rp, "fig_curves", lambda sub, s, m, path, group="": curves.append((path.name, set(sub)))
+    monkeypatch.setattr(rp.build, "fig_curves", lambda sub, s, m, path, group="": curves.append((path.name, set(sub)))
                         or real_curves(sub, s, m, path, group))
     rp.build_report([tmp_path / "runs"], tmp_path / "rep", reps=200, poi_reps=50)
 

@@ -1,5 +1,5 @@
 """Experiments at scale: named sweeps (sweeps.py + sweeps/*.yaml), launchers (launch.py: local, submitit,
-ray) and reports (report.py). See docs/experiments.md."""
+ray) and reports (the report package). See docs/experiments.md."""
 
 from __future__ import annotations
 
