@@ -303,12 +303,16 @@ def test_media_folders_without_usable_media_of_a_runs_kind_are_refused_before_la
     f.write_text("base: {obs: pixels, task: cheetah/run, agent: sac}\ngrid:\n  distraction: [images, video]\n"
                  "seeds: [1, 2]\n")
     args = [str(f), f"root={tmp_path / 'runs'}", "dry_run=true"]  # the default train command: its pre-check
-    assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={imgs}"]) == 2
+    with pytest.warns(RuntimeWarning, match="holds a single image"):   # the images runs' OOD DF would be 1
+        assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={imgs}"]) == 2
     err = capsys.readouterr().err
     assert "2 of 4 runs have an invalid config" in err and "distraction=video" in err and str(imgs) in err
     assert "holds no video clip" in err
-    with pytest.warns(RuntimeWarning, match="could not be decoded"):
+    with pytest.warns(RuntimeWarning, match="could not be decoded") as caught:
         assert main_sweep(args + [f"media_dir={train}", f"media_eval_dir={bad}"]) == 2
+    # the images runs (a frame of a clip) and the video runs each name the clip, in the same words
+    assert [str(w.message).startswith(f"Skipping background clip {str(bad / 'x.mp4')!r}: it could not be decoded")
+            for w in caught] == [True, True]
     assert "None of the 1 background clips could be decoded" in capsys.readouterr().err
     assert main_sweep(args + [f"media_dir={empty}", f"media_eval_dir={imgs}"]) == 2
     assert "4 of 4 runs have an invalid config" in capsys.readouterr().err

@@ -549,8 +549,8 @@ def choose_image(folder, split: str, gray: bool, rng: np.random.Generator, size:
         try:
             clip = decode_clip(str(clips[j]), size, gray, _IMAGE_FROM_CLIP_FRAMES)
         except Exception as e:
-            warnings.warn(f"Skipping background clip {str(clips[j])!r}: {type(e).__name__}: {e}",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(f"Skipping background clip {str(clips[j])!r}: it could not be decoded "
+                          f"({type(e).__name__}: {e})", RuntimeWarning, stacklevel=2)
             continue
         return clip[int(rng.integers(len(clip)))]
     raise MediaError(f"Nothing in {_where(folder, split)} could be decoded (see the warnings). "
