@@ -392,6 +392,7 @@ include:
     md = (out / "report.md").read_text()
     assert "unfinished" in md and "Runs needing attention" in md and "last 5% of budget" in md
     assert md.startswith("# metricrl report\n\n## Overview") and "Probability of improvement" in md
+    assert "\n\n\n" not in md   # one blank line between blocks (there were runs of four after empty sections)
     for p in pngs:  # every figure is linked from report.md
         assert f"(figures/{p.name})" in md, p.name
     assert (out / "poi.csv").is_file() and kinds >= {"intervals", "poi"}

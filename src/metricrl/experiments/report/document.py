@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 from typing import Sequence
 
@@ -310,4 +311,4 @@ def _markdown(records, runs_df, per_task, agg, agg_gap, levels, ln, ut, figs, ou
             for p in figs:
                 if p.stem in stems:
                     md.append(f"![{p.stem}]({p.relative_to(out).as_posix()})\n")
-    return "\n".join(md)
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(md))   # one blank line between blocks (sections may end empty)

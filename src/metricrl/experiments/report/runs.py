@@ -244,6 +244,7 @@ def read_eval(path: Path) -> pd.DataFrame:
 
 def load_run(path: str | Path, window: tuple[float, float] | None = None,
              metrics: Sequence[str] = METRICS) -> tuple[RunRecord, pd.DataFrame]:
+    """One run folder -> (its record: setting, method, ``scores`` over the reporting window, flags; its eval.csv)."""
     path = Path(path)
     cfg = yamlio.load((path / "config.yaml").read_text()) or {}
     agent = cfg.get("agent", "?")
