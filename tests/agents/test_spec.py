@@ -1,6 +1,6 @@
 import pytest
 
-from metricrl.agents import BENCHMARKED, MethodSpec, get_preset, list_presets, make_agent
+from metricrl.agents import BENCHMARKED, Batch, MethodSpec, get_preset, list_presets, make_agent
 
 
 def test_replace_validates_field_names():
@@ -174,6 +174,27 @@ def test_obs_shape_as_an_int_and_cuda_without_a_gpu_are_named():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="device='cuda'.*no CUDA"):
             make_agent("sac", (10,), 2, 2, device="cuda")
+    # the trainer's device=auto works here too; a typo is named (both were torch's RuntimeError listing 20 types)
+    assert make_agent("sac", (10,), 2, 2, device="auto").device.type == ("cuda" if torch.cuda.is_available()
+                                                                          else "cpu")
+    for bad in ("gpu", "cuda-0"):
+        with pytest.raises(ValueError, match=f"device='{bad}' is not a torch device: use 'cpu', 'cuda'"):
+            make_agent("sac", (10,), 2, 2, device=bad)
+    with pytest.raises(ValueError, match="device='meta': metricrl runs on 'cpu' or 'cuda'"):
+        make_agent("sac", (10,), 2, 2, device="meta")
+
+
+def test_a_metric_update_on_a_batch_of_one_is_refused():
+    import numpy as np
+
+    def batch(b):
+        return Batch(np.random.rand(b, 10).astype(np.float32), np.zeros((b, 2), np.float32),
+                     np.zeros(b, np.float32), np.random.rand(b, 10).astype(np.float32))
+    for name in ("simsr", "mico", "rap", "isolated-dbc"):   # rap and mico gave a non-zero loss of x against itself
+        with pytest.raises(ValueError, match=f"update: {name}'s metric loss compares pairs.*a batch of 1 has none"):
+            make_agent(name, (10,), 2, 2).update(batch(1))
+        assert set(make_agent(name, (10,), 2, 2).update(batch(2))) >= {"metric/loss"}
+    assert "critic/loss" in make_agent("sac", (10,), 2, 2).update(batch(1))       # no pairs needed
 
 
 def test_preset_typos_are_answered_and_register_preset_wants_a_spec():

@@ -296,6 +296,9 @@ def test_overlapping_media_folders_are_named_both_without_one_settings_prefix(tm
     (["eval_episodes=1e12"], "eval_episodes=1000000000000 is more than 1024"),  # built envs until memory ran out
     (["num_envs=5000"], "num_envs=5000 is more than 1024"),
     (["action_repeat=1500"], "action_repeat=1500 is longer than an episode"),  # one overlong action per episode
+    # every metric pair was (x, x): a zero target, so the metric loss trained nothing, silently
+    (["agent=simsr", "batch_size=1"], "batch_size=1: agent=simsr's metric loss compares pairs"),
+    (["agent=isolated-dbc", "batch_size=1"], "batch_size=1: agent=isolated-dbc's metric loss"),
 ])
 def test_impossible_values_found_by_the_boundary_audit_are_refused(args, match):
     with pytest.raises(ConfigError, match=match):
@@ -348,3 +351,8 @@ def test_a_cuda_index_the_machine_does_not_have_is_named(monkeypatch):
     with pytest.raises(ConfigError, match=r"device=cuda:2 but this machine has 2 CUDA devices \(cuda:0 to cuda:1\)"):
         cfg("device=cuda:2")
     assert cfg("device=cuda:1").device == "cuda:1"
+
+
+def test_a_batch_of_one_is_fine_without_a_metric_loss():
+    cfg = build_config(parse_overrides(["agent=deepmdp", "batch_size=1", "init_steps=1"]))   # ZP + RP: no pairs
+    assert cfg.batch_size == 1

@@ -132,7 +132,15 @@ class Agent:
         if not float(action_repeat) > 0:  # rewards lie in [0, action_repeat]: the metric bound C depends on it
             raise ValueError(f"action_repeat must be > 0, got {action_repeat!r}")
         self.action_repeat = float(action_repeat)
-        self.device = torch.device(device)
+        if isinstance(device, str) and device == "auto":   # as the trainer's device=auto
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"device={device!r} is not a torch device: use 'cpu', 'cuda', 'cuda:<index>' or "
+                             "'auto' (CUDA when there is one)") from e
+        if self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device={device!r}: metricrl runs on 'cpu' or 'cuda' ('auto': CUDA when there is one)")
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device={str(device)!r}, but this torch build sees no CUDA GPU "
                              f"(torch.cuda.is_available() is False): use device='cpu'")
@@ -478,6 +486,9 @@ class Agent:
                              f"{b} observations and this agent's action_dim {self.action_dim}: action must be "
                              f"(B, {self.action_dim}), reward (B,) or (B, 1)")
         reward = reward.reshape(-1)
+        if b < 2 and s.has_metric:   # the only pair of a batch of one is (x, x): target 0, nothing to learn
+            raise ValueError(f"update: {s.name}'s metric loss compares pairs of the batch's samples; a batch of "
+                             f"{b} has none (pass B >= 2)")
         step = self.grad_steps
         terms: dict[str, torch.Tensor] = {}
         ordinary_latent = s.has_latent_losses and not s.isolated
@@ -598,7 +609,8 @@ class Agent:
 
 def make_agent(spec_or_name: MethodSpec | str, obs_shape, action_dim: int, action_repeat: float,
                device: str | torch.device = "cpu", precision: str = "fp32") -> Agent:
-    """Build the agent of a MethodSpec (or a preset name). Pixel iff len(obs_shape) == 3.
+    """Build the agent of a MethodSpec (or a preset name). Pixel iff len(obs_shape) == 3. ``device``: "cpu",
+    "cuda[:i]", a torch.device, or "auto" (CUDA when there is one).
 
     ``precision="bf16"`` (pixel only): the encoder's convolutions and fc compute in bfloat16 on float32
     parameters (about 2x faster on CPUs with AMX and on recent GPUs; docs/agents.md "Precision")."""

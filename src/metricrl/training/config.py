@@ -434,7 +434,11 @@ def validate(cfg: TrainConfig) -> None:
             raise ConfigError(f"{key}={path!r} {what}; pass a folder of clips or images "
                               f"(mp4/avi/webm/jpg/png), or leave it unset for the offline default")
     _check_media_content(cfg)
-    resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
+    spec = resolve_agent_spec(cfg)  # validates the preset name and the agent.* fields
+    if spec.has_metric and cfg.batch_size < 2:
+        raise ConfigError(f"batch_size={cfg.batch_size}: agent={spec.name}'s metric loss compares pairs of the batch's "
+                          "samples, and a batch of one pairs its sample with itself (a zero target: nothing to "
+                          "learn); use batch_size >= 2 (the paper: 128)")
 
 
 def resolved_log_every(cfg: TrainConfig):
