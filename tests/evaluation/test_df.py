@@ -427,3 +427,21 @@ def test_a_rollout_of_one_observation_is_refused_not_scored_minus_one():
     assert ro.obs.shape[0] == 1
     with pytest.raises(ValueError, match="at least 2 rollout observations"):
         rollout_df(lambda x: x, ro, FakeStateVec(num_envs=1, T=1), np.random.default_rng(0), df_k=4)
+
+
+def test_rng_may_be_an_int_seed_and_a_bad_one_is_refused_before_the_episodes():
+    # an int was an AttributeError ('int' object has no attribute 'integers') after the whole rollout
+    seeded = evaluate(zero_policy, noise_only, FakeStateVec(num_envs=3, T=6), 5)
+    same = evaluate(zero_policy, noise_only, FakeStateVec(num_envs=3, T=6), np.random.default_rng(5))
+    assert seeded.df == same.df and seeded.num_anchors == 18
+    calls = []
+
+    def policy(o):
+        calls.append(1)
+        return zero_policy(o)
+    for bad in (None, "0", -1, True, 1.5):
+        with pytest.raises(ValueError, match="rng must be a numpy.random.Generator or a non-negative int seed"):
+            evaluate(policy, noise_only, FakeStateVec(num_envs=3, T=6), bad)
+    with pytest.raises(ValueError, match="df_k must be >= 1"):
+        evaluate(policy, noise_only, FakeStateVec(num_envs=3, T=6), 0, df_k=0)
+    assert calls == []   # refused before any episode

@@ -138,6 +138,13 @@ def test_load_agent_holds_the_checkpoints_weights_and_phi_tilde_for_isolated_age
     assert row["df_id"] == pytest.approx(last["df_id"], abs=1e-6)
 
 
+def test_a_bad_eval_seed_from_python_is_named(run_dir):
+    # the CLI checked it; evaluate_run(run, eval_seed=-1) was numpy's 'expected non-negative integer'
+    for bad in (-1, 1.5, True, "1"):
+        with pytest.raises(ConfigError, match="eval_seed must be a non-negative integer"):
+            evaluate_run(run_dir, eval_seed=bad)
+
+
 def test_missing_run_or_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match="no config.yaml"):
         evaluate_run(tmp_path)

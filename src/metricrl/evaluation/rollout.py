@@ -122,11 +122,21 @@ def collect_rollout(
 NEG_CHUNK_ELEMENTS = 1 << 22
 
 
+def _generator(rng) -> np.random.Generator:
+    """``rng``: a numpy Generator, or an int seeding one (numpy's convention); checked before any rollout."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
+        return np.random.default_rng(int(rng))
+    raise ValueError(f"rng must be a numpy.random.Generator or a non-negative int seed, got {rng!r} "
+                     "(e.g. np.random.default_rng(0))")
+
+
 def rollout_df(
     encoder: Callable[[torch.Tensor], torch.Tensor],
     rollout: Rollout,
     venv: Any,
-    rng: np.random.Generator,
+    rng: np.random.Generator | int,
     df_k: int = 16,
     max_anchors: int | None = None,
     chunk_size: int | None = None,
@@ -138,6 +148,7 @@ def rollout_df(
     ``max_anchors``: score a uniform subset (without replacement) of that many anchors; negatives are
     still drawn from all rollout observations. Default None: all anchors, as the paper.
     """
+    rng = _generator(rng)
     if df_k < 1:
         raise ValueError(f"df_k must be >= 1, got {df_k}")
     if chunk_size is None:  # one encoder batch of positives per chunk: emitted pixels stay in the caches
@@ -181,7 +192,7 @@ def evaluate(
     policy: Callable[[np.ndarray], Any],
     encoder: Callable[[torch.Tensor], torch.Tensor] | None,
     venv: Any,
-    rng: np.random.Generator,
+    rng: np.random.Generator | int,
     num_episodes: int | None = None,
     df_k: int = 16,
     compute_df: bool = True,
@@ -198,6 +209,10 @@ def evaluate(
     """
     if compute_df and encoder is None:
         raise ValueError("compute_df=True needs an encoder (e.g. agent.eval_encoder)")
+    if compute_df:   # checked before the episodes, not after them; without the DF nothing is drawn
+        rng = _generator(rng)
+        if df_k < 1:
+            raise ValueError(f"df_k must be >= 1, got {df_k}")
     ro = collect_rollout(policy, venv, num_episodes, seed=seed)
     df, n_anchors = (None, 0)
     if compute_df:

@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from metricrl import yamlio
@@ -196,6 +197,8 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     from metricrl.training.trainer import default_threads, make_eval_envs, pick_device, score_agent
 
     run_dir = Path(run_dir).expanduser()
+    if isinstance(eval_seed, bool) or not isinstance(eval_seed, (int, np.integer)) or eval_seed < 0:
+        raise ConfigError(f"eval_seed must be a non-negative integer, got {eval_seed!r}")
     overrides = dict(overrides or {})
     cfg = run_config(run_dir, overrides)
     if not ckpt.has_state(run_dir / "checkpoint"):
