@@ -159,6 +159,13 @@ def test_sample_shapes_determinism_and_indices():
     counts = np.bincount(ids, minlength=30)
     assert counts.size == 30 and counts.min() > 800 and counts.max() < 1200
 
+    # an int (or None) was an AttributeError deep in the draw; a fresh seed per call would repeat the batch
+    for bad in (7, None):
+        with pytest.raises(TypeError, match="rng must be a numpy.random.Generator kept across calls"):
+            buf.sample(4, bad)
+        with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
+            buf.sample_torch(4, bad)
+
 
 def test_sample_torch_cpu():
     torch = pytest.importorskip("torch")

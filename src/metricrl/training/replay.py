@@ -365,6 +365,9 @@ class ReplayBuffer:
             raise ValueError("cannot sample from an empty replay buffer; add transitions first")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not isinstance(rng, np.random.Generator):   # an int seed would give the same batch at every call
+            raise TypeError(f"rng must be a numpy.random.Generator kept across calls (e.g. "
+                            f"rng = np.random.default_rng(0), once), got {type(rng).__name__}")
         u = rng.integers(0, n, size=batch_size)
         return self._valid_lo() + u // self.num_envs, u % self.num_envs
 
