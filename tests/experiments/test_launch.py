@@ -77,6 +77,23 @@ def test_local_says_when_its_runs_ask_for_more_threads_than_cores(tiny, monkeypa
         assert "more threads" not in capsys.readouterr().err
 
 
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(launcher="pbs"), "launcher='pbs'; choose one of local, slurm, ray"),
+    (dict(jobs=0), "jobs=0: expected 'auto' or an integer >= 1"),        # ran one at a time, silently
+    (dict(jobs="many"), "jobs='many': expected 'auto' or an integer"),    # int()'s 'invalid literal'
+    (dict(threads=0), "threads=0: expected an integer >= 1"),
+    (dict(timeout=-1), "timeout=-1: expected None or a number of seconds > 0"),
+    (dict(max_runs=-2), "max_runs=-2: expected None"),
+])
+def test_launch_sweep_from_python_names_a_bad_argument_before_reading_the_runs(tiny, kw, match):
+    sweep, root = tiny
+    runs = sweep.runs(root, TINY)
+    with pytest.raises(ValueError, match=match):
+        launch_sweep(runs, "tiny", root, train_cmd=TRAIN_CMD, progress=False, **kw)
+    assert not any(root.rglob("config.yaml")) and not (root / "tiny" / "sweep_summary.json").exists()
+
+
 def test_local_idempotent_and_resume(tiny, capsys):
     sweep, root = tiny
     runs = sweep.runs(root, TINY)

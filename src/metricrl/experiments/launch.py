@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import json
 import math
+import numbers
 import os
 import re
 import shlex
@@ -806,12 +807,32 @@ def _touched_since(path: Path, t0: float) -> bool:
         return False
 
 
+def _whole(x: Any) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _check_launch_args(launcher: str, threads: Any, jobs: Any, timeout: Any, max_runs: Any) -> None:
+    """What `metricrl sweep` checks on its command line, for Python callers: before any run folder is read."""
+    if launcher not in LAUNCHERS:
+        raise ValueError(f"launcher={launcher!r}; choose one of {', '.join(LAUNCHERS)}")
+    if not _whole(threads) or threads < 1:
+        raise ValueError(f"threads={threads!r}: expected an integer >= 1 (torch threads per run)")
+    if jobs != "auto" and (not _whole(jobs) or jobs < 1):   # jobs=0 ran one at a time, 'many' was int()'s error
+        raise ValueError(f"jobs={jobs!r}: expected 'auto' or an integer >= 1 (runs at a time)")
+    if timeout is not None and not (isinstance(timeout, numbers.Real) and not isinstance(timeout, bool)
+                                    and timeout > 0):
+        raise ValueError(f"timeout={timeout!r}: expected None or a number of seconds > 0")
+    if max_runs is not None and (not _whole(max_runs) or max_runs < 0):
+        raise ValueError(f"max_runs={max_runs!r}: expected None (no limit) or an integer >= 0")
+
+
 def launch_sweep(runs: Sequence[Run], sweep: str, root: str | Path = "runs", launcher: str = "local",
                  train_cmd: Sequence[str] | None = None, threads: int = 1, jobs: int | str = "auto",
                  timeout: float | None = None, max_runs: int | None = None, progress: bool = True,
                  options: dict | None = None, out=None, retry_diverged: bool = False) -> dict:
     """Skip finished (and, unless ``retry_diverged``, diverged) runs, launch the rest, print and write
     ``<root>/<sweep>/sweep_summary.json``."""
+    _check_launch_args(launcher, threads, jobs, timeout, max_runs)
     out = out or sys.stdout
     root = Path(root)
     t0 = time.time()
