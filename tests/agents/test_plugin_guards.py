@@ -127,3 +127,21 @@ def test_the_import_time_distance_probe_starts_no_worker_threads(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "0"
+
+
+@pytest.mark.parametrize("name", ["my dbc", "", "a=b", "dbc/v2", "x,y", "dbc[lr]", "-dbc", " dbc"])
+def test_a_preset_name_the_command_line_and_reports_cannot_carry_is_refused(registries, name):
+    # 'my dbc' / 'a=b' registered, then agent=<name> could not be typed and report labels split on '['
+    with pytest.raises(ValueError, match="preset name .*use letters, digits and"):
+        register_preset(get_preset("dbc").replace(name=name))
+    assert name not in P._PRESETS
+    assert register_preset(get_preset("dbc").replace(name="my-dbc_v2.1+zp")).name in P._PRESETS
+
+
+def test_register_distance_wants_a_function_and_a_name(registries):
+    with pytest.raises(TypeError, match=r"register_distance\('psi', 'x2'\) decorates a function"):
+        register_distance("psi", "x2")(3)        # was accepted; the first update then failed
+    for bad in ("", " x", None):
+        with pytest.raises(ValueError, match="distance name .*non-empty name"):
+            register_distance("psi", bad)
+    assert "x2" not in D._REGISTRIES["psi"]

@@ -7,6 +7,7 @@ import importlib
 import importlib.util
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -60,11 +61,18 @@ def load_plugins() -> list[str]:
     return done
 
 
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
+
+
 def register_preset(spec: MethodSpec, overwrite: bool = False) -> MethodSpec:
     """Add a preset under ``spec.name`` (its ``description`` is what ``list_presets`` shows)."""
     if not isinstance(spec, MethodSpec):
         raise TypeError(f"register_preset needs a MethodSpec (e.g. get_preset('dbc').replace(name='my-dbc', ...)), "
                         f"got {type(spec).__name__}")
+    if not isinstance(spec.name, str) or not _NAME.fullmatch(spec.name):
+        # agent=<name> on the command line, sweep folders and report labels (method[field=value]) all carry it
+        raise ValueError(f"preset name {spec.name!r}: use letters, digits and . _ + - (starting with a letter or "
+                         "digit; no spaces, '=', '/', ',' or brackets), e.g. 'my-dbc'")
     builtin = spec.name in _BUILTIN
     if spec.name in _PRESETS and not overwrite:
         if builtin:

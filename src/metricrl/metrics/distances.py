@@ -35,8 +35,14 @@ def register_distance(kind: str, name: str, overwrite: bool = False) -> Callable
     same one defined again (a notebook cell run twice), else with a warning."""
     if kind not in _REGISTRIES:
         raise ValueError(f"unknown distance kind {kind!r}; valid kinds: {sorted(_REGISTRIES)}")
+    if not isinstance(name, str) or not name.strip() or name != name.strip():
+        raise ValueError(f"distance name {name!r}: a non-empty name without surrounding spaces (a spec field "
+                         "value, e.g. agent.d_psi=<name>)")
 
     def deco(fn: Callable) -> Callable:
+        if not callable(fn):   # a wrong decorator use failed only at the first update
+            raise TypeError(f"register_distance({kind!r}, {name!r}) decorates a function fn(x, y, **kw), got "
+                            f"{type(fn).__name__}")
         old = _REGISTRIES[kind].get(name)
         if old is not None and old is not fn:
             if name in _BUILTIN.get(kind, ()):
