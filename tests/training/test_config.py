@@ -356,3 +356,15 @@ def test_a_cuda_index_the_machine_does_not_have_is_named(monkeypatch):
 def test_a_batch_of_one_is_fine_without_a_metric_loss():
     cfg = build_config(parse_overrides(["agent=deepmdp", "batch_size=1", "init_steps=1"]))   # ZP + RP: no pairs
     assert cfg.batch_size == 1
+
+
+def test_build_config_and_parse_overrides_name_a_wrong_argument_type():
+    from metricrl.agents import get_preset
+
+    with pytest.raises(TypeError, match=r"build_config takes a dict of overrides, e.g. build_config\(parse_overrides"):
+        build_config(["agent=sac"])                       # was AttributeError: 'list' object has no attribute 'items'
+    with pytest.raises(TypeError, match="parse_overrides takes a list of 'key=value' strings"):
+        parse_overrides("agent=sac")                      # was read letter by letter: "expected key=value, got 'a'"
+    with pytest.raises(ConfigError, match="agent= takes a preset name or a dict.*register_preset"):
+        build_config({"agent": get_preset("dbc")})        # was TypeError: 'MethodSpec' is not iterable
+    assert build_config({"agent": "dbc"}).agent == {"name": "dbc"}

@@ -1453,3 +1453,28 @@ def test_running_out_of_memory_while_building_is_a_message_naming_the_settings(t
     monkeypatch.setattr(T, where, lambda *a, **k: (_ for _ in ()).throw(RuntimeError("mat1 and mat2 shapes")))
     with pytest.raises(RuntimeError, match="mat1 and mat2"):  # other errors are not called memory
         Trainer(build_config(parse_overrides([*TINY, f"out={tmp_path / 'b'}"])))._build()
+
+
+def test_train_checks_a_hand_made_or_edited_config_and_takes_overrides(tmp_path):
+    import dataclasses
+
+    from metricrl.training import ConfigError, TrainConfig
+
+    # a TrainConfig made by hand (or edited after build_config) skipped validation: steps=-5 trained and wrote files
+    bad = TrainConfig(agent="sac", distraction="gaussian", steps=-5, out=str(tmp_path / "bad"))
+    with pytest.raises(ConfigError, match="steps must be positive"):
+        train(bad)
+    cfg = build_config(parse_overrides([*TINY, "agent=sac", f"out={tmp_path / 'edited'}"]))
+    cfg.batch_size = 0
+    with pytest.raises(ConfigError, match="batch_size must be positive"):
+        train(cfg)
+    with pytest.raises(ConfigError, match="batch_size"):
+        train(dataclasses.replace(cfg, batch_size=-1))
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "edited").exists()
+    # a list of key=value strings, or a dict of overrides, is what build_config(parse_overrides(...)) makes
+    args = [*TINY, "agent=sac", f"out={tmp_path / 'a'}"]
+    run = train(args)
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+    assert train(parse_overrides(args)) == run                       # the same run folder: finished, nothing to do
+    with pytest.raises(TypeError, match="train takes a TrainConfig"):
+        train("agent=sac")

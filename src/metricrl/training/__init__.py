@@ -6,7 +6,8 @@ __all__ = ["ConfigError", "TrainConfig", "build_config", "parse_overrides", "tra
 
 
 def train(cfg):
-    """Run (or resume) one experiment; returns its run directory (see metricrl.training.trainer)."""
+    """Run (or resume) one experiment; returns its run directory. ``cfg``: a TrainConfig from build_config, a dict
+    of overrides, or a list of 'key=value' strings as on the command line (see metricrl.training.trainer)."""
     from metricrl.training.trainer import train as _train
 
     return _train(cfg)

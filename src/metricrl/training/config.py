@@ -189,6 +189,9 @@ _NULL_TEXT = frozenset({"null", "Null", "NULL", "None"})
 
 def parse_overrides(args: list[str]) -> dict[str, Any]:
     """`["agent=dbc", "agent.lambda_M=0.3", "seed=2"]` -> nested dict of overrides."""
+    if isinstance(args, (str, bytes)) or not isinstance(args, (list, tuple)):  # a str was read letter by letter
+        raise TypeError(f"parse_overrides takes a list of 'key=value' strings, e.g. parse_overrides(['agent=sac', "
+                        f"'steps=3000']), got {type(args).__name__}")
     out: dict[str, Any] = {}
     given: dict[str, str] = {}
     for arg in args:
@@ -249,15 +252,36 @@ def _coerce(name: str, value: Any) -> Any:
     return value
 
 
+def as_config(cfg: Any) -> TrainConfig:
+    """What :func:`metricrl.training.train` accepts, as a checked TrainConfig: a TrainConfig (checked again, so
+    that one made by hand or edited after build_config cannot skip validation), a dict of overrides, or a list of
+    'key=value' strings."""
+    if isinstance(cfg, TrainConfig):
+        return build_config(None, base=cfg)
+    if isinstance(cfg, dict):
+        return build_config(cfg)
+    if isinstance(cfg, (list, tuple)):
+        return build_config(parse_overrides(cfg))
+    raise TypeError(f"train takes a TrainConfig (build_config(...)), a dict of overrides or a list of 'key=value' "
+                    f"strings, got {type(cfg).__name__}")
+
+
 def build_config(overrides: dict[str, Any] | None = None, base: TrainConfig | None = None) -> TrainConfig:
     """Apply overrides (as from `parse_overrides`) to the defaults and validate everything."""
+    if overrides is not None and not isinstance(overrides, dict):
+        raise TypeError(f"build_config takes a dict of overrides, e.g. build_config(parse_overrides(['agent=sac', "
+                        f"'steps=3000'])), got {type(overrides).__name__}")
     cfg = dataclasses.replace(base) if base is not None else TrainConfig()
-    cfg.agent = dict(cfg.agent)
+    cfg.agent = {"name": cfg.agent} if isinstance(cfg.agent, str) else dict(cfg.agent)
     names = _field_names()
     for key, value in (overrides or {}).items():
         if key == "agent":
             if isinstance(value, str):
                 value = {"name": value}
+            if not isinstance(value, dict):   # e.g. a MethodSpec: the config names a registered preset
+                raise ConfigError(f"agent= takes a preset name or a dict {{'name': <preset>, <field>: value}}, got "
+                                  f"{type(value).__name__}; for a MethodSpec of your own, register_preset(spec) and "
+                                  "pass agent=spec.name")
             if "name" in value and value["name"] != cfg.agent.get("name"):
                 cfg.agent = {"name": value["name"]}
             cfg.agent.update(value)

@@ -27,7 +27,7 @@ import yaml
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import (
-    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, default_out, default_window,
+    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, as_config, config_differences, default_out, default_window,
     distraction_uses, env_settings, idle_distraction_settings, inert_env_settings, last_step, load_run_config,
     media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
 )
@@ -1165,6 +1165,7 @@ def _out_of_memory(what: str, keys: str):
         raise ConfigError(f"out of memory building {what} ({first}): lower {keys}") from None
 
 
-def train(cfg: TrainConfig) -> Path:
-    """Run (or resume) one experiment; returns its run directory."""
-    return Trainer(cfg).run()
+def train(cfg) -> Path:
+    """Run (or resume) one experiment; returns its run directory. ``cfg``: a TrainConfig, a dict of overrides or
+    a list of 'key=value' strings (:func:`metricrl.training.config.as_config`: checked before anything runs)."""
+    return Trainer(as_config(cfg)).run()
