@@ -227,3 +227,15 @@ def test_update_names_a_batch_that_does_not_fit_the_agent():
         make_agent("sac", obs_shape=(5,), action_dim=0, action_repeat=2)
     with pytest.raises(ValueError, match="action_repeat must be > 0"):
         make_agent("sac", obs_shape=(5,), action_dim=1, action_repeat=0)
+
+
+def test_an_agent_shows_what_it_is_in_a_notebook():
+    import numpy as np
+
+    a = make_agent("sac", (10,), 2, 2)      # was <metricrl.agents.agent.Agent object at 0x...>
+    n = sum(p.numel() for m in (a.encoder, a.actor, a.critic) for p in m.parameters())   # the EMA targets: copies
+    assert repr(a) == (f"Agent('sac', obs_shape=(10,), action_dim=2, device='cpu', grad_steps=0, "
+                       f"learned_parameters={n:,})")
+    b = np.random.rand(4, 10).astype(np.float32)
+    a.update(Batch(b, np.zeros((4, 2), np.float32), np.zeros(4, np.float32), b))
+    assert "grad_steps=1," in repr(a)

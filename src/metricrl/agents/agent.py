@@ -279,6 +279,12 @@ class Agent:
             out["metric_bound"] = float(f"{self.metric_bound:.10g}")
         return out
 
+    def __repr__(self) -> str:   # what a notebook shows for `agent`
+        learned = {id(p): p.numel() for k, m in self.nets.items() if not k.endswith("_target") for p in m.parameters()}
+        return (f"Agent({self.spec.name!r}, obs_shape={self.obs_shape}, action_dim={self.action_dim}, "
+                f"device={str(self.device)!r}, grad_steps={self.grad_steps}, "
+                f"learned_parameters={sum(learned.values()):,})")   # the EMA targets are copies
+
     @property
     def eval_encoder(self) -> nn.Module:
         """phi for ordinary agents, phi_tilde for isolated ones: raw obs tensor -> features."""
