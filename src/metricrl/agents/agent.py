@@ -132,7 +132,7 @@ class Agent:
         if not float(action_repeat) > 0:  # rewards lie in [0, action_repeat]: the metric bound C depends on it
             raise ValueError(f"action_repeat must be > 0, got {action_repeat!r}")
         self.action_repeat = float(action_repeat)
-        if isinstance(device, str) and device == "auto":   # as the trainer's device=auto
+        if device == "auto":   # as the trainer's device=auto
             device = "cuda" if torch.cuda.is_available() else "cpu"
         try:
             self.device = torch.device(device)

@@ -207,9 +207,9 @@ def evaluate(
     ``device``: where the encoder runs; default None = the encoder's own parameter device.
     ``encoder`` may be None when ``compute_df=False``. ``seed``: see :func:`collect_rollout`.
     """
-    if compute_df and encoder is None:
-        raise ValueError("compute_df=True needs an encoder (e.g. agent.eval_encoder)")
     if compute_df:   # checked before the episodes, not after them; without the DF nothing is drawn
+        if encoder is None:
+            raise ValueError("compute_df=True needs an encoder (e.g. agent.eval_encoder)")
         rng = _generator(rng)
         if df_k < 1:
             raise ValueError(f"df_k must be >= 1, got {df_k}")

@@ -139,28 +139,15 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, window: tuple[floa
                             for r in records]
                            + [dict(path=p, status="unreadable", flags=why, used=False) for p, why in bad]
                            + [dict(path=p, status="missing", flags=_why_missing(p), used=False) for p in missing])
-    runs_df.to_csv(out / "runs.csv", index=False)
-    files.append(out / "runs.csv")
-    per_task.to_csv(out / "per_task.csv", index=False)
-    agg.to_csv(out / "aggregate.csv", index=False)
-    files += [out / "per_task.csv", out / "aggregate.csv"]
-    if not poi.empty:
-        poi.to_csv(out / "poi.csv", index=False)
-        files.append(out / "poi.csv")
-    if not agg_gap.empty:
-        agg_gap.to_csv(out / "gap_id_ood.csv", index=False)
-        files.append(out / "gap_id_ood.csv")
     levels = task_levels_table(per_task) if not per_task.empty else pd.DataFrame()
-    if not levels.empty:
-        levels.to_csv(out / "task_levels.csv", index=False)
-        files.append(out / "task_levels.csv")
     ln = ln_table(per_task) if not per_task.empty else pd.DataFrame()
-    if not ln.empty:
-        ln.to_csv(out / "ln_table.csv", index=False)
-        files.append(out / "ln_table.csv")
-    if not ut.empty:
-        ut.to_csv(out / "update_time.csv", index=False)
-        files.append(out / "update_time.csv")
+    for name, df, always in (("runs.csv", runs_df, True), ("per_task.csv", per_task, True),
+                             ("aggregate.csv", agg, True), ("poi.csv", poi, False), ("gap_id_ood.csv", agg_gap, False),
+                             ("task_levels.csv", levels, False), ("ln_table.csv", ln, False),
+                             ("update_time.csv", ut, False)):
+        if always or not df.empty:   # an empty optional table (no PoI, no OOD gap, ...) writes no file
+            df.to_csv(out / name, index=False)
+            files.append(out / name)
 
     # LaTeX
     tex = ["% metricrl report tables; needs booktabs, adjustbox, multirow, colortbl, xcolor[table]\n"]
