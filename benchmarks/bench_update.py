@@ -111,9 +111,9 @@ def main(argv=None):
         raise SystemExit("--device cuda: no CUDA device is available")
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     if "bf16" in args.precision.split(",") and dev == "cpu":
-        from metricrl.training.trainer import _cpu_has_bf16
+        from metricrl.training.host import cpu_has_bf16
 
-        if not _cpu_has_bf16():
+        if not cpu_has_bf16():
             print("warning: this CPU has no AVX512-BF16 / AMX: bfloat16 convolutions are emulated and slower than "
                   "fp32 here (the bf16 rows measure the emulation)")
     print(f"torch {torch.__version__}, device={dev}, threads={torch.get_num_threads()}, batch={args.batch_size}, "

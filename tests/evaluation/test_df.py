@@ -301,7 +301,7 @@ def test_id_df_on_a_fixed_image_background_is_exactly_one_for_any_encoder():
 
     from metricrl.agents import make_agent
     from metricrl.training.config import build_config, env_settings, parse_overrides, resolve_agent_spec
-    from metricrl.training.trainer import make_eval_envs, score_agent
+    from metricrl.training.scoring import make_eval_envs, score_agent
 
     cfg = build_config(parse_overrides(["obs=pixels", "task=cartpole/balance", "distraction=images", "agent=sac",
                                         "eval_episodes=2", "max_episode_steps=6", "df_max_anchors=8", "df_k=4"]))

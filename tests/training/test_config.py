@@ -9,7 +9,7 @@ import pytest
 
 from metricrl.training import ConfigError, build_config, parse_overrides
 from metricrl.training.config import resolve_agent_spec
-from metricrl.training.trainer import reporting_window
+from metricrl.training.scoring import reporting_window
 
 
 def cfg(*args):

@@ -1,6 +1,6 @@
 """The memory limit a run must fit in: the machine's, capped by the tightest cgroup limit on its path."""
 
-from metricrl.training.trainer import _cgroup_memory_limit
+from metricrl.training.host import cgroup_memory_limit
 
 
 def _write(path, text):
@@ -18,7 +18,7 @@ def test_v2_limit_on_a_parent_cgroup_is_found(tmp_path):
     _write(job / "step_0" / "memory.current", str(200 << 20))
     _write(root / "memory.max", "max")  # not a file at the real root; harmless
     _write(tmp_path / "self", "0::/system.slice/slurmstepd.scope/job_42/step_0\n")
-    assert _cgroup_memory_limit(str(tmp_path / "self"), str(root)) == (1 << 30, 300 << 20)
+    assert cgroup_memory_limit(str(tmp_path / "self"), str(root)) == (1 << 30, 300 << 20)
 
 
 def test_v1_takes_the_tightest_limit_and_ignores_unlimited(tmp_path):
@@ -33,7 +33,7 @@ def test_v1_takes_the_tightest_limit_and_ignores_unlimited(tmp_path):
     _write(root / "memory" / "memory.usage_in_bytes", "123")
     _write(tmp_path / "self", "5:cpu,cpuacct:/slurm/uid_0/job_7/step_batch\n"
                               "4:memory:/slurm/uid_0/job_7/step_batch\n")
-    assert _cgroup_memory_limit(str(tmp_path / "self"), str(root)) == (2 << 30, 1 << 29)
+    assert cgroup_memory_limit(str(tmp_path / "self"), str(root)) == (2 << 30, 1 << 29)
 
 
 def test_no_limit_anywhere_is_none(tmp_path):
@@ -41,5 +41,5 @@ def test_no_limit_anywhere_is_none(tmp_path):
     _write(root / "memory" / "memory.limit_in_bytes", "9223372036854771712")
     _write(root / "memory" / "memory.usage_in_bytes", "1")
     _write(tmp_path / "self", "4:memory:/\n0::/\n")
-    assert _cgroup_memory_limit(str(tmp_path / "self"), str(root)) is None
-    assert _cgroup_memory_limit(str(tmp_path / "missing"), str(root)) is None
+    assert cgroup_memory_limit(str(tmp_path / "self"), str(root)) is None
+    assert cgroup_memory_limit(str(tmp_path / "missing"), str(root)) is None

@@ -190,17 +190,17 @@ def test_a_media_dir_without_its_held_out_folder_is_warned_about(tmp_path, monke
 
 
 def test_a_replay_buffer_larger_than_the_memory_limit_fails_before_training(tmp_path, monkeypatch, caplog):
-    import metricrl.training.trainer as T
+    import metricrl.training.host as H
     from metricrl.training import ConfigError
     from metricrl.training.replay import ReplayBuffer
 
     # TINY: replay_capacity=1000 (typed: kept as typed) transitions of cheetah/run's 17 + 32 dims
     need = ReplayBuffer.nbytes_for(1000, 2, (49,), 6, 1, np.float32, min_episode_len=10)
-    monkeypatch.setattr(T, "memory_limits", lambda: (need // 2, need // 2))
+    monkeypatch.setattr(H, "memory_limits", lambda: (need // 2, need // 2))
     with pytest.raises(ConfigError, match=r"replay buffer of 1,000 transitions needs .* more than this machine's"):
         _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert not (tmp_path / "eval.csv").exists() and not (tmp_path / "summary.json").exists()  # before any work
-    monkeypatch.setattr(T, "memory_limits", lambda: (10 * need, need))  # fits the machine, not what is free now
+    monkeypatch.setattr(H, "memory_limits", lambda: (10 * need, need))  # fits the machine, not what is free now
     with caplog.at_level("WARNING", logger="metricrl"):
         run = _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert "may be killed for memory late" in caplog.text
@@ -237,19 +237,19 @@ def test_the_memory_check_comes_before_the_allocation_and_a_failed_start_leaves_
     """Without a cgroup limit the kernel refuses an oversized np.empty itself: the capacity advice must come
     before the buffer exists, an allocation failure is a ConfigError too, and neither leaves a config.yaml that
     would refuse the corrected command in the same out=."""
+    import metricrl.training.host as H
     import metricrl.training.replay as R
-    import metricrl.training.trainer as T
     from metricrl.training import ConfigError
 
     def refuse(self, *a, **k):
         raise MemoryError("Unable to allocate 25.7 GiB for an array")
 
     monkeypatch.setattr(R.ReplayBuffer, "__init__", refuse)
-    monkeypatch.setattr(T, "memory_limits", lambda: (1000, 1000))
+    monkeypatch.setattr(H, "memory_limits", lambda: (1000, 1000))
     with pytest.raises(ConfigError, match=r"more than this machine's .* pass replay_capacity="):
         _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert not (tmp_path / "config.yaml").exists()
-    monkeypatch.setattr(T, "memory_limits", lambda: (None, None))
+    monkeypatch.setattr(H, "memory_limits", lambda: (None, None))
     with pytest.raises(ConfigError, match="cannot be allocated .* smaller replay_capacity="):
         _run(tmp_path, "task=cheetah/run", "distraction=gaussian")
     assert not (tmp_path / "config.yaml").exists()
@@ -292,7 +292,7 @@ def test_the_disk_warning_counts_only_the_replay_generation_in_use(tmp_path, mon
 
 
 def test_memory_limits_reads_this_machine():
-    from metricrl.training.trainer import memory_limits
+    from metricrl.training.host import memory_limits
 
     total, avail = memory_limits()
     if total is None:
@@ -1287,8 +1287,9 @@ def test_a_summary_that_cannot_be_written_leaves_no_temporary_file_and_small_siz
     import errno as errno_
 
     import metricrl.training.trainer as T
+    from metricrl.training.host import human_size
 
-    assert T._gb(5 * 2**20) == "5.0 MB" and T._gb(3 * 2**30) == "3.0 GB"   # "0.0 GB is free" told nothing
+    assert human_size(5 * 2**20) == "5.0 MB" and human_size(3 * 2**30) == "3.0 GB"   # "0.0 GB is free" told nothing
     trainer = Trainer(build_config(parse_overrides([*TINY, "agent=sac", "task=cartpole/balance", f"out={tmp_path}"])))
     trainer.counters = T.Counters()   # as after the set-up
 

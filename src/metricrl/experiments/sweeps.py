@@ -460,7 +460,7 @@ def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
     config.yaml: the differences between that file and what `metricrl train` would resolve now (empty: up to
     date). The configuration was resolved with device=cpu for runs bound for other machines (a runtime key)."""
     from metricrl.training.config import load_run_config, resolve_agent_spec, to_dict
-    from metricrl.training.trainer import _run_differences
+    from metricrl.training.run_folder import run_differences
 
     done: set[int] = set()
     stale = []
@@ -471,7 +471,7 @@ def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
         done.add(id(base))
         try:
             cfg = dataclasses.replace(base, seed=r.seed, out=str(r.run_dir))
-            diffs = _run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
+            diffs = run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
         except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
             continue
         if diffs:

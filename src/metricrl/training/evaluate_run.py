@@ -161,7 +161,7 @@ def load_agent(run_dir: str | Path, device: str | None = None):
     there is one). ``agent.grad_steps`` says how far it was trained."""
     from metricrl.agents import make_agent
     from metricrl.envs import get_task, make_vector
-    from metricrl.training.trainer import pick_device
+    from metricrl.training.host import pick_device
 
     run_dir = Path(run_dir).expanduser()
     ov: dict[str, Any] = {} if device is None else {"device": device}
@@ -194,7 +194,8 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     taken at an evaluation — every finished run's — reproduces that eval.csv row)."""
     from metricrl.agents import make_agent
     from metricrl.envs import get_task
-    from metricrl.training.trainer import default_threads, make_eval_envs, pick_device, score_agent
+    from metricrl.training.host import default_threads, pick_device
+    from metricrl.training.scoring import make_eval_envs, score_agent
 
     run_dir = Path(run_dir).expanduser()
     if isinstance(eval_seed, bool) or not isinstance(eval_seed, (int, np.integer)) or eval_seed < 0:

@@ -26,17 +26,19 @@ import yaml
 
 from metricrl.agents import Batch
 from metricrl.training import checkpoint as ckpt
+from metricrl.training.checks import warn_agent_settings, warn_eval_cadence, warn_precision, warn_run_settings
 from metricrl.training.config import (
-    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, as_config, config_differences, default_out, default_window,
-    distraction_uses, env_settings, idle_distraction_settings, inert_env_settings, last_step, load_run_config,
-    media_abspaths, recorded_media, replay_capacity, resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
+    ConfigError, TrainConfig, as_config, default_out, env_settings, load_run_config, media_abspaths, replay_capacity,
+    resolve_agent_spec, resolved_log_every, save_yaml, to_dict,
 )
+from metricrl.training.host import check_replay_memory, default_threads, human_size, out_of_memory, pick_device
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
+from metricrl.training.run_folder import (
+    check_media_folders, finished_step, run_differences, write_fix, write_summary,
+)
+from metricrl.training.scoring import EVAL_COLUMNS, make_eval_envs, score_agent
 
 log = logging.getLogger("metricrl")
-
-EVAL_COLUMNS = ["step", "frames", "grad_steps", "wall_time", "return_id", "return_ood", "df_id", "df_ood",
-                "pos_id", "neg_id", "pos_ood", "neg_ood", "eval_seconds"]
 
 
 def _on_terminal() -> bool:
@@ -65,180 +67,6 @@ class Preempted(RuntimeError):
     """SIGTERM/SIGUSR1/SIGUSR2 received; a checkpoint was written and the run can be resumed."""
 
 
-def reporting_window(cfg: TrainConfig) -> tuple[float, float]:
-    """``window=`` if given, else :func:`config.default_window` of the budget."""
-    if cfg.window is not None:
-        return float(cfg.window[0]), float(cfg.window[1])
-    return default_window(cfg.steps, cfg.num_envs)
-
-
-def make_eval_envs(cfg: TrainConfig, settings: dict, seed_offset: int = 0):
-    """-> (ID eval vector env, OOD eval vector env or None), ``cfg.eval_episodes`` envs each.
-
-    The ID env shares the run's media (media_seed = seed: the same fixed image / frame bank) and projection A
-    (projection_seed = seed); the OOD env (settings with held-out media only) uses the eval split, and its env
-    i draws its own frames (media_seed + i). Each evaluation reseeds the episodes (:func:`eval_seeds`).
-    ``seed_offset`` shifts the OOD media, never the projection or the ID media."""
-    from metricrl.envs import make_vector
-
-    seed = cfg.seed + seed_offset
-    eval_id = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=seed + 10_000,
-                          num_envs=cfg.eval_episodes, split="train", **settings)
-    eval_ood = None
-    if eval_id.has_ood:
-        ood = dict(settings, media_seed=seed + 20_000)
-        eval_ood = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=seed + 20_000,
-                               num_envs=cfg.eval_episodes, split="eval", **ood)
-    return eval_id, eval_ood
-
-
-def eval_seeds(cfg: TrainConfig, step: int, eval_seed: int = 0) -> tuple[int, int, np.random.Generator]:
-    """(ID episode seed, OOD episode seed, DF generator) of the evaluation at ``step``: a function of the run's
-    seed, the step and ``eval_seed`` only, so an evaluation does not depend on the ones before it (a changed
-    ``eval_every`` or a resume leaves it as is) and ``metricrl evaluate`` of a checkpoint taken at an
-    evaluation reproduces that eval.csv row. Disjoint from the training envs' seeds seed + i."""
-    ss = np.random.SeedSequence([cfg.seed, 10_000, int(eval_seed), int(step)])
-    s_id, s_ood = (int(x) for x in ss.generate_state(2) % 2**31)
-    return s_id, s_ood, np.random.default_rng([cfg.seed, 2, int(eval_seed), int(step)])
-
-
-def score_agent(agent, eval_id, eval_ood, cfg: TrainConfig, device, step: int, eval_seed: int = 0) -> dict:
-    """One evaluation as eval.csv records it: deterministic episodes on the ID env (and the OOD env when there
-    is one), their mean returns and the DF of ``agent.eval_encoder``, plus ``eval_seconds``; seeded by
-    :func:`eval_seeds`."""
-    from metricrl.evaluation import evaluate
-
-    t = time.time()
-    row: dict = {}
-    policy = lambda o: agent.act(o, sample=False)  # noqa: E731
-    compute_df = cfg.df and cfg.distraction != "none"
-    s_id, s_ood, rng = eval_seeds(cfg, step, eval_seed)
-    for tag, venv, seed in (("id", eval_id, s_id), ("ood", eval_ood, s_ood)):
-        if venv is None:
-            continue
-        res = evaluate(policy, agent.eval_encoder, venv, rng, df_k=cfg.df_k, compute_df=compute_df,
-                       max_anchors=cfg.df_max_anchors, device=str(device), seed=seed)
-        row[f"return_{tag}"] = float(res.return_mean)
-        if res.df is not None:
-            row[f"df_{tag}"], row[f"pos_{tag}"], row[f"neg_{tag}"] = res.df.df, res.df.pos, res.df.neg
-    row["eval_seconds"] = time.time() - t
-    return row
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
-def _cpu_has_bf16() -> bool:
-    try:
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    except AttributeError:  # older torch: assume yes rather than warn wrongly
-        return True
-
-
-def _cgroup_memory_limit(proc_cgroup: str = "/proc/self/cgroup", root: str = "/sys/fs/cgroup"
-                         ) -> tuple[int, int] | None:
-    """(limit, usage) bytes of the tightest memory limit on this process's cgroup path (v2 or v1), walking
-    up its parents (a Slurm job's limit sits on the job's cgroup, not on the step's); None without one."""
-    try:
-        lines = Path(proc_cgroup).read_text().splitlines()
-    except OSError:
-        return None
-    candidates = []
-    for line in lines:
-        parts = line.split(":", 2)
-        if len(parts) != 3:
-            continue
-        _, controllers, path = parts
-        if controllers == "":  # v2 unified
-            base, files = Path(root), ("memory.max", "memory.current")
-        elif "memory" in controllers.split(","):
-            base, files = Path(root) / "memory", ("memory.limit_in_bytes", "memory.usage_in_bytes")
-        else:
-            continue
-        d = base / path.lstrip("/")
-        chain = [d, *d.parents]
-        candidates += [(c, files) for c in chain if c == base or base in c.parents]
-    best = None
-    for d, (limit_f, used_f) in candidates:
-        try:
-            limit = int((d / limit_f).read_text().strip())  # "max" (no limit) raises ValueError
-            used = int((d / used_f).read_text().strip())
-        except (OSError, ValueError):
-            continue
-        if limit < (1 << 60) and (best is None or limit < best[0]):  # v1 writes "unlimited" as ~2**63
-            best = (limit, used)
-    return best
-
-
-def memory_limits() -> tuple[int | None, int | None]:
-    """(total, available) bytes this process may use: the machine's (/proc/meminfo) capped by its cgroup's
-    limit (a Slurm job's --mem, a container); None where unknown (not Linux)."""
-    info = {}
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            key, _, rest = line.partition(":")
-            info[key] = int(rest.split()[0]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None, None
-    total, avail = info.get("MemTotal"), info.get("MemAvailable")
-    cg = _cgroup_memory_limit()
-    if cg is not None and (total is None or cg[0] < total):
-        total = cg[0]
-        free = max(0, cg[0] - cg[1])
-        avail = free if avail is None else min(avail, free)
-    return total, avail
-
-
-def _gb(n: float) -> str:
-    """A size for a message: GB, or MB below 1 GB (a small disk's "0.0 GB" told nothing)."""
-    return f"{n / 2**30:.1f} GB" if n >= 2**30 else f"{n / 2**20:.1f} MB"
-
-
-def default_threads() -> int:
-    """Small machines: torch gets at most 2 threads (tiny matmuls lose to thread hand-off beyond that)."""
-    return max(1, min(2, os.cpu_count() or 1))
-
-
-def _write_fix(e: OSError) -> str:
-    """What to do when the run folder cannot be written."""
-    if e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return "the disk is full: free space (or pass out= on a bigger disk) and rerun the same command"
-    if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
-        return "the folder is not writable here: pass an out=<dir> you can write to (a copy of the run resumes there)"
-    return "check the folder, then rerun the same command"
-
-
-def _with_defaults_filled(d: dict) -> dict:
-    """``null`` where it stands for a value that follows from the run (the task's action repeat, the obs type's
-    hidden width) replaced by that value: typing the default (``action_repeat=4`` on cartpole) is the same run."""
-    from metricrl.envs import get_task
-
-    d = dict(d)
-    if "replay_capacity" in d and d["replay_capacity"] is None:   # the paper's 1M (runs before 2026-12-24 wrote it)
-        d["replay_capacity"] = DEFAULT_REPLAY_CAPACITY
-    try:
-        if d.get("action_repeat") is None and isinstance(d.get("task"), str):
-            d["action_repeat"] = get_task(d["task"]).action_repeat
-    except ValueError:
-        pass
-    agent = d.get("agent")
-    if isinstance(agent, dict) and "hidden_dim" in agent and agent["hidden_dim"] is None:
-        d["agent"] = {**agent, "hidden_dim": 1024 if d.get("obs") == "pixels" else 256}   # Agent's own rule
-    return d
-
-
-def _run_differences(old: dict, new: dict) -> list[str]:
-    """:func:`config_differences`, another preset named by its name, not by its ten differing fields."""
-    diffs = config_differences(_with_defaults_filled(old), _with_defaults_filled(new))
-    if any(d.startswith("agent.name:") for d in diffs):
-        diffs = [d.replace("agent.name:", "agent:", 1) for d in diffs
-                 if d.startswith("agent.name:") or not d.startswith("agent.")]
-    return diffs
-
-
 @dataclass
 class Counters:
     step: int = 0  # transitions, summed over parallel envs
@@ -261,17 +89,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.spec = resolve_agent_spec(cfg)
-        inert = self.spec.inert_fields()
-        for key in sorted(set(cfg.agent) & set(inert)):  # e.g. agent.lambda_M on SAC: a wrong preset?
-            log.warning("agent.%s=%r has no effect with agent=%s: %s", key, cfg.agent[key], cfg.agent["name"],
-                        inert[key])
-        for post, ln in (("encoder_post", "layer_norm"), ("iso_encoder_post", "iso_layer_norm")):
-            given = cfg.agent.get(post)  # e.g. encoder_post=none on a -ln preset: LN is still appended
-            if (given is not None and "layer_norm" not in str(given) and getattr(self.spec, ln)
-                    and ln not in cfg.agent and (ln == "layer_norm" or self.spec.isolated)):
-                log.warning("agent.%s=%s: agent=%s sets %s=true, which still adds LayerNorm (%s); pass "
-                            "agent.%s=false too to drop it", post, given, cfg.agent["name"], ln,
-                            self.spec.resolved_post(cfg.obs == "pixels", post.startswith("iso_")), ln)
+        warn_agent_settings(cfg, self.spec)
         self.run_dir = Path(cfg.out or default_out(cfg)).expanduser()  # out=~/runs/x: zsh and quotes keep the ~
         self.config_dict = to_dict(cfg, self.spec)
         try:
@@ -283,12 +101,12 @@ class Trainer:
         self._new_config = not cfg_path.exists()  # removed again if the start-up fails (see _run)
         self._loaded: tuple[dict, Path] | None = None  # the checkpoint state, once loaded before the set-up
         if cfg_path.exists():
-            diffs = _run_differences(load_run_config(cfg_path), self.config_dict)
+            diffs = run_differences(load_run_config(cfg_path), self.config_dict)
             if diffs:
                 raise ConfigError(
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
                     "pass a new out=<dir> or delete that folder")
-            self._check_media_folders()
+            check_media_folders(self.run_dir, cfg)
         self.ckpt_dir = self.run_dir / "checkpoint"
         self._check_replay_kept()
         # unchanged: not rewritten (a read-only copy of a finished run then says "nothing to do")
@@ -300,23 +118,8 @@ class Trainer:
                     cfg_path.with_suffix(".tmp").unlink(missing_ok=True)
                 # only runtime keys differ (out= by another path, threads=): a finished run has nothing to write
                 if self._new_config or self._finished_step() is None:
-                    raise ConfigError(f"cannot write {cfg_path} ({e.strerror or e}); {_write_fix(e)}") from None
+                    raise ConfigError(f"cannot write {cfg_path} ({e.strerror or e}); {write_fix(e)}") from None
         self._signal = None
-
-    def _check_media_folders(self) -> None:
-        """A relative media_dir resumed from another working folder names other clips: refused, not trained on."""
-        trained = recorded_media(self.run_dir)  # {}: not started yet, or a run from before that record
-        for key, here in media_abspaths(self.cfg).items():
-            was = trained.get(key)
-            if not was or was == here:
-                continue
-            if not os.path.isdir(was):  # another machine / mount: cannot tell, the folder given now is used
-                log.warning("%s=%s is %s here; the run trained on %s, which this machine does not have",
-                            key, getattr(self.cfg, key), here, was)
-            elif not (os.path.isdir(here) and os.path.samefile(was, here)):  # two names of one folder are fine
-                raise ConfigError(
-                    f"{key}={getattr(self.cfg, key)} is {here} from this folder ({Path.cwd()}), but the run in "
-                    f"{self.run_dir} trained on {was}; rerun the command from the folder it was started in")
 
     # ------------------------------------------------------------------ set-up
     def _build(self) -> None:
@@ -328,73 +131,24 @@ class Trainer:
         # before any parallel op of this process starts torch's worker threads: they inherit the FP mode
         torch.set_flush_denormal(cfg.flush_denormal)
         torch.set_num_threads(cfg.threads or default_threads())
-        if cfg.threads > (os.cpu_count() or 1):
-            log.warning("threads=%d is more than this machine's %d CPU cores: the threads contend and every "
-                        "update slows down; leave threads=0 (auto) or pass at most %d", cfg.threads,
-                        os.cpu_count() or 1, os.cpu_count() or 1)
-        if last_step(cfg.steps, cfg.num_envs) < cfg.init_steps:
-            log.warning("init_steps=%d > steps=%d: the run only collects random warm-up transitions and "
-                        "makes no gradient update", cfg.init_steps, cfg.steps)
-        if cfg.window is not None and cfg.window[0] > last_step(cfg.steps, cfg.num_envs):
-            log.warning("window=[%g, %g] starts after this run's last step %d: no evaluation falls in it, so "
-                        "summary.json has no score (fine for a run you will extend with a larger steps=)",
-                        cfg.window[0], cfg.window[1], last_step(cfg.steps, cfg.num_envs))
-        inert_env = inert_env_settings(cfg)
-        if inert_env:
-            kind, one = "pixel" if cfg.obs == "state" else "state", len(inert_env) == 1
-            log.warning("%s %s no effect with obs=%s (%s)", ", ".join(f"{k}={getattr(cfg, k)}" for k in inert_env),
-                        "has" if one else "have", cfg.obs, f"a {kind} setting" if one else f"{kind} settings")
-        idle = idle_distraction_settings(cfg)
-        if idle:  # noise_dim=64 with distraction=none: the run trains on clean observations
-            from metricrl import envs
-
-            kinds = envs.STATE_DISTRACTIONS if cfg.obs == "state" else envs.PIXEL_DISTRACTIONS
-            log.warning("%s %s no effect with distraction=%s (%s)", ", ".join(
-                f"{k}={getattr(cfg, k)}" for k in idle), "has" if len(idle) == 1 else "have", cfg.distraction,
-                "; ".join(f"{k} shapes distraction={', '.join(d for d in kinds if distraction_uses(d)[k])}"
-                          for k in idle))
-        if cfg.obs == "pixels" and cfg.distraction.startswith(("images", "video")):
-            unpaired = None
-            if cfg.media_dir is not None and cfg.media_eval_dir is None:
-                unpaired = ("media_dir", "media_eval_dir", "OOD evaluation")
-            elif cfg.media_dir is None and cfg.media_eval_dir is not None:
-                unpaired = ("media_eval_dir", "media_dir", "training")
-            if unpaired:
-                given, missing, env = unpaired
-                kind = "images" if str(cfg.distraction).startswith("images") else "clips"
-                log.warning("%s=%s is set but %s is not: the %s env uses the built-in offline %s instead; pass "
-                            "%s=<folder> of the same kind of media", given, getattr(cfg, given), missing, env, kind,
-                            missing)
+        warn_run_settings(cfg)
         torch.manual_seed(cfg.seed)
         self.device = pick_device(cfg.device)
         self.task = get_task(cfg.task)
         settings = env_settings(cfg)
         self.action_repeat = cfg.action_repeat or self.task.action_repeat
-        with _out_of_memory("the envs", "num_envs, eval_episodes, noise_dim or num_frames"):
+        with out_of_memory("the envs", "num_envs, eval_episodes, noise_dim or num_frames"):
             self.env = make_vector(cfg.task, obs=cfg.obs, distraction=cfg.distraction, seed=cfg.seed,
                                    num_envs=cfg.num_envs, split="train", **settings)
             self.eval_id, self.eval_ood = make_eval_envs(cfg, settings)
         self.episode_len = int(cfg.max_episode_steps or math.ceil(1000 / self.action_repeat))
         self.eval_every = int(cfg.eval_every or 50 * self.episode_len)
-        per_episode = cfg.num_envs * self.episode_len
-        # only where two periodic evaluations fall inside the budget: a shorter run has no gaps to vary
-        if self.eval_every % per_episode and cfg.steps >= 2 * self.eval_every:
-            log.warning("evaluations happen at episode boundaries (every %d transitions with %d envs): each one at "
-                        "the first boundary at or after a multiple of eval_every=%d%s, so the gaps between them "
-                        "vary; pass eval_every=<a multiple of %d> for evenly spaced evaluations", per_episode,
-                        cfg.num_envs, self.eval_every, "" if cfg.eval_every else " (the default: 50 episodes)",
-                        per_episode)
-        with _out_of_memory("the agent's networks", "agent.hidden_dim, agent.feature_dim or agent.model_hidden_dim"):
+        warn_eval_cadence(cfg, self.eval_every, self.episode_len)
+        with out_of_memory("the agent's networks", "agent.hidden_dim, agent.feature_dim or agent.model_hidden_dim"):
             self.agent = make_agent(self.spec, obs_shape=tuple(self.env.obs_shape), action_dim=self.env.action_dim,
                                     action_repeat=self.action_repeat, device=str(self.device),
                                     precision=cfg.precision)
-        if cfg.precision == "bf16":
-            log.warning("precision=bf16 is experimental: the pixel encoder runs in bfloat16 and learned slower than "
-                        "fp32 in a 3-seed check (docs/agents.md \"Precision\"); compare with fp32 before "
-                        "reporting results")
-            if self.device.type == "cpu" and not _cpu_has_bf16():
-                log.warning("precision=bf16 on a CPU without AVX512-BF16 / AMX: bfloat16 convolutions are emulated "
-                            "and slower than fp32 here; use precision=fp32")
+        warn_precision(cfg, self.device)
         pixels = cfg.obs == "pixels"
         # Short runs get a buffer no larger than their budget; a resumed run keeps its buffer's capacity
         # (raising `steps` later then evicts the oldest transitions beyond the original budget).
@@ -415,7 +169,7 @@ class Trainer:
                         min_episode_len=self.episode_len)
         # before the arrays exist: without a cgroup limit the kernel refuses an np.empty over RAM + swap
         # outright (a MemoryError traceback), so the check that suggests a capacity must come first
-        self._check_memory(capacity, ReplayBuffer.nbytes_for(capacity, **geometry))
+        check_replay_memory(capacity, ReplayBuffer.nbytes_for(capacity, **geometry))
         try:
             self.buffer = ReplayBuffer(capacity=capacity, **geometry)
         except MemoryError as e:
@@ -443,20 +197,6 @@ class Trainer:
         except OSError as e:  # informational: a full disk shows up (with its message) at the first checkpoint
             log.warning("cannot write %s: %s", self.run_dir / "resolved.yaml", e)
 
-    def _check_memory(self, capacity: int, need: int) -> None:
-        """The replay buffer fills up over hours: say now, not at an OOM kill, when it cannot fit."""
-        total, avail = memory_limits()
-        per = need / max(1, capacity)
-        if total is not None and need > total:
-            fits = int(0.8 * total / per) // 1000 * 1000
-            raise ConfigError(
-                f"the replay buffer of {capacity:,} transitions needs {_gb(need)} of memory once full, more than "
-                f"this machine's (or job's) limit of {_gb(total)}: pass replay_capacity={max(fits, 1000)} or "
-                "less, or run where more memory is available (e.g. slurm.mem_gb=...)")
-        if avail is not None and need + (1 << 30) > avail:
-            log.warning("the replay buffer needs %s once full and %s of memory is available now: the run may "
-                        "be killed for memory late; free memory or lower replay_capacity", _gb(need), _gb(avail))
-
     def _check_disk(self) -> None:
         import shutil
 
@@ -476,7 +216,7 @@ class Trainer:
             log.warning("checkpoints will write the replay buffer and the trainer state to %s (up to %s more: %s "
                         "of replay, %s of state.pt / state.prev.pt / a temporary copy) and %s is free there: a "
                         "checkpoint will fail once the disk is full; free space or pass another out=", self.run_dir,
-                        _gb(need - written + state_more), _gb(need - written), _gb(state_more), _gb(free))
+                        human_size(need - written + state_more), human_size(need - written), human_size(state_more), human_size(free))
 
     # ------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
@@ -546,7 +286,7 @@ class Trainer:
     def _refuse_other_config(self, state: dict) -> None:
         """A checkpoint trained with another configuration than this command's (config.yaml deleted, or edited, and
         another seed or setting rerun) is refused, naming the differences."""
-        diffs = _run_differences(state["config"], self.config_dict) if "config" in state else []
+        diffs = run_differences(state["config"], self.config_dict) if "config" in state else []
         if diffs:
             raise ConfigError(
                 f"the checkpoint in {self.ckpt_dir} was trained with another configuration ({'; '.join(diffs)}) "
@@ -819,7 +559,7 @@ class Trainer:
             if finished is not None:   # a read-only copy of a finished run: nothing to write, nothing to do
                 log.info("%s already finished at step %d; nothing to do", self.run_dir, finished)
                 return self.run_dir
-            raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {_write_fix(e)}") from None
+            raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {write_fix(e)}") from None
         with lock:
             try:  # released by the OS however this process ends (SIGKILL included): never stale
                 fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -835,7 +575,7 @@ class Trainer:
                 os.ftruncate(lock.fileno(), 0)
                 os.pwrite(lock.fileno(), str(os.getpid()).encode(), 0)
             except OSError as e:  # the disk is full before anything ran
-                raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {_write_fix(e)}") from None
+                raise ConfigError(f"cannot write in {self.run_dir} ({e.strerror or e}); {write_fix(e)}") from None
             return self._run()
 
     def _run(self) -> Path:
@@ -1017,22 +757,7 @@ class Trainer:
         return self.run_dir
 
     def _finished_step(self) -> int | None:
-        """The step summary.json says the run finished at, when that meets the budget (nothing to do), else None."""
-        done = self.run_dir / "summary.json"
-        if not done.exists():
-            return None
-        try:
-            prev = json.loads(done.read_text())
-        except (OSError, ValueError) as e:  # rewritten by the run; the checkpoint decides where to go on
-            log.warning("%s cannot be read (%s); it is written anew", done, e)
-            return None
-        if prev.get("status") == "finished" and prev.get("step", 0) >= self.cfg.steps:
-            return int(prev["step"])
-        if prev.get("status") == "diverged":
-            log.warning("this run diverged before (at step %s): resumed from its last checkpoint with the same "
-                        "seed and config it will most likely diverge again; change the config (a new out=) "
-                        "unless the code changed", prev.get("step"))
-        return None
+        return finished_step(self.run_dir, self.cfg.steps)
 
     def _check_replay_kept(self) -> None:
         """A run whose replay buffer was dropped (keep_replay=false) cannot train on: refused before anything is
@@ -1072,55 +797,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ summary
     def _write_summary(self, status: str) -> None:
-        import csv
-
-        lo, hi = reporting_window(self.cfg)
-        summary = {"status": status, "step": self.counters.step, "budget": self.cfg.steps, "window": [lo, hi],
-                   "grad_steps": getattr(getattr(self, "agent", None), "grad_steps", 0),
-                   "agent": self.cfg.agent["name"], "task": self.cfg.task, "obs": self.cfg.obs,
-                   "distraction": self.cfg.distraction, "seed": self.cfg.seed}
-        rows = []
-        path = self.run_dir / "eval.csv"
-        if path.exists():
-            with path.open(newline="") as f:
-                rows = list(csv.DictReader(f))
-        inside = [r for r in rows if lo <= float(r["step"]) <= hi]
-        summary["eval_points_in_window"] = len(inside)
-        for key in ("return_id", "return_ood", "df_id", "df_ood"):
-            vals = [float(r[key]) for r in inside if r.get(key) not in (None, "")]
-            summary[key] = float(np.mean(vals)) if vals else None
-        if rows:
-            summary["last_eval"] = {k: (None if v in ("", None) else int(float(v)) if k in ("step", "frames", "grad_steps")
-                                        else float(v)) for k, v in rows[-1].items()}   # counters stay integers
-        if status == "finished":
-            summary["wall_time"] = self._wall() if hasattr(self, "_t0") else None
-        if status in ("interrupted", "failed", "diverged"):   # where a rerun resumes from (step: where it stopped)
-            summary["checkpoint_step"] = getattr(self, "_last_ckpt_step", None)
-        text, final = json.dumps(summary, indent=2).encode(), self.run_dir / "summary.json"
-        tmp = self.run_dir / "summary.json.tmp"
-        try:
-            tmp.write_bytes(text)
-            os.replace(tmp, final)
-        except OSError as e:
-            with contextlib.suppress(OSError):  # a full disk: leave no partial temporary file
-                tmp.unlink(missing_ok=True)
-            if e.errno not in (errno.ENOSPC, errno.EDQUOT) or not _overwrite_in_place(final, text):
-                raise
-
-
-def _overwrite_in_place(path: Path, text: bytes) -> bool:
-    """A full disk has no block for a new file, but the old summary.json's own blocks take a new text no larger
-    than their size (the failed summary is about as long as the running one): without this, a run stopped by a
-    full disk kept a summary that said ``running``. False where that cannot be done."""
-    try:
-        if not path.exists() or len(text) > max(path.stat().st_blocks * 512, path.stat().st_size):
-            return False
-        with path.open("r+b") as f:
-            f.write(text)
-            f.truncate()
-        return True
-    except OSError:
-        return False
+        write_summary(self.run_dir, self.cfg, status, self.counters.step,
+                      getattr(getattr(self, "agent", None), "grad_steps", 0),
+                      wall_time=self._wall() if hasattr(self, "_t0") else None,
+                      checkpoint_step=getattr(self, "_last_ckpt_step", None))
 
 
 @contextlib.contextmanager
@@ -1147,22 +827,6 @@ def _signal_name(signum: int) -> str:
     except ValueError:
         return f"signal {signum}"
     return {"SIGINT": "SIGINT (Ctrl-C)", "SIGHUP": "SIGHUP (terminal closed)"}.get(name, name)
-
-
-@contextlib.contextmanager
-def _out_of_memory(what: str, keys: str):
-    """A MemoryError (numpy) or torch's "can't allocate memory" while building ``what``: a ConfigError naming
-    the settings that size it, not a traceback."""
-    try:
-        yield
-    except MemoryError as e:
-        raise ConfigError(f"out of memory building {what} ({str(e).splitlines()[0] if str(e) else 'MemoryError'}): "
-                          f"lower {keys}") from None
-    except RuntimeError as e:
-        if "alloc" not in str(e).lower():
-            raise
-        first = next((ln.strip() for ln in str(e).splitlines() if "alloc" in ln.lower()), str(e))
-        raise ConfigError(f"out of memory building {what} ({first}): lower {keys}") from None
 
 
 def train(cfg) -> Path:
