@@ -267,16 +267,24 @@ def cmd_presets(args: list[str]) -> int:
 
 
 def cmd_tasks(args: list[str]) -> int:
-    from metricrl.envs import PIXEL_TASKS, STATE_TASKS, get_task
+    from metricrl.envs import PIXEL_TASKS, STATE_TASKS, TASKS
+    from metricrl.plugins import load_plugins
 
+    try:
+        load_plugins()   # the tasks a plugin registers are listed too
+    except ValueError as e:
+        print(f"metricrl tasks: {e}", file=sys.stderr)
+        return 2
     print(f"{'':<26} {'':>13} {'in the paper (obs)':>18}")
     print(f"{'task':<26} {'action_repeat':>13} {'state':>8} {'pixels':>9}")
-    for name in sorted(set(STATE_TASKS) | set(PIXEL_TASKS)):
-        t = get_task(name)
+    paper = sorted(n for n, t in TASKS.items() if not t.registered)
+    for name in paper + sorted(n for n, t in TASKS.items() if t.registered):
+        t = TASKS[name]
         print(f"{name:<26} {t.action_repeat:>13} {'yes' if name in STATE_TASKS else '-':>8} "
-              f"{'yes' if name in PIXEL_TASKS else '-':>9}")
+              f"{'yes' if name in PIXEL_TASKS else '-':>9}{'  registered' if t.registered else ''}")
     print(f"Every task trains with obs=state or obs=pixels; 'yes' marks the paper's benchmark sets "
-          f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks), which the sweeps use.")
+          f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks), which the sweeps use; 'registered': "
+          "added by metricrl.envs.register_task (docs/envs.md).")
     return 0
 
 

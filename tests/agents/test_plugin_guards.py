@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from metricrl.agents import get_preset, make_agent, register_preset
+from metricrl import plugins
 from metricrl.agents import presets as P
 from metricrl.metrics import distances as D
 from metricrl.metrics import register_distance
@@ -107,7 +108,7 @@ def test_a_plugin_listed_twice_is_imported_once(tmp_path, monkeypatch, registrie
     plugin = tmp_path / "twice.py"
     plugin.write_text("from metricrl.agents import get_preset, register_preset\n"
                       "register_preset(get_preset('sac').replace(name='twice-sac', description='x'))\n")
-    monkeypatch.setattr(P, "_PLUGINS_LOADED", False)
+    monkeypatch.setattr(plugins, "_PLUGINS_LOADED", False)
     monkeypatch.setenv(P.PLUGIN_ENV, f"{plugin},{plugin}")
     assert P.load_plugins() == [str(plugin)]   # the second import said: preset 'twice-sac' already exists
     assert "twice-sac" in P.list_presets()

@@ -93,6 +93,7 @@ def test_installed_packages_register_methods_through_the_entry_point_group(monke
     import sys
 
     import metricrl.agents.presets as P
+    from metricrl import plugins
 
     pkg = tmp_path / "my_pkg_methods.py"
     pkg.write_text(PLUGIN.replace('name="dbc-cos"', 'name="dbc-cos-ep"').replace('"cos_huber"', '"cos_huber_ep"'))
@@ -100,7 +101,7 @@ def test_installed_packages_register_methods_through_the_entry_point_group(monke
     ep = importlib.metadata.EntryPoint(name="mine", value="my_pkg_methods", group=P.PLUGIN_GROUP)
     monkeypatch.setattr(importlib.metadata, "entry_points",
                         lambda group=None: [ep] if group == P.PLUGIN_GROUP else [])
-    monkeypatch.setattr(P, "_PLUGINS_LOADED", False)
+    monkeypatch.setattr(plugins, "_PLUGINS_LOADED", False)
     monkeypatch.delenv(P.PLUGIN_ENV, raising=False)
     try:
         assert P.get_preset("dbc-cos-ep").d_psi == "cos_huber_ep"

@@ -9,9 +9,9 @@ from __future__ import annotations
 import gymnasium as gym
 
 from .distractions import PIXEL_DISTRACTIONS, STATE_DISTRACTIONS
-from .tasks import PIXEL_TASKS, STATE_TASKS, get_task
+from .tasks import PIXEL_TASKS, STATE_TASKS, Task, get_task
 
-__all__ = ["gym_id", "register_all"]
+__all__ = ["gym_id", "register_all", "register_task_ids"]
 
 NAMESPACE = "metricrl"
 
@@ -19,8 +19,9 @@ NAMESPACE = "metricrl"
 def gym_id(task: str, obs: str = "state", distraction: str = "none") -> str:
     """The registered id of (task, obs, distraction); raises ``ValueError`` for a combination that is not one.
 
-    Only the paper's benchmarks are registered: a task outside the 20 state / 14 pixel tasks (e.g.
-    point_mass/easy with state observations) has no id; build it with :func:`metricrl.envs.make`.
+    The paper's benchmarks are registered, and the tasks of :func:`metricrl.envs.register_task` with either obs
+    type: a paper task outside its 20 state / 14 pixel tasks (e.g. point_mass/easy with state observations) has no
+    id; build it with :func:`metricrl.envs.make`.
     """
     if obs not in ("state", "pixels"):
         raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
@@ -30,8 +31,8 @@ def gym_id(task: str, obs: str = "state", distraction: str = "none") -> str:
     try:
         t = get_task(task, obs=obs)
     except ValueError as e:
-        raise ValueError(f"{e}. Only the benchmark's tasks have gymnasium ids; use metricrl.envs.make(...) for "
-                         "other tasks.") from None
+        raise ValueError(f"{e}. Only the benchmark's tasks (and registered ones) have gymnasium ids; use "
+                         "metricrl.envs.make(...) for other tasks.") from None
     return f"{NAMESPACE}/{t.domain}-{t.task}-{obs}-{distraction}-v0"
 
 
@@ -41,14 +42,23 @@ def _entry(task, obs, distraction, **kwargs):
     return make(task, obs=obs, distraction=distraction, **kwargs)
 
 
+def _register(task: str, obs: str, distraction: str) -> str:
+    env_id = gym_id(task, obs, distraction)
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point=_entry, kwargs={"task": task, "obs": obs, "distraction": distraction},
+                     disable_env_checker=True)
+    return env_id
+
+
 def register_all() -> list[str]:
-    ids = []
-    for obs, tasks, dists in (("state", STATE_TASKS, STATE_DISTRACTIONS), ("pixels", PIXEL_TASKS, PIXEL_DISTRACTIONS)):
-        for t in tasks:
-            for d in dists:
-                env_id = gym_id(t, obs, d)
-                if env_id not in gym.registry:
-                    gym.register(env_id, entry_point=_entry, kwargs={"task": t, "obs": obs, "distraction": d},
-                                 disable_env_checker=True)
-                ids.append(env_id)
-    return ids
+    """The ids of the paper's benchmarks: its 20 state tasks with the state distractions, its 14 pixel tasks with
+    the pixel ones."""
+    return [_register(t, obs, d)
+            for obs, tasks, dists in (("state", STATE_TASKS, STATE_DISTRACTIONS), ("pixels", PIXEL_TASKS, PIXEL_DISTRACTIONS))
+            for t in tasks for d in dists]
+
+
+def register_task_ids(task: Task) -> list[str]:
+    """The ids of a task added by :func:`metricrl.envs.register_task`: both obs types, every distraction."""
+    return [_register(task.name, obs, d)
+            for obs, dists in (("state", STATE_DISTRACTIONS), ("pixels", PIXEL_DISTRACTIONS)) for d in dists]

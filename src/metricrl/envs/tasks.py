@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import difflib
+import logging
 from dataclasses import dataclass
+
+import numpy as np
 
 __all__ = [
     "Task",
@@ -13,8 +16,11 @@ __all__ = [
     "ALL_TASKS",
     "TASKS",
     "get_task",
+    "register_task",
     "NOISE_RATIOS",
 ]
+
+log = logging.getLogger("metricrl")
 
 CONTROL_STEPS_PER_EPISODE = 1000
 
@@ -62,16 +68,17 @@ NOISE_RATIOS: dict[str, float] = {
 
 @dataclass(frozen=True)
 class Task:
-    """One DMC task as the paper runs it."""
+    """One DMC task as the paper runs it (or as a user registered it: :func:`register_task`)."""
 
     name: str                 # "domain/task"
     domain: str
     task: str
     action_repeat: int
     camera_id: int = 0
-    state: bool = True        # in the paper's state benchmark
-    pixels: bool = False      # in the paper's pixel benchmark
+    state: bool = True        # runs with obs=state: the paper's state benchmark, or a registered task
+    pixels: bool = False      # runs with obs=pixels: the paper's pixel benchmark, or a registered task
     noise_ratio: float | None = None   # paper tab:noise-ratios (percent), pixel tasks only
+    registered: bool = False  # added by register_task, not one of the paper's
 
     @property
     def reward_range(self) -> tuple[float, float]:
@@ -113,11 +120,19 @@ def _normalise(name: str) -> str:
     return s
 
 
+def _lookup(key: str) -> Task | None:
+    if key not in TASKS:   # a user's task, registered by a plugin not imported yet in this process
+        from metricrl.plugins import load_plugins
+
+        load_plugins()
+    return TASKS.get(key)
+
+
 def get_task(name: str | Task, obs: str | None = None) -> Task:
     """Look up a task by "domain/task" (also accepts "domain-task").
 
-    With ``obs`` ("state" or "pixels") the task must belong to that benchmark. Unknown names raise a
-    ``ValueError`` listing the valid names and the closest match.
+    With ``obs`` ("state" or "pixels") the task must belong to that benchmark (a registered task belongs to both).
+    Unknown names raise a ``ValueError`` listing the valid names and the closest match.
     """
     if obs not in (None, "state", "pixels"):
         raise ValueError(f"obs={obs!r}: choose 'state' or 'pixels' (or None for any task)")
@@ -125,12 +140,18 @@ def get_task(name: str | Task, obs: str | None = None) -> Task:
         task = name
     else:
         key = _normalise(name)
-        if key not in TASKS:
+        task = _lookup(key)
+        if task is None:
             valid = ALL_TASKS if obs is None else (STATE_TASKS if obs == "state" else PIXEL_TASKS)
+            valid = (*valid, *(n for n, t in TASKS.items() if t.registered))
+            if _in_suite(key):
+                raise ValueError(f"Unknown task {name!r}: it is a DeepMind Control task the paper does not run; "
+                                 f"register it first: register_task({key!r}) from metricrl.envs, in a file named in "
+                                 f"METRICRL_PLUGINS for the command line and sweeps (docs/envs.md \"Your own task\")")
             close = difflib.get_close_matches(key, list(TASKS), n=1, cutoff=0.5)
             hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"Unknown task {name!r}.{hint} Valid tasks: {', '.join(valid)}")
-        task = TASKS[key]
+            raise ValueError(f"Unknown task {name!r}.{hint} Valid tasks: {', '.join(valid)} (another DeepMind "
+                             "Control task: metricrl.envs.register_task, docs/envs.md)")
     if obs == "pixels" and not task.pixels:
         raise ValueError(
             f"Task {task.name!r} is not one of the paper's 14 pixel tasks. Pixel tasks: {', '.join(PIXEL_TASKS)}"
@@ -140,3 +161,63 @@ def get_task(name: str | Task, obs: str | None = None) -> Task:
             f"Task {task.name!r} is not one of the paper's 20 state tasks. State tasks: {', '.join(STATE_TASKS)}"
         )
     return task
+
+
+def _in_suite(name: str) -> bool:
+    """``name`` ("domain/task") is one of dm_control's suite tasks."""
+    from dm_control import suite
+
+    return tuple(name.split("/", 1)) in suite.ALL_TASKS
+
+
+def _whole(x) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, np.integer))
+
+
+def register_task(name: str, action_repeat: int = 4, camera_id: int = 0, overwrite: bool = False) -> Task:
+    """Add a DeepMind Control suite task the paper does not run (e.g. ``"humanoid/walk"``), so that ``task=`` of
+    ``metricrl train``, the sweeps, :func:`make` and the gymnasium ids take it with every distraction.
+
+    ``action_repeat``: agent steps repeat the action this many control steps (the paper: 4, or 8 / 2 for the tasks
+    of App. F.1); ``camera_id``: the camera pixel observations render from. It runs with state and pixel
+    observations, every distraction and ID / OOD evaluation, and gets gymnasium ids. Episodes last 1,000 control
+    steps like the paper's, whatever the task's own time limit. Put the call in a plugin (``$METRICRL_PLUGINS``,
+    as for presets) so that sweeps' trainers and resumes see it. Registering a name again replaces it; a name of
+    the paper's table is refused unless ``overwrite=True`` (it then stays in the paper's benchmark sets)."""
+    name = name.strip() if isinstance(name, str) else name
+    if not isinstance(name, str) or name.count("/") != 1 or not all(name.split("/")):
+        raise ValueError(f"task name {name!r}: use 'domain/task' as dm_control names it, e.g. 'humanoid/walk'")
+    if name in TASKS and not TASKS[name].registered and not overwrite:
+        raise ValueError(f"task {name!r} is one of the paper's: it runs as the paper does (action repeat "
+                         f"{TASKS[name].action_repeat}); pass overwrite=True to change it anyway")
+    if not _whole(action_repeat) or not 1 <= action_repeat <= CONTROL_STEPS_PER_EPISODE:
+        raise ValueError(f"action_repeat={action_repeat!r}: an integer from 1 to {CONTROL_STEPS_PER_EPISODE}")
+    if not _whole(camera_id) or camera_id < 0:
+        raise ValueError(f"camera_id={camera_id!r}: a camera index >= 0 (0: dm_control's default camera)")
+    from dm_control import suite
+
+    domain, task = name.split("/")
+    if not _in_suite(name):
+        same = sorted(f"{d}/{k}" for d, k in suite.ALL_TASKS if d == domain)
+        close = difflib.get_close_matches(name, [f"{d}/{k}" for d, k in suite.ALL_TASKS], n=1, cutoff=0.5)
+        raise ValueError(f"dm_control's suite has no task {name!r}: "
+                         + (f"domain {domain!r} has {', '.join(same)}" if same else
+                            f"no domain {domain!r}{f'; did you mean {close[0]!r}?' if close else ''} (domains: "
+                            f"{', '.join(sorted({d for d, _ in suite.ALL_TASKS}))})"))
+    ncam = suite.load(domain, task).physics.model.ncam   # a missing camera would only show at the first render
+    if camera_id >= ncam:
+        raise ValueError(f"camera_id={camera_id}: {name} has {ncam} camera(s)"
+                         + (f", 0 to {ncam - 1}" if ncam else ": it cannot render pixel observations"))
+    old = TASKS.get(name)
+    paper = old is not None and not old.registered
+    if paper:
+        log.warning("task %r: the paper's settings replaced (overwrite=True): action_repeat %d -> %d, camera %d -> %d",
+                    name, TASKS[name].action_repeat, action_repeat, TASKS[name].camera_id, camera_id)
+    TASKS[name] = spec = Task(name=name, domain=domain, task=task, action_repeat=int(action_repeat),
+                              camera_id=int(camera_id), state=old.state if paper else True,
+                              pixels=old.pixels if paper else True, noise_ratio=old.noise_ratio if paper else None,
+                              registered=True)
+    from .registration import register_task_ids
+
+    register_task_ids(spec)
+    return spec

@@ -1,0 +1,137 @@
+"""register_task: a DeepMind Control task outside the paper's table runs like the paper's, from Python, the
+command line (a plugin in $METRICRL_PLUGINS) and gymnasium; bad registrations are refused, naming the fix."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from metricrl import envs, plugins
+from metricrl.envs import tasks as T
+
+NEW = "point_mass/hard"   # in dm_control's suite, not in the paper's table (which has point_mass/easy only)
+
+
+@pytest.fixture
+def cleanup():
+    """Registrations are process-wide: undo them, gymnasium ids included, for the other tests of this worker."""
+    yield
+    for name in [n for n, t in T.TASKS.items() if t.registered]:
+        del T.TASKS[name]
+        for env_id in [i for i in gym.registry if i.startswith(f"metricrl/{name.replace('/', '-')}-")]:
+            del gym.registry[env_id]
+
+
+def test_a_registered_task_runs_with_state_and_pixels_and_its_own_action_repeat(cleanup):
+    assert NEW not in T.TASKS and NEW not in envs.ALL_TASKS
+    task = envs.register_task(NEW, action_repeat=5, camera_id=1)
+    assert envs.get_task("point_mass-hard") == task and task.registered and task.episode_steps == 200
+    assert envs.get_task(NEW, obs="state") == envs.get_task(NEW, obs="pixels") == task
+    env = envs.make(NEW, obs="state", distraction="gaussian", noise_dim=3, seed=0)
+    obs, info = env.reset()
+    assert obs.shape == (4 + 3,) and info["clean_obs"].shape == (4,)   # point_mass: position (2) + velocity (2)
+    steps, truncated, total = 0, False, 0.0
+    while not truncated:
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps, total = steps + 1, total + reward
+        assert not terminated and 0.0 <= reward <= 5.0   # up to action_repeat per agent step
+    assert steps == 1000 // 5
+    env.close()
+    pix = envs.make(NEW, obs="pixels", distraction="images_gray", seed=0)
+    frame, _ = pix.reset()
+    assert frame.shape == (9, 84, 84) and frame.dtype == np.uint8 and frame.std() > 0
+    pix.close()
+    g = gym.make(envs.gym_id(NEW, "state", "random_projection"), seed=0)
+    assert g.reset()[0].shape == (4 + 32,)
+    g.close()
+
+
+def test_the_camera_chosen_is_the_one_rendered(cleanup):
+    frames = []
+    for cam in (0, 1):
+        envs.register_task(NEW, camera_id=cam)
+        e = envs.make(NEW, obs="pixels", distraction="none", seed=3)
+        frames.append(e.reset()[0])
+        e.close()
+    assert not np.array_equal(frames[0], frames[1])   # point_mass's cam0 and cam1 look at it from elsewhere
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(name="cheetah/fly"), r"no task 'cheetah/fly': domain 'cheetah' has cheetah/run"),
+    (dict(name="chetah/run"), r"no domain 'chetah'; did you mean 'cheetah/run'\?"),
+    (dict(name="humanoid"), r"use 'domain/task'"),
+    (dict(name=3), r"use 'domain/task'"),
+    (dict(name=NEW, action_repeat=0), r"action_repeat=0: an integer from 1 to 1000"),
+    (dict(name=NEW, action_repeat=2.5), r"action_repeat=2.5"),
+    (dict(name=NEW, action_repeat=True), r"action_repeat=True"),
+    (dict(name=NEW, camera_id=-1), r"camera_id=-1: a camera index >= 0"),
+    (dict(name=NEW, camera_id=2), r"camera_id=2: point_mass/hard has 2 camera\(s\), 0 to 1"),
+    (dict(name="cheetah/run", action_repeat=2), r"one of the paper's: it runs as the paper does \(action repeat 4\)"),
+])
+def test_bad_registrations_are_refused_and_register_nothing(kwargs, match, cleanup):
+    before = dict(T.TASKS)
+    with pytest.raises(ValueError, match=match):
+        envs.register_task(**kwargs)
+    assert T.TASKS == before
+
+
+def test_a_paper_task_changes_only_with_overwrite_and_says_so(cleanup, caplog, monkeypatch):
+    paper = T.TASKS["cheetah/run"]
+    monkeypatch.setitem(T.TASKS, "cheetah/run", paper)   # restored after the test
+    with caplog.at_level("WARNING", logger="metricrl"):
+        envs.register_task("cheetah/run", action_repeat=2, overwrite=True)
+    assert envs.get_task("cheetah/run").action_repeat == 2
+    assert "the paper's settings replaced (overwrite=True): action_repeat 4 -> 2" in caplog.text
+
+
+def test_an_unknown_task_names_register_task_and_lists_registered_ones(cleanup):
+    envs.register_task(NEW)
+    with pytest.raises(ValueError, match=r"Unknown task 'point_mass/harder'\. Did you mean 'point_mass/hard'\?.*"
+                                         r"point_mass/hard \(another DeepMind Control task: "
+                                         r"metricrl.envs.register_task"):
+        envs.get_task("point_mass/harder")
+
+
+def test_a_plugin_registering_a_task_is_found_by_get_task_and_the_tasks_command(tmp_path, monkeypatch, cleanup,
+                                                                                 capsys):
+    plugin = tmp_path / "my_tasks.py"
+    plugin.write_text(f"from metricrl.envs import register_task\nregister_task({NEW!r}, action_repeat=8)\n")
+    monkeypatch.setattr(plugins, "_PLUGINS_LOADED", False)
+    monkeypatch.setenv(plugins.PLUGIN_ENV, str(plugin))
+    monkeypatch.delitem(sys.modules, "metricrl_plugin_my_tasks", raising=False)
+    assert envs.get_task(NEW).action_repeat == 8   # not yet known: the plugins are imported, then it is
+    from metricrl.cli import main
+
+    assert main(["tasks"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(NEW))
+    assert line.split() == [NEW, "8", "-", "-", "registered"]
+
+
+def test_a_trainer_process_finds_the_task_of_its_plugin(tmp_path):
+    """What a sweep's trainer (or a resume) does: a fresh process, the plugin named in the environment only."""
+    plugin = tmp_path / "my_tasks.py"
+    plugin.write_text(f"from metricrl.envs import register_task\nregister_task({NEW!r}, action_repeat=8)\n")
+    env = {**os.environ, plugins.PLUGIN_ENV: str(plugin), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "metricrl", "train", f"task={NEW}", "agent=sac", "distraction=gaussian",
+           "num_envs=2", "eval_episodes=2", "steps=250", "init_steps=100", "init_updates=2", "batch_size=16",
+           "eval_every=250", "df_k=4", "quiet=true", "threads=1", f"out={out}"]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    # 125 agent steps per episode at action repeat 8: two envs end their first episode at step 250
+    assert summary["status"] == "finished" and summary["step"] == 250 and summary["task"] == NEW
+    import yaml
+
+    assert yaml.safe_load((out / "resolved.yaml").read_text())["episode_steps"] == 125
+    done = subprocess.run(cmd, env={k: v for k, v in env.items() if k != plugins.PLUGIN_ENV},
+                          capture_output=True, text=True, timeout=300)
+    # without the plugin: the task is named as dm_control's, and how to register it
+    assert done.returncode != 0 and "Unknown task 'point_mass/hard': it is a DeepMind Control task the paper does " \
+        "not run; register it first: register_task('point_mass/hard')" in done.stderr
