@@ -4,6 +4,8 @@ trainer); switching it to the real `python -m metricrl train` needs no other cha
 import dataclasses
 import json
 import math
+import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -69,7 +71,7 @@ def test_local_says_when_its_runs_ask_for_more_threads_than_cores(tiny, monkeypa
 
     sweep, root = tiny
     runs = sweep.runs(root, TINY)  # 2 runs
-    monkeypatch.setattr(L.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
     L.launch_local(runs, train_cmd=TRAIN_CMD, threads=2, jobs=2, progress=False)
     assert "2 runs at a time x threads=2 is more threads than this machine's 2 cores" in capsys.readouterr().err
     for threads, jobs in ((1, 2), (2, 1), (1, 5), (1, "auto")):  # 5 jobs, but only 2 runs
@@ -143,7 +145,7 @@ def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypa
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(L, "_wait_submitit", interrupted)
+    monkeypatch.setattr(L.slurm, "_wait_submitit", interrupted)
     sweep, root = tiny
     runs = sweep.runs(root, TINY)
     with pytest.raises(KeyboardInterrupt):
@@ -160,7 +162,7 @@ def test_ctrl_c_while_waiting_on_slurm_says_the_jobs_keep_running(tiny, monkeypa
 
 
 def test_a_trainer_that_fails_before_its_summary_is_not_told_to_just_rerun():
-    from metricrl.experiments.launch import _why_failed
+    from metricrl.experiments.launch.runs import _why_failed
 
     assert "a rerun fails the same way until its cause is fixed" in _why_failed(1, "partial")
     for rc in (-9, 124, 130, 143, None):   # stopped from outside: a rerun resumes
@@ -172,7 +174,7 @@ def test_launchers_that_cannot_start_fail_with_the_fix_and_exit_2(tiny, monkeypa
 
     sweep, root = tiny
     runs = sweep.runs(root, TINY)
-    monkeypatch.setattr(L.shutil, "which", lambda name: None)  # a machine without sbatch
+    monkeypatch.setattr(shutil, "which", lambda name: None)  # a machine without sbatch
     with pytest.raises(L.LaunchError, match="no Slurm.*slurm.cluster=local"):
         launch_sweep(runs, "tiny", root, "slurm", train_cmd=TRAIN_CMD, progress=False)
     assert not any(r.run_dir.exists() for r in runs)  # nothing ran quietly on this machine instead
@@ -223,7 +225,7 @@ def test_a_trainer_killed_outright_is_reported_killed_with_the_fix_not_running(t
 
 
 def test_a_trainer_that_exits_with_an_error_over_a_stale_running_summary_is_not_called_killed():
-    from metricrl.experiments.launch import _outcome
+    from metricrl.experiments.launch.runs import _outcome
     import tempfile
 
     d = Path(tempfile.mkdtemp())
@@ -330,11 +332,11 @@ def test_a_stop_signal_keeps_its_name_when_ray_turns_it_into_a_plain_keyboardint
     from metricrl.experiments.sweeps import _signals_as_ctrl_c
 
     with _signals_as_ctrl_c():
-        assert L._stop_label(KeyboardInterrupt()) == "Ctrl-C"
+        assert L.runs._stop_label(KeyboardInterrupt()) == "Ctrl-C"
         L.Stopped("SIGTERM")                     # what the handler raises, inside ray.wait
-        assert L._stop_label(KeyboardInterrupt()) == "SIGTERM"   # it printed 'Ctrl-C: stopping 1 Ray task(s)'
+        assert L.runs._stop_label(KeyboardInterrupt()) == "SIGTERM"   # it printed 'Ctrl-C: stopping 1 Ray task(s)'
     with _signals_as_ctrl_c():                   # the next sweep starts afresh
-        assert L._stop_label(KeyboardInterrupt()) == "Ctrl-C"
+        assert L.runs._stop_label(KeyboardInterrupt()) == "Ctrl-C"
 
 
 def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster, monkeypatch):
@@ -463,7 +465,7 @@ def test_a_trainer_refused_by_another_ones_lock_is_busy_not_failed(tmp_path, mon
     cmd = [sys.executable, str(refuse)]
     o = L.launch_local(runs[:1], train_cmd=cmd, jobs=1, progress=False)[0]
     assert (o.rc, o.taken) == (2, "")  # no one holds runs[0]: a plain failure
-    monkeypatch.setattr(L, "taken", lambda run_dir: "")  # the check before the start saw the run free ...
+    monkeypatch.setattr(L.local, "taken", lambda run_dir: "")  # the check before the start saw the run free ...
     runs[1].run_dir.mkdir(parents=True)
     with open(runs[1].run_dir / ".lock", "a+") as held:
         fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # ... and the other sweep's trainer locked it just after
@@ -564,7 +566,7 @@ def test_slurm_arrays_are_cut_to_max_array_size_and_sized_per_run_memory(tmp_pat
     f.write_text("grid:\n  obs: [state, pixels]\n  agent: [sac]\nbase: {task: cartpole/balance}\n"
                  "seeds: [1, 2, 3]\n")
     runs = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none"})
-    monkeypatch.setattr(L.shutil, "which", lambda name: f"/usr/bin/{name}")   # a login node
+    monkeypatch.setattr(shutil, "which", lambda name: f"/usr/bin/{name}")   # a login node
     monkeypatch.setattr(submitit, "AutoExecutor", _FakeExecutor)
     _FakeExecutor.made.clear()
     out = L.launch_slurm(runs, train_cmd=TRAIN_CMD, progress=False, folder=tmp_path / "logs",
@@ -587,7 +589,7 @@ def test_slurm_mem_gb_below_a_pixel_replay_buffer_is_refused_before_submitting(t
     f = tmp_path / "px.yaml"
     f.write_text("grid:\n  agent: [sac]\nbase: {task: cartpole/balance, obs: pixels}\nseeds: [1]\n")
     runs = load_sweep(str(f)).runs(tmp_path / "runs", {"distraction": "none"})
-    monkeypatch.setattr(L.shutil, "which", lambda name: f"/usr/bin/{name}")
+    monkeypatch.setattr(shutil, "which", lambda name: f"/usr/bin/{name}")
     monkeypatch.setattr(submitit, "AutoExecutor", _FakeExecutor)
     _FakeExecutor.made.clear()
     with pytest.raises(L.LaunchError, match=r"slurm.mem_gb=16 is too little .* replay buffer holds 2\d\.\d GB"
@@ -600,7 +602,8 @@ def test_slurm_mem_gb_below_a_pixel_replay_buffer_is_refused_before_submitting(t
 
 
 def test_slurm_time_is_read_as_sbatch_reads_it():
-    from metricrl.experiments.launch import LaunchError, _parse_time
+    from metricrl.experiments.launch import LaunchError
+    from metricrl.experiments.launch.options import _parse_time
 
     # minutes, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS (sbatch --time); seconds round up to a minute
     cases = {90: 90, "90": 90, "1:30": 2, "01:30:00": 90, "2-12": 2 * 1440 + 720, "1-00:30": 1470,
@@ -632,15 +635,14 @@ def test_a_dry_run_refuses_the_slurm_options_a_launch_would(tiny, tmp_path, caps
 
 def test_a_slurm_dry_run_on_a_machine_without_sbatch_says_the_launch_would_be_refused(tiny, tmp_path, capsys,
                                                                                       monkeypatch):
-    from metricrl.experiments import launch as L
 
     base = [str(tmp_path / "tiny.yaml"), f"root={tmp_path / 'runs'}", "launcher=slurm", "dry_run=true"]
-    monkeypatch.setattr(L.shutil, "which", lambda name: None)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
     assert main_sweep(base) == 0
     assert "warning: this machine has no Slurm (no `sbatch` on PATH)" in capsys.readouterr().err
     assert main_sweep(base + ["slurm.cluster=local"]) == 0       # runs here through submitit: nothing to say
     assert "sbatch" not in capsys.readouterr().err
-    monkeypatch.setattr(L.shutil, "which", lambda name: "/usr/bin/" + name)   # a login node
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)   # a login node
     assert main_sweep(base) == 0
     assert "sbatch" not in capsys.readouterr().err
 
@@ -669,7 +671,7 @@ def test_an_interrupted_sweep_replaces_the_previous_summary(tiny, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(L, "launch", interrupted)
+    monkeypatch.setattr(L.sweep, "launch", interrupted)
     with pytest.raises(KeyboardInterrupt):
         launch_sweep(runs, "tiny", root, "local", train_cmd=TRAIN_CMD, jobs=1, timeout=60, progress=False)
     now = json.loads(path.read_text())   # not the first invocation's "done: 1" of 1 run

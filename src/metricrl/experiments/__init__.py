@@ -1,4 +1,4 @@
-"""Experiments at scale: named sweeps (sweeps.py + sweeps/*.yaml), launchers (launch.py: local, submitit,
+"""Experiments at scale: named sweeps (sweeps.py + sweeps/*.yaml), launchers (the launch package: local, submitit,
 ray) and reports (the report package). See docs/experiments.md."""
 
 from __future__ import annotations

@@ -648,9 +648,9 @@ def _signals_as_ctrl_c():
 
         raise Stopped(signal.Signals(signum).name)
 
-    from metricrl.experiments import launch
+    from metricrl.experiments.launch import runs as launch_runs
 
-    launch._LAST_STOP = None   # a Ctrl-C of this sweep is not named after an earlier sweep's SIGTERM
+    launch_runs._LAST_STOP = None   # a Ctrl-C of this sweep is not named after an earlier sweep's SIGTERM
     old = {}
     for sig in (signal.SIGTERM, signal.SIGHUP):
         if signal.getsignal(sig) != signal.SIG_IGN:
