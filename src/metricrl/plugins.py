@@ -38,7 +38,7 @@ def load_plugins() -> list[str]:
         if not item:
             continue
         try:
-            if item.endswith(".py") or os.sep in item:
+            if _is_path(item):
                 path = Path(item).expanduser().resolve()
                 if not path.is_file():
                     raise FileNotFoundError(f"no such file {path}")
@@ -54,3 +54,17 @@ def load_plugins() -> list[str]:
                              "or .py files that register presets, distances or tasks") from e
         done.append(item)
     return done
+
+
+def _is_path(item: str) -> bool:
+    return item.endswith(".py") or os.sep in item
+
+
+def absolute_plugin_env(value: str | None = None) -> str | None:
+    """``$METRICRL_PLUGINS`` (or ``value``) with its file paths made absolute, module names kept: what a trainer
+    started in another working folder (a Ray worker's is its raylet's) must be given. None when unset or empty."""
+    value = os.environ.get(PLUGIN_ENV) if value is None else value
+    items = [x.strip() for x in (value or "").split(",") if x.strip()]
+    if not items:
+        return None
+    return ",".join(str(Path(x).expanduser().resolve()) if _is_path(x) else x for x in items)

@@ -117,7 +117,8 @@ def main(argv: list[str]) -> int:
     summary = {"status": "failed" if fail else "finished", "step": steps[-1] if steps else 0,
                "budget": budget, "window": [lo, hi],
                **{k: last.get(k) for k in ("return_id", "return_ood", "df_id", "df_ood")},
-               "fake_cwd": str(Path.cwd())}  # where relative paths (media_dir=clips) were read from
+               "fake_cwd": str(Path.cwd()),  # where relative paths (media_dir=clips) were read from
+               "fake_plugins": os.environ.get("METRICRL_PLUGINS")}
     (out / "summary.json").write_text(json.dumps(summary))
     return 1 if fail else 0
 

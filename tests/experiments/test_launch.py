@@ -353,6 +353,45 @@ def test_ray_runs_a_relative_root_where_the_sweep_was_started(tiny, ray_cluster,
         assert json.loads((root.parent / r.run_dir / "summary.json").read_text())["fake_cwd"] == str(root.parent)
 
 
+def test_a_slurm_job_gets_the_plugins_of_the_machine_it_was_submitted_from(tiny, monkeypatch):
+    """A cluster with SBATCH_EXPORT=NONE starts jobs without the submitting shell's environment, and a job's
+    working folder may be another: the job carries METRICRL_PLUGINS (absolute) itself, through a requeue too."""
+    import pickle
+
+    from metricrl.experiments.launch import TrainJob
+
+    sweep, root = tiny
+    monkeypatch.chdir(root.parent)
+    monkeypatch.setenv("METRICRL_PLUGINS", "my_methods.py")
+    run = sweep.runs(root, TINY)[0]
+    job = pickle.loads(pickle.dumps(TrainJob(build_command(run, TRAIN_CMD), str(run.run_dir), 1, 60)))
+    monkeypatch.delenv("METRICRL_PLUGINS")   # the job's node: none of it, and another working folder
+    (root.parent / "node").mkdir()
+    monkeypatch.chdir(root.parent / "node")
+    assert job() == 0
+    assert json.loads((run.run_dir / "summary.json").read_text())["fake_plugins"] == str(root.parent / "my_methods.py")
+    submitit = need_submitit()
+    again = submitit.helpers.DelayedSubmission(job)._checkpoint_function().function   # the requeued job
+    assert again.env == {"METRICRL_PLUGINS": str(root.parent / "my_methods.py")}
+
+
+def test_ray_trainers_get_the_sweeps_plugins_with_absolute_paths(tiny, ray_cluster, monkeypatch):
+    """A Ray cluster's workers have the environment of its start, not the driver's: a METRICRL_PLUGINS set for the
+    sweep never reached the trainers (a user's preset or task was unknown there), and a relative path in it
+    names another file from a worker's working folder."""
+    sweep, root = tiny
+    monkeypatch.chdir(root.parent)
+    Path("my_methods.py").write_text("# a user's presets and tasks\n")
+    monkeypatch.setenv("METRICRL_PLUGINS", "my_methods.py,some_installed_module")   # after the cluster started
+    runs = sweep.runs(root, TINY)
+    s = launch_sweep(runs, "tiny", root, "ray", train_cmd=TRAIN_CMD, timeout=60, progress=False,
+                     options={"num_cpus_per_run": 1})
+    assert (s["done"], s["failed"]) == (2, 0), s
+    for r in runs:
+        got = json.loads((r.run_dir / "summary.json").read_text())["fake_plugins"]
+        assert got == f"{root.parent / 'my_methods.py'},some_installed_module"
+
+
 def _slow_sweep_with_two_runs_training(tmp_path, n_seeds):
     """A local sweep (jobs=2) of 60 s fake runs, returned once two of them have started: (process, runs)."""
     import shlex

@@ -13,19 +13,20 @@ from typing import Any, Sequence
 
 from metricrl.experiments.sweeps import Run
 from metricrl.experiments.launch.runs import (
-    LaunchError, Outcome, _bar, _log, _outcome, _stop_label, build_command, execute, run_state, taken,
+    LaunchError, Outcome, _bar, _log, _outcome, _stop_label, build_command, execute, forwarded_env, run_state,
+    taken,
 )
 from metricrl.experiments.launch.options import _ray_too_big, ray_options
 
 
-def _ray_execute(cmd, run_dir, threads, timeout, cwd=None):
+def _ray_execute(cmd, run_dir, threads, timeout, cwd=None, env=None):
     # a Ray worker can be killed outright (Ctrl-C's shutdown, a cancel, a lost node) without running any Python
     # handler: the trainer (its own session) would train on as an orphan holding the run's lock
     if why := taken(run_dir):
         return why
     # the sweep's folder where this node has it (a shared file system): a worker's own is its raylet's
     return execute(cmd, run_dir, threads, timeout, die_with_parent=True,
-                   cwd=cwd if cwd and os.path.isdir(cwd) else None)
+                   cwd=cwd if cwd and os.path.isdir(cwd) else None, env=env)
 
 
 def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: float | None = None,
@@ -71,8 +72,9 @@ def launch_ray(runs: Sequence[Run], train_cmd=None, threads: int = 1, timeout: f
         # absolute paths: a worker's working directory is its raylet's (where `ray start` ran), not this one's,
         # so a relative root=runs would train into another folder (another node's disk) than the one checked here
         there = [dataclasses.replace(r, run_dir=Path(r.run_dir).absolute()) for r in runs]
-        refs = {task.remote(build_command(a, train_cmd, threads), str(a.run_dir), threads, timeout, os.getcwd()): r
-                for r, a in zip(runs, there)}
+        env = forwarded_env()   # the workers of a cluster started elsewhere lack this process's METRICRL_PLUGINS
+        refs = {task.remote(build_command(a, train_cmd, threads), str(a.run_dir), threads, timeout, os.getcwd(),
+                            env): r for r, a in zip(runs, there)}
         out: list[Outcome] = []
         bar = _bar(len(runs), progress, "runs")
         left = list(refs)

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 
 from metricrl.cli import DIE_WITH_PARENT_ENV
 from metricrl.experiments.sweeps import Run
+from metricrl.plugins import PLUGIN_ENV, absolute_plugin_env
 
 LAUNCHERS = ("local", "slurm", "ray")
 DEFAULT_TRAIN_CMD = (sys.executable, "-m", "metricrl", "train")
@@ -126,8 +127,17 @@ def execs_trainer(cmd: Sequence[str]) -> bool:
     return len(cmd) >= 2 and Path(cmd[0]).name == "metricrl" and cmd[1] == "train"
 
 
-def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
-    env = dict(os.environ)
+def forwarded_env() -> dict[str, str]:
+    """What a trainer started on a cluster's worker needs from this process's environment, which the worker does not
+    inherit (a Ray cluster's workers have the environment of ``ray start``; a Slurm cluster may export none):
+    ``METRICRL_PLUGINS``, with its file paths made absolute, so that the trainer finds the user's presets and
+    tasks. The node's own settings (``MUJOCO_GL``, CUDA) are left as the node has them."""
+    plugins = absolute_plugin_env()
+    return {PLUGIN_ENV: plugins} if plugins else {}
+
+
+def _env(threads: int, die_with_parent: bool = False, extra: dict[str, str] | None = None) -> dict[str, str]:
+    env = {**os.environ, **(extra or {})}
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[k] = str(threads)
     env.pop(DIE_WITH_PARENT_ENV, None)
@@ -138,10 +148,11 @@ def _env(threads: int, die_with_parent: bool = False) -> dict[str, str]:
 
 def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: float | None = None,
             on_start=None, die_with_parent: bool = False, blocked: Sequence[int] = (),
-            cwd: str | None = None) -> int:
+            cwd: str | None = None, env: dict[str, str] | None = None) -> int:
     """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out).
     ``blocked``: signals the trainer never receives (a blocked mask survives fork and exec). ``cwd``: where
-    relative paths of the command (``media_dir=clips``) are read from (None: this process's folder)."""
+    relative paths of the command (``media_dir=clips``) are read from (None: this process's folder). ``env``:
+    variables set on top of this process's environment (:func:`forwarded_env` of the process that launched it)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "run.log", "ab") as log:
@@ -150,7 +161,7 @@ def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: 
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if blocked else None
         try:  # blocked here for the instant of the fork only: one arriving meanwhile is delivered just after
             proc = subprocess.Popen(list(map(str, cmd)), stdout=log, stderr=subprocess.STDOUT,
-                                    env=_env(threads, die_with_parent and execs_trainer(cmd)),
+                                    env=_env(threads, die_with_parent and execs_trainer(cmd), env),
                                     start_new_session=True, cwd=cwd)
         finally:
             if mask is not None:

@@ -14,7 +14,8 @@ from typing import Any, Sequence
 
 from metricrl.experiments.sweeps import Run
 from metricrl.experiments.launch.runs import (
-    LaunchError, Outcome, _bar, _log, _outcome, _stop_label, build_command, execute, run_state, taken, terminate,
+    LaunchError, Outcome, _bar, _log, _outcome, _stop_label, build_command, execute, forwarded_env, run_state, taken,
+    terminate,
 )
 from metricrl.experiments.launch.options import _check_memory, run_memory_gb, slurm_options
 
@@ -58,8 +59,11 @@ class TrainJob:
     runs its logging.config.dictConfig, which closes every logging handler already set up, so only the slurm
     launcher imports it.)"""
 
-    def __init__(self, cmd: Sequence[str], run_dir: str, threads: int = 1, timeout: float | None = None):
+    def __init__(self, cmd: Sequence[str], run_dir: str, threads: int = 1, timeout: float | None = None,
+                 env: dict[str, str] | None = None):
         self.cmd, self.run_dir, self.threads, self.timeout = list(cmd), str(run_dir), threads, timeout
+        # taken where the job is submitted: a cluster with SBATCH_EXPORT=NONE gives the job none of it
+        self.env = forwarded_env() if env is None else dict(env)
         self._proc: subprocess.Popen | None = None
 
     def __call__(self) -> int | str:
@@ -72,14 +76,14 @@ class TrainJob:
         # die_with_parent: a job process killed outright (submitit local's cancel) stops its trainer too.
         usr = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), signal.SIGUSR2)
         return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep, die_with_parent=True,
-                       blocked=(usr,))
+                       blocked=(usr,), env=self.env)
 
     def checkpoint(self, *args: Any, **kwargs: Any):
         submitit = import_submitit()
 
         if self._proc is not None:
             terminate(self._proc)
-        fresh = TrainJob(self.cmd, self.run_dir, self.threads, self.timeout)
+        fresh = TrainJob(self.cmd, self.run_dir, self.threads, self.timeout, self.env)
         return submitit.helpers.DelayedSubmission(fresh, *args, **kwargs)
 
     def __getstate__(self):
