@@ -135,3 +135,36 @@ def test_a_trainer_process_finds_the_task_of_its_plugin(tmp_path):
     # without the plugin: the task is named as dm_control's, and how to register it
     assert done.returncode != 0 and "Unknown task 'point_mass/hard': it is a DeepMind Control task the paper does " \
         "not run; register it first: register_task('point_mass/hard')" in done.stderr
+
+
+TINY = ["num_envs=2", "eval_episodes=2", "max_episode_steps=10", "batch_size=8", "init_steps=20", "init_updates=2",
+        "eval_every=20", "quiet=true", "threads=1", "replay_capacity=200", "df_k=4", "checkpoint_minutes=0",
+        "agent=sac", f"task={NEW}", "agent.hidden_dim=32", "agent.feature_dim=8"]
+
+
+def test_a_run_does_not_resume_or_evaluate_under_another_registration_of_its_task(tmp_path, cleanup):
+    """config.yaml holds action_repeat=null (the task's) and no camera: a plugin edited between two attempts
+    resumed the run with another action repeat, or rendered it from another camera, and said nothing."""
+    from metricrl.training import ConfigError, train
+    from metricrl.training.evaluate_run import evaluate_run
+
+    envs.register_task(NEW, action_repeat=5)
+    state = [*TINY, "distraction=gaussian", f"out={tmp_path / 's'}"]
+    train([*state, "steps=40"])
+    envs.register_task(NEW, action_repeat=4)
+    with pytest.raises(ConfigError, match=r"trained point_mass/hard with action_repeat=5, but the task is registered "
+                                          r"with action_repeat=4 now: register it as it was \(register_task\("
+                                          r"'point_mass/hard', action_repeat=5\) .* to resume it, or pass a new "
+                                          r"out=<dir>"):
+        train([*state, "steps=60"])
+    with pytest.raises(ConfigError, match=r"action_repeat=5\) in the METRICRL_PLUGINS file\) to evaluate it$"):
+        evaluate_run(tmp_path / "s")
+    envs.register_task(NEW, action_repeat=5)
+    assert json.loads((train([*state, "steps=60"]) / "summary.json").read_text())["step"] == 60   # as it was: resumes
+
+    envs.register_task(NEW, camera_id=1)
+    pixels = [*TINY, "obs=pixels", "distraction=none", "agent.hidden_dim=16", f"out={tmp_path / 'p'}"]
+    train([*pixels, "steps=40"])
+    envs.register_task(NEW, camera_id=0)
+    with pytest.raises(ConfigError, match=r"with camera_id=1, but the task is registered with camera_id=0"):
+        train([*pixels, "steps=60"])

@@ -23,6 +23,7 @@ from metricrl import yamlio
 from metricrl.training import checkpoint as ckpt
 from metricrl.training.config import MEDIA_KEYS, RUNTIME_KEYS, ConfigError, TrainConfig, build_config, \
     distraction_uses, env_settings, load_run_config, recorded_media, resolve_agent_spec, run_locked
+from metricrl.training.run_folder import check_task_settings
 
 log = logging.getLogger("metricrl")
 
@@ -205,6 +206,7 @@ def evaluate_run(run_dir: str | Path, overrides: dict[str, Any] | None = None, e
     if not ckpt.has_state(run_dir / "checkpoint"):
         raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint/state.pt): runs checkpoint every "
                           "checkpoint_minutes and at the end; evaluate after one was written")
+    check_task_settings(run_dir, cfg, "evaluate it")
     saved = _saved_config(run_dir)
     spec = resolve_agent_spec(cfg)
     # media folders given anew stand in for the run's in `base` too: a relative path in config.yaml may not resolve

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from metricrl.training.config import (
-    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, media_abspaths, recorded_media,
+    DEFAULT_REPLAY_CAPACITY, ConfigError, TrainConfig, config_differences, load_run_config, media_abspaths,
+    recorded_media,
 )
 from metricrl.training.scoring import reporting_window
 
@@ -73,6 +74,31 @@ def check_media_folders(run_dir: Path, cfg: TrainConfig) -> None:
             raise ConfigError(
                 f"{key}={getattr(cfg, key)} is {here} from this folder ({Path.cwd()}), but the run in "
                 f"{run_dir} trained on {was}; rerun the command from the folder it was started in")
+
+
+def check_task_settings(run_dir: Path, cfg: TrainConfig, action: str = "resume it, or pass a new out=<dir>") -> None:
+    """The task's own settings, which config.yaml does not hold (its action repeat unless ``action_repeat=`` was
+    given, and the camera of pixel runs), are those the run trained with (resolved.yaml): a task of
+    ``register_task`` registered otherwise since would go on as another run, with nothing to tell."""
+    from metricrl.envs import get_task
+
+    try:
+        was = load_run_config(Path(run_dir) / "resolved.yaml")
+    except ConfigError:
+        return   # not started yet, or a run from before that record
+    task = get_task(cfg.task)
+    diffs = []
+    if cfg.action_repeat is None and was.get("action_repeat") is not None \
+            and float(was["action_repeat"]) != float(task.action_repeat):
+        diffs.append(("action_repeat", was["action_repeat"], task.action_repeat))
+    if cfg.obs == "pixels" and was.get("camera_id") is not None and int(was["camera_id"]) != task.camera_id:
+        diffs.append(("camera_id", was["camera_id"], task.camera_id))
+    if diffs:
+        then = ", ".join(f"{k}={a}" for k, a, _ in diffs)
+        raise ConfigError(
+            f"{run_dir} trained {cfg.task} with {then}, but the task is registered with "
+            f"{', '.join(f'{k}={b}' for k, _, b in diffs)} now: register it as it was (register_task({cfg.task!r}, "
+            f"{then}) in the METRICRL_PLUGINS file) to {action}")
 
 
 def finished_step(run_dir: Path, steps: int) -> int | None:

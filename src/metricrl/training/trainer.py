@@ -34,7 +34,7 @@ from metricrl.training.config import (
 from metricrl.training.host import check_replay_memory, default_threads, human_size, out_of_memory, pick_device
 from metricrl.training.logging import CsvLog, LossWindow, Sinks
 from metricrl.training.run_folder import (
-    check_media_folders, finished_step, run_differences, write_fix, write_summary,
+    check_media_folders, check_task_settings, finished_step, run_differences, write_fix, write_summary,
 )
 from metricrl.training.scoring import EVAL_COLUMNS, make_eval_envs, score_agent
 
@@ -107,6 +107,7 @@ class Trainer:
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
                     "pass a new out=<dir> or delete that folder")
             check_media_folders(self.run_dir, cfg)
+            check_task_settings(self.run_dir, cfg)
         self.ckpt_dir = self.run_dir / "checkpoint"
         self._check_replay_kept()
         # unchanged: not rewritten (a read-only copy of a finished run then says "nothing to do")
@@ -187,6 +188,7 @@ class Trainer:
         # the nulls / auto values became for this task, obs type and machine
         resolved = {"action_repeat": int(self.action_repeat) if float(self.action_repeat).is_integer()
                     else float(self.action_repeat), "episode_steps": self.episode_len,
+                    "camera_id": int(self.task.camera_id),
                     "eval_every": self.eval_every, "log_every": resolved_log_every(cfg),
                     "replay_capacity": int(capacity),
                     "threads": torch.get_num_threads(), "device": str(self.device),
