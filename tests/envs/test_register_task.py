@@ -168,3 +168,28 @@ def test_a_run_does_not_resume_or_evaluate_under_another_registration_of_its_tas
     envs.register_task(NEW, camera_id=0)
     with pytest.raises(ConfigError, match=r"with camera_id=1, but the task is registered with camera_id=0"):
         train([*pixels, "steps=60"])
+
+
+def test_a_sweep_over_runs_of_a_task_registered_otherwise_since_stops_before_launching(tmp_path, capsys, cleanup):
+    from metricrl.experiments import sweeps as sw
+    from metricrl.training import build_config, parse_overrides
+    from metricrl.training.config import resolve_agent_spec, save_yaml, to_dict
+
+    envs.register_task(NEW, action_repeat=5)
+    f = tmp_path / "mine.yaml"
+    f.write_text(f"base: {{obs: state, distraction: gaussian, task: {NEW}, steps: 1500, agent: sac}}\nseeds: [1, 2]\n")
+    args = [str(f), f"root={tmp_path / 'runs'}", "dry_run=true", "progress=false"]
+    _, runs, _ = sw.resolve_runs(args)
+    for r in runs:   # what `metricrl train` writes before its first episode: config.yaml and resolved.yaml
+        cfg = build_config(parse_overrides([*r.args(), f"out={r.run_dir}"]))
+        r.run_dir.mkdir(parents=True)
+        save_yaml(to_dict(cfg, resolve_agent_spec(cfg)), r.run_dir / "config.yaml")
+        save_yaml({"action_repeat": 5, "camera_id": 0}, r.run_dir / "resolved.yaml")
+    assert sw.main_sweep(args) == 0, capsys.readouterr().err
+    envs.register_task(NEW, action_repeat=4)
+    capsys.readouterr()
+    assert sw.main_sweep(args) == 2
+    err = capsys.readouterr().err
+    assert "1 configuration(s) of this sweep differ from the runs already in their folders" in err, err
+    assert "with action_repeat=5, but the task is registered with action_repeat=4 now" in err
+    assert "to resume them" in err and "or a changed task as it was" in err

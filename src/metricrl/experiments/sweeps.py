@@ -452,15 +452,16 @@ def validate_runs(runs: list[Run], here: bool = True) -> None:
             "are named by the overrides, not by a preset's contents, so an edited plugin preset or a changed "
             f"default lands in the same folder):\n{shown}{more}\nFinished runs would be skipped as if they were "
             "the new configuration, and the others refused. Register the changed method under a new name "
-            "(get_preset(...).replace(name=...)), or pass root=<a new folder>; nothing was launched.")
+            "(get_preset(...).replace(name=...)) or a changed task as it was, or pass root=<a new folder>; nothing "
+            "was launched.")
 
 
 def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
     """Per distinct configuration (``validate_runs``' TrainConfig, shared by its seeds), its first run that has a
     config.yaml: the differences between that file and what `metricrl train` would resolve now (empty: up to
     date). The configuration was resolved with device=cpu for runs bound for other machines (a runtime key)."""
-    from metricrl.training.config import load_run_config, resolve_agent_spec, to_dict
-    from metricrl.training.run_folder import run_differences
+    from metricrl.training.config import ConfigError, load_run_config, resolve_agent_spec, to_dict
+    from metricrl.training.run_folder import check_task_settings, run_differences
 
     done: set[int] = set()
     stale = []
@@ -474,6 +475,10 @@ def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
             diffs = run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
         except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
             continue
+        try:   # a registered task's action repeat / camera, which config.yaml does not hold
+            check_task_settings(Path(r.run_dir), cfg, "resume them")
+        except ConfigError as e:
+            diffs.append(str(e))
         if diffs:
             stale.append((r, diffs))
     return stale
