@@ -193,3 +193,18 @@ def test_a_sweep_over_runs_of_a_task_registered_otherwise_since_stops_before_lau
     assert "1 configuration(s) of this sweep differ from the runs already in their folders" in err, err
     assert "with action_repeat=5, but the task is registered with action_repeat=4 now" in err
     assert "to resume them" in err and "or a changed task as it was" in err
+
+
+def test_the_task_check_leaves_runs_without_a_readable_record_alone(tmp_path, cleanup):
+    from metricrl.training import build_config
+    from metricrl.training.run_folder import check_task_settings
+
+    envs.register_task(NEW, action_repeat=5)
+    cfg = build_config({"task": NEW, "obs": "pixels", "out": str(tmp_path)})
+    check_task_settings(tmp_path, cfg)                        # no resolved.yaml: a run not started yet
+    for text in ("action_repeat: five\n", "[1, 2]\n", ": :\n", "camera_id: [0]\n"):
+        (tmp_path / "resolved.yaml").write_text(text)
+        check_task_settings(tmp_path, cfg)                    # edited by hand: the trainer rewrites it
+    (tmp_path / "resolved.yaml").write_text("action_repeat: 5\ncamera_id: 1\n")
+    with pytest.raises(ValueError, match="with camera_id=1, but the task is registered with camera_id=0"):
+        check_task_settings(tmp_path, cfg)

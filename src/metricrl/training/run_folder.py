@@ -88,11 +88,14 @@ def check_task_settings(run_dir: Path, cfg: TrainConfig, action: str = "resume i
         return   # not started yet, or a run from before that record
     task = get_task(cfg.task)
     diffs = []
-    if cfg.action_repeat is None and was.get("action_repeat") is not None \
-            and float(was["action_repeat"]) != float(task.action_repeat):
-        diffs.append(("action_repeat", was["action_repeat"], task.action_repeat))
-    if cfg.obs == "pixels" and was.get("camera_id") is not None and int(was["camera_id"]) != task.camera_id:
-        diffs.append(("camera_id", was["camera_id"], task.camera_id))
+    try:
+        if cfg.action_repeat is None and was.get("action_repeat") is not None \
+                and float(was["action_repeat"]) != float(task.action_repeat):
+            diffs.append(("action_repeat", was["action_repeat"], task.action_repeat))
+        if cfg.obs == "pixels" and was.get("camera_id") is not None and int(was["camera_id"]) != task.camera_id:
+            diffs.append(("camera_id", was["camera_id"], task.camera_id))
+    except (TypeError, ValueError):   # an edited resolved.yaml: informational, the trainer rewrites it
+        return
     if diffs:
         then = ", ".join(f"{k}={a}" for k, a, _ in diffs)
         raise ConfigError(
