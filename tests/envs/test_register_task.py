@@ -88,6 +88,15 @@ def test_a_paper_task_changes_only_with_overwrite_and_says_so(cleanup, caplog, m
         envs.register_task("cheetah/run", action_repeat=2, overwrite=True)
     assert envs.get_task("cheetah/run").action_repeat == 2
     assert "the paper's settings replaced (overwrite=True): action_repeat 4 -> 2" in caplog.text
+    with pytest.raises(ValueError, match="one of the paper's"):   # overwritten once: still the paper's name
+        envs.register_task("cheetah/run", action_repeat=8)
+    point = T.TASKS["point_mass/easy"]   # a pixel-only task of the paper stays out of the state benchmark
+    monkeypatch.setitem(T.TASKS, "point_mass/easy", point)
+    for _ in range(2):
+        envs.register_task("point_mass/easy", camera_id=1, overwrite=True)
+    assert (T.TASKS["point_mass/easy"].state, T.TASKS["point_mass/easy"].pixels) == (False, True)
+    with pytest.raises(ValueError, match="not one of the paper's 20 state tasks"):
+        envs.get_task("point_mass/easy", obs="state")
 
 
 def test_an_unknown_task_names_register_task_and_lists_registered_ones(cleanup):

@@ -59,6 +59,8 @@ def register_all() -> list[str]:
 
 
 def register_task_ids(task: Task) -> list[str]:
-    """The ids of a task added by :func:`metricrl.envs.register_task`: both obs types, every distraction."""
+    """The ids of a task added by :func:`metricrl.envs.register_task`: every distraction of each obs type it belongs
+    to (both for a new task; a paper task changed with ``overwrite=True`` keeps its benchmarks)."""
     return [_register(task.name, obs, d)
-            for obs, dists in (("state", STATE_DISTRACTIONS), ("pixels", PIXEL_DISTRACTIONS)) for d in dists]
+            for obs, dists in (("state", STATE_DISTRACTIONS), ("pixels", PIXEL_DISTRACTIONS))
+            if getattr(task, obs) for d in dists]

@@ -108,6 +108,7 @@ def _build() -> dict[str, Task]:
 
 
 TASKS: dict[str, Task] = _build()
+_PAPER: dict[str, Task] = dict(TASKS)   # as the paper runs them, whatever register_task(overwrite=True) did since
 ALL_TASKS: tuple[str, ...] = tuple(TASKS)
 
 
@@ -187,9 +188,9 @@ def register_task(name: str, action_repeat: int = 4, camera_id: int = 0, overwri
     name = name.strip() if isinstance(name, str) else name
     if not isinstance(name, str) or name.count("/") != 1 or not all(name.split("/")):
         raise ValueError(f"task name {name!r}: use 'domain/task' as dm_control names it, e.g. 'humanoid/walk'")
-    if name in TASKS and not TASKS[name].registered and not overwrite:
+    if name in _PAPER and not overwrite:
         raise ValueError(f"task {name!r} is one of the paper's: it runs as the paper does (action repeat "
-                         f"{TASKS[name].action_repeat}); pass overwrite=True to change it anyway")
+                         f"{_PAPER[name].action_repeat}); pass overwrite=True to change it anyway")
     if not _whole(action_repeat) or not 1 <= action_repeat <= CONTROL_STEPS_PER_EPISODE:
         raise ValueError(f"action_repeat={action_repeat!r}: an integer from 1 to {CONTROL_STEPS_PER_EPISODE}")
     if not _whole(camera_id) or camera_id < 0:
@@ -208,14 +209,13 @@ def register_task(name: str, action_repeat: int = 4, camera_id: int = 0, overwri
     if camera_id >= ncam:
         raise ValueError(f"camera_id={camera_id}: {name} has {ncam} camera(s)"
                          + (f", 0 to {ncam - 1}" if ncam else ": it cannot render pixel observations"))
-    old = TASKS.get(name)
-    paper = old is not None and not old.registered
-    if paper:
+    paper = _PAPER.get(name)
+    if paper is not None:
         log.warning("task %r: the paper's settings replaced (overwrite=True): action_repeat %d -> %d, camera %d -> %d",
-                    name, TASKS[name].action_repeat, action_repeat, TASKS[name].camera_id, camera_id)
+                    name, paper.action_repeat, action_repeat, paper.camera_id, camera_id)
     TASKS[name] = spec = Task(name=name, domain=domain, task=task, action_repeat=int(action_repeat),
-                              camera_id=int(camera_id), state=old.state if paper else True,
-                              pixels=old.pixels if paper else True, noise_ratio=old.noise_ratio if paper else None,
+                              camera_id=int(camera_id), state=paper.state if paper else True,
+                              pixels=paper.pixels if paper else True, noise_ratio=paper.noise_ratio if paper else None,
                               registered=True)
     from .registration import register_task_ids
 
