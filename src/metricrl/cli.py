@@ -283,8 +283,8 @@ def cmd_tasks(args: list[str]) -> int:
         print(f"{name:<26} {t.action_repeat:>13} {'yes' if name in STATE_TASKS else '-':>8} "
               f"{'yes' if name in PIXEL_TASKS else '-':>9}{'  registered' if t.registered else ''}")
     print(f"Every task trains with obs=state or obs=pixels; 'yes' marks the paper's benchmark sets "
-          f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks), which the sweeps use; 'registered': "
-          "added by metricrl.envs.register_task (docs/envs.md).")
+          f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks),\nwhich the sweeps use; 'registered': "
+          "added by metricrl.envs.register_task (another DeepMind Control task, docs/envs.md).")
     return 0
 
 
