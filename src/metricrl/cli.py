@@ -284,7 +284,7 @@ def cmd_tasks(args: list[str]) -> int:
               f"{'yes' if name in PIXEL_TASKS else '-':>9}{'  registered' if t.registered else ''}")
     print(f"Every task trains with obs=state or obs=pixels; 'yes' marks the paper's benchmark sets "
           f"({len(STATE_TASKS)} state, {len(PIXEL_TASKS)} pixel tasks),\nwhich the sweeps use; 'registered': "
-          "added by metricrl.envs.register_task (another DeepMind Control task, docs/envs.md).")
+          "added or changed by metricrl.envs.register_task (docs/envs.md).")
     return 0
 
 

@@ -21,11 +21,12 @@ NEW = "point_mass/hard"   # in dm_control's suite, not in the paper's table (whi
 @pytest.fixture
 def cleanup():
     """Registrations are process-wide: undo them, gymnasium ids included, for the other tests of this worker."""
+    tasks, ids = dict(T.TASKS), set(gym.registry)
     yield
-    for name in [n for n, t in T.TASKS.items() if t.registered]:
-        del T.TASKS[name]
-        for env_id in [i for i in gym.registry if i.startswith(f"metricrl/{name.replace('/', '-')}-")]:
-            del gym.registry[env_id]
+    T.TASKS.clear()
+    T.TASKS.update(tasks)
+    for env_id in set(gym.registry) - ids:
+        del gym.registry[env_id]
 
 
 def test_a_registered_task_runs_with_state_and_pixels_and_its_own_action_repeat(cleanup):
@@ -73,6 +74,7 @@ def test_the_camera_chosen_is_the_one_rendered(cleanup):
     (dict(name=NEW, camera_id=-1), r"camera_id=-1: a camera index >= 0"),
     (dict(name=NEW, camera_id=2), r"camera_id=2: point_mass/hard has 2 camera\(s\), 0 to 1"),
     (dict(name="cheetah/run", action_repeat=2), r"one of the paper's: it runs as the paper does \(action repeat 4\)"),
+    (dict(name="lqr/lqr_2_1"), r"LQR's reward \(1 - cost\) has no lower bound .* it cannot be registered"),
 ])
 def test_bad_registrations_are_refused_and_register_nothing(kwargs, match, cleanup):
     before = dict(T.TASKS)
@@ -81,22 +83,32 @@ def test_bad_registrations_are_refused_and_register_nothing(kwargs, match, clean
     assert T.TASKS == before
 
 
-def test_a_paper_task_changes_only_with_overwrite_and_says_so(cleanup, caplog, monkeypatch):
-    paper = T.TASKS["cheetah/run"]
-    monkeypatch.setitem(T.TASKS, "cheetah/run", paper)   # restored after the test
+def test_a_paper_task_changes_only_with_overwrite_and_says_so(cleanup, caplog):
     with caplog.at_level("WARNING", logger="metricrl"):
         envs.register_task("cheetah/run", action_repeat=2, overwrite=True)
     assert envs.get_task("cheetah/run").action_repeat == 2
     assert "the paper's settings replaced (overwrite=True): action_repeat 4 -> 2" in caplog.text
     with pytest.raises(ValueError, match="one of the paper's"):   # overwritten once: still the paper's name
         envs.register_task("cheetah/run", action_repeat=8)
-    point = T.TASKS["point_mass/easy"]   # a pixel-only task of the paper stays out of the state benchmark
-    monkeypatch.setitem(T.TASKS, "point_mass/easy", point)
-    for _ in range(2):
+    for _ in range(2):   # a pixel-only task of the paper stays out of the state benchmark
         envs.register_task("point_mass/easy", camera_id=1, overwrite=True)
     assert (T.TASKS["point_mass/easy"].state, T.TASKS["point_mass/easy"].pixels) == (False, True)
     with pytest.raises(ValueError, match="not one of the paper's 20 state tasks"):
         envs.get_task("point_mass/easy", obs="state")
+
+
+def test_a_plugins_overwrite_of_a_paper_task_applies_at_the_first_lookup(tmp_path, monkeypatch, cleanup):
+    """get_task imported the plugins for unknown names only: make() and the gymnasium ids of a paper task ran with
+    the paper's settings until something in the process happened to look up a preset."""
+    plugin = tmp_path / "ow.py"
+    plugin.write_text("from metricrl.envs import register_task\n"
+                      "register_task('cartpole/swingup', action_repeat=2, overwrite=True)\n")
+    monkeypatch.setattr(plugins, "_PLUGINS_LOADED", False)
+    monkeypatch.setenv(plugins.PLUGIN_ENV, str(plugin))
+    monkeypatch.delitem(sys.modules, "metricrl_plugin_ow", raising=False)
+    env = gym.make("metricrl/cartpole-swingup-state-none-v0", seed=0)
+    assert env.unwrapped.action_repeat == 2
+    env.close()
 
 
 def test_an_unknown_task_names_register_task_and_lists_registered_ones(cleanup):
@@ -163,11 +175,18 @@ def test_a_run_does_not_resume_or_evaluate_under_another_registration_of_its_tas
     envs.register_task(NEW, action_repeat=4)
     with pytest.raises(ConfigError, match=r"trained point_mass/hard with action_repeat=5, but the task is registered "
                                           r"with action_repeat=4 now: register it as it was \(register_task\("
-                                          r"'point_mass/hard', action_repeat=5\) .* to resume it, or pass a new "
-                                          r"out=<dir>"):
+                                          r"'point_mass/hard', action_repeat=5\)\) .* to resume it, or pass a "
+                                          r"new out=<dir>"):
         train([*state, "steps=60"])
-    with pytest.raises(ConfigError, match=r"action_repeat=5\) in the METRICRL_PLUGINS file\) to evaluate it$"):
+    with pytest.raises(ConfigError, match=r"action_repeat=5\)\) in the METRICRL_PLUGINS file to evaluate it$"):
         evaluate_run(tmp_path / "s")
+    from metricrl.training.evaluate_run import load_agent
+
+    with pytest.raises(ConfigError, match=r"action_repeat=5\)\) in the METRICRL_PLUGINS file to load it$"):
+        load_agent(tmp_path / "s")   # its action repeat sizes the metric bounds
+    (tmp_path / "s" / "config.yaml").unlink()   # the checkpoint's config stands in for it: still checked
+    with pytest.raises(ConfigError, match=r"with action_repeat=5, but the task is registered with action_repeat=4"):
+        train([*state, "steps=60"])
     envs.register_task(NEW, action_repeat=5)
     assert json.loads((train([*state, "steps=60"]) / "summary.json").read_text())["step"] == 60   # as it was: resumes
 
@@ -193,14 +212,15 @@ def test_a_sweep_over_runs_of_a_task_registered_otherwise_since_stops_before_lau
         cfg = build_config(parse_overrides([*r.args(), f"out={r.run_dir}"]))
         r.run_dir.mkdir(parents=True)
         save_yaml(to_dict(cfg, resolve_agent_spec(cfg)), r.run_dir / "config.yaml")
-        save_yaml({"action_repeat": 5, "camera_id": 0}, r.run_dir / "resolved.yaml")
+    save_yaml({"action_repeat": 5, "camera_id": 0}, runs[1].run_dir / "resolved.yaml")   # seed 1: not started
     assert sw.main_sweep(args) == 0, capsys.readouterr().err
     envs.register_task(NEW, action_repeat=4)
     capsys.readouterr()
     assert sw.main_sweep(args) == 2
     err = capsys.readouterr().err
     assert "1 configuration(s) of this sweep differ from the runs already in their folders" in err, err
-    assert "with action_repeat=5, but the task is registered with action_repeat=4 now" in err
+    assert f"{runs[1].run_dir}: {runs[1].run_dir} trained {NEW} with action_repeat=5, but the task is registered " \
+        "with action_repeat=4 now" in err
     assert "to resume them" in err and "or a changed task as it was" in err
 
 
@@ -217,3 +237,20 @@ def test_the_task_check_leaves_runs_without_a_readable_record_alone(tmp_path, cl
     (tmp_path / "resolved.yaml").write_text("action_repeat: 5\ncamera_id: 1\n")
     with pytest.raises(ValueError, match="with camera_id=1, but the task is registered with camera_id=0"):
         check_task_settings(tmp_path, cfg)
+
+
+def test_the_fix_named_for_a_paper_task_trained_under_another_setting_works(tmp_path, cleanup):
+    from metricrl.training import ConfigError, build_config
+    from metricrl.training.run_folder import check_task_settings
+
+    cfg = build_config({"task": "cartpole/swingup", "out": str(tmp_path)})
+    (tmp_path / "resolved.yaml").write_text("action_repeat: 4\n")   # trained under an overwrite, gone since
+    with pytest.raises(ConfigError, match=r"register it as it was \(register_task\('cartpole/swingup', "
+                                          r"action_repeat=4, overwrite=True\)\)") as e:
+        check_task_settings(tmp_path, cfg)
+    envs.register_task("cartpole/swingup", action_repeat=4, overwrite=True)   # what it says
+    check_task_settings(tmp_path, cfg)
+    (tmp_path / "resolved.yaml").write_text("action_repeat: 8\n")   # trained as the paper's, overwritten since
+    with pytest.raises(ConfigError, match=r"remove the register_task\('cartpole/swingup', \.\.\., overwrite=True\)"):
+        check_task_settings(tmp_path, cfg)
+    assert "overwrite=True" in str(e.value)

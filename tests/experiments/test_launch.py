@@ -375,6 +375,19 @@ def test_a_slurm_job_gets_the_plugins_of_the_machine_it_was_submitted_from(tiny,
     assert again.env == {"METRICRL_PLUGINS": str(root.parent / "my_methods.py")}
 
 
+def test_a_workers_own_plugins_are_kept_and_an_older_pickled_job_still_runs(tmp_path, monkeypatch):
+    from metricrl.experiments.launch import TrainJob
+    from metricrl.experiments.launch.runs import _env
+
+    monkeypatch.delenv("METRICRL_PLUGINS", raising=False)
+    assert _env(1, extra={"METRICRL_PLUGINS": "/a/mine.py"})["METRICRL_PLUGINS"] == "/a/mine.py"   # filled in
+    monkeypatch.setenv("METRICRL_PLUGINS", "node.py")   # set by `ray start`, a runtime_env, the job's own shell
+    assert _env(1, extra={"METRICRL_PLUGINS": "/a/mine.py"})["METRICRL_PLUGINS"] == "node.py"
+    job = TrainJob([sys.executable, "-c", "print('hi')"], str(tmp_path / "r"), 1, 30)
+    del job.__dict__["env"]   # as a job pickled by the version before is unpickled
+    assert job() == 0 and "hi" in (tmp_path / "r" / "run.log").read_text()
+
+
 def test_ray_trainers_get_the_sweeps_plugins_with_absolute_paths(tiny, ray_cluster, monkeypatch):
     """A Ray cluster's workers have the environment of its start, not the driver's: a METRICRL_PLUGINS set for the
     sweep never reached the trainers (a user's preset or task was unknown there), and a relative path in it

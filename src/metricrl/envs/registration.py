@@ -9,7 +9,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from .distractions import PIXEL_DISTRACTIONS, STATE_DISTRACTIONS
-from .tasks import PIXEL_TASKS, STATE_TASKS, Task, get_task
+from .tasks import PIXEL_TASKS, STATE_TASKS, TASKS, Task, get_task
 
 __all__ = ["gym_id", "register_all", "register_task_ids"]
 
@@ -19,7 +19,7 @@ NAMESPACE = "metricrl"
 def gym_id(task: str, obs: str = "state", distraction: str = "none") -> str:
     """The registered id of (task, obs, distraction); raises ``ValueError`` for a combination that is not one.
 
-    The paper's benchmarks are registered, and the tasks of :func:`metricrl.envs.register_task` with either obs
+    The paper's benchmarks are registered, and a new task of :func:`metricrl.envs.register_task` with either obs
     type: a paper task outside its 20 state / 14 pixel tasks (e.g. point_mass/easy with state observations) has no
     id; build it with :func:`metricrl.envs.make`.
     """
@@ -33,7 +33,11 @@ def gym_id(task: str, obs: str = "state", distraction: str = "none") -> str:
     except ValueError as e:
         raise ValueError(f"{e}. Only the benchmark's tasks (and registered ones) have gymnasium ids; use "
                          "metricrl.envs.make(...) for other tasks.") from None
-    return f"{NAMESPACE}/{t.domain}-{t.task}-{obs}-{distraction}-v0"
+    return _id(t, obs, distraction)
+
+
+def _id(task: Task, obs: str, distraction: str) -> str:
+    return f"{NAMESPACE}/{task.domain}-{task.task}-{obs}-{distraction}-v0"
 
 
 def _entry(task, obs, distraction, **kwargs):
@@ -42,10 +46,11 @@ def _entry(task, obs, distraction, **kwargs):
     return make(task, obs=obs, distraction=distraction, **kwargs)
 
 
-def _register(task: str, obs: str, distraction: str) -> str:
-    env_id = gym_id(task, obs, distraction)
+def _register(task: Task, obs: str, distraction: str) -> str:
+    # from the Task itself, not get_task: this runs while metricrl.envs is imported, before any plugin may be
+    env_id = _id(task, obs, distraction)
     if env_id not in gym.registry:
-        gym.register(env_id, entry_point=_entry, kwargs={"task": task, "obs": obs, "distraction": distraction},
+        gym.register(env_id, entry_point=_entry, kwargs={"task": task.name, "obs": obs, "distraction": distraction},
                      disable_env_checker=True)
     return env_id
 
@@ -53,7 +58,7 @@ def _register(task: str, obs: str, distraction: str) -> str:
 def register_all() -> list[str]:
     """The ids of the paper's benchmarks: its 20 state tasks with the state distractions, its 14 pixel tasks with
     the pixel ones."""
-    return [_register(t, obs, d)
+    return [_register(TASKS[t], obs, d)
             for obs, tasks, dists in (("state", STATE_TASKS, STATE_DISTRACTIONS), ("pixels", PIXEL_TASKS, PIXEL_DISTRACTIONS))
             for t in tasks for d in dists]
 
@@ -61,6 +66,6 @@ def register_all() -> list[str]:
 def register_task_ids(task: Task) -> list[str]:
     """The ids of a task added by :func:`metricrl.envs.register_task`: every distraction of each obs type it belongs
     to (both for a new task; a paper task changed with ``overwrite=True`` keeps its benchmarks)."""
-    return [_register(task.name, obs, d)
+    return [_register(task, obs, d)
             for obs, dists in (("state", STATE_DISTRACTIONS), ("pixels", PIXEL_DISTRACTIONS))
             if getattr(task, obs) for d in dists]

@@ -122,17 +122,18 @@ def _normalise(name: str) -> str:
 
 
 def _lookup(key: str) -> Task | None:
-    if key not in TASKS:   # a user's task, registered by a plugin not imported yet in this process
-        from metricrl.plugins import load_plugins
+    # the user's plugins first (once per process): they may register this task, or overwrite a paper task
+    from metricrl.plugins import load_plugins
 
-        load_plugins()
+    load_plugins()
     return TASKS.get(key)
 
 
 def get_task(name: str | Task, obs: str | None = None) -> Task:
     """Look up a task by "domain/task" (also accepts "domain-task").
 
-    With ``obs`` ("state" or "pixels") the task must belong to that benchmark (a registered task belongs to both).
+    With ``obs`` ("state" or "pixels") the task must belong to that benchmark (a new registered task belongs to
+    both).
     Unknown names raise a ``ValueError`` listing the valid names and the closest match.
     """
     if obs not in (None, "state", "pixels"):
@@ -144,7 +145,7 @@ def get_task(name: str | Task, obs: str | None = None) -> Task:
         task = _lookup(key)
         if task is None:
             valid = ALL_TASKS if obs is None else (STATE_TASKS if obs == "state" else PIXEL_TASKS)
-            valid = (*valid, *(n for n, t in TASKS.items() if t.registered))
+            valid = (*valid, *(n for n, t in TASKS.items() if n not in _PAPER and (obs is None or getattr(t, obs))))
             if _in_suite(key):
                 raise ValueError(f"Unknown task {name!r}: it is a DeepMind Control task the paper does not run; "
                                  f"register it first: register_task({key!r}) from metricrl.envs, in a file named in "
@@ -205,6 +206,10 @@ def register_task(name: str, action_repeat: int = 4, camera_id: int = 0, overwri
                          + (f"domain {domain!r} has {', '.join(same)}" if same else
                             f"no domain {domain!r}{f'; did you mean {close[0]!r}?' if close else ''} (domains: "
                             f"{', '.join(sorted({d for d, _ in suite.ALL_TASKS}))})"))
+    if domain == "lqr":   # the one suite domain outside [0, 1] rewards: metric bounds and MaxNorm radii assume them
+        raise ValueError(f"{name}: LQR's reward (1 - cost) has no lower bound and its episodes end when solved, "
+                         "while metricrl's tasks reward in [0, 1] per control step over 1,000 steps (the metric "
+                         "methods' bounds derive from it); it cannot be registered")
     ncam = suite.load(domain, task).physics.model.ncam   # a missing camera would only show at the first render
     if camera_id >= ncam:
         raise ValueError(f"camera_id={camera_id}: {name} has {ncam} camera(s)"

@@ -463,22 +463,26 @@ def _stale_runs(runs: list[tuple[Run, Any]]) -> list[tuple[Run, list[str]]]:
     from metricrl.training.config import ConfigError, load_run_config, resolve_agent_spec, to_dict
     from metricrl.training.run_folder import check_task_settings, run_differences
 
+    from metricrl.envs import get_task
+
     done: set[int] = set()
     stale = []
     for r, base in runs:
+        diffs = []
         path = Path(r.run_dir) / "config.yaml"
-        if id(base) in done or not path.is_file():
-            continue
-        done.add(id(base))
-        try:
-            cfg = dataclasses.replace(base, seed=r.seed, out=str(r.run_dir))
-            diffs = run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
-        except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
-            continue
-        try:   # a registered task's action repeat / camera, which config.yaml does not hold
-            check_task_settings(Path(r.run_dir), cfg, "resume them")
-        except ConfigError as e:
-            diffs.append(str(e))
+        if id(base) not in done and path.is_file():
+            done.add(id(base))
+            try:
+                cfg = dataclasses.replace(base, seed=r.seed, out=str(r.run_dir))
+                diffs = run_differences(load_run_config(path), to_dict(cfg, resolve_agent_spec(cfg)))
+            except Exception:  # noqa: BLE001 - an unreadable config.yaml is the trainer's to report, with its fix
+                pass
+        # a registered task's action repeat / camera, which config.yaml does not hold: each run's own record
+        if get_task(base.task).registered and (Path(r.run_dir) / "resolved.yaml").is_file():
+            try:
+                check_task_settings(Path(r.run_dir), base, "resume them")
+            except ConfigError as e:
+                diffs.append(str(e))
         if diffs:
             stale.append((r, diffs))
     return stale

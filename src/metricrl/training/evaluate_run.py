@@ -172,6 +172,7 @@ def load_agent(run_dir: str | Path, device: str | None = None):
     cfg = run_config(run_dir, ov)
     if not ckpt.has_state(run_dir / "checkpoint"):
         raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint/state.pt)")
+    check_task_settings(run_dir, cfg, "load it")   # its action repeat sizes the metric bounds
     try:  # the shapes the trainer recorded; without resolved.yaml, those of one env of the run's settings
         r = yamlio.load((run_dir / "resolved.yaml").read_text())
         obs_shape, action_dim = tuple(int(x) for x in r["obs_shape"]), int(r["action_dim"])

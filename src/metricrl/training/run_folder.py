@@ -97,11 +97,18 @@ def check_task_settings(run_dir: Path, cfg: TrainConfig, action: str = "resume i
     except (TypeError, ValueError):   # an edited resolved.yaml: informational, the trainer rewrites it
         return
     if diffs:
+        from metricrl.envs.tasks import _PAPER
+
         then = ", ".join(f"{k}={a}" for k, a, _ in diffs)
+        paper = _PAPER.get(cfg.task)
+        if paper is not None and all(float(a) == float(getattr(paper, k)) for k, a, _ in diffs):
+            fix = f"remove the register_task({cfg.task!r}, ..., overwrite=True) that changes the paper's settings"
+        else:
+            fix = (f"register it as it was (register_task({cfg.task!r}, {then}"
+                   f"{', overwrite=True' if paper is not None else ''}))")
         raise ConfigError(
             f"{run_dir} trained {cfg.task} with {then}, but the task is registered with "
-            f"{', '.join(f'{k}={b}' for k, _, b in diffs)} now: register it as it was (register_task({cfg.task!r}, "
-            f"{then}) in the METRICRL_PLUGINS file) to {action}")
+            f"{', '.join(f'{k}={b}' for k, _, b in diffs)} now: {fix} in the METRICRL_PLUGINS file to {action}")
 
 
 def finished_step(run_dir: Path, steps: int) -> int | None:

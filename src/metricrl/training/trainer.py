@@ -107,7 +107,7 @@ class Trainer:
                     f"{self.run_dir} holds a run with a different configuration ({'; '.join(diffs)}); "
                     "pass a new out=<dir> or delete that folder")
             check_media_folders(self.run_dir, cfg)
-            check_task_settings(self.run_dir, cfg)
+        check_task_settings(self.run_dir, cfg)   # resolved.yaml: config.yaml does not hold the task's settings
         self.ckpt_dir = self.run_dir / "checkpoint"
         self._check_replay_kept()
         # unchanged: not rewritten (a read-only copy of a finished run then says "nothing to do")

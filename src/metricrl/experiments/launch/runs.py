@@ -131,13 +131,14 @@ def forwarded_env() -> dict[str, str]:
     """What a trainer started on a cluster's worker needs from this process's environment, which the worker does not
     inherit (a Ray cluster's workers have the environment of ``ray start``; a Slurm cluster may export none):
     ``METRICRL_PLUGINS``, with its file paths made absolute, so that the trainer finds the user's presets and
-    tasks. The node's own settings (``MUJOCO_GL``, CUDA) are left as the node has them."""
+    tasks, where the worker has none of its own. The node's other settings (``MUJOCO_GL``, CUDA) are its own."""
     plugins = absolute_plugin_env()
     return {PLUGIN_ENV: plugins} if plugins else {}
 
 
 def _env(threads: int, die_with_parent: bool = False, extra: dict[str, str] | None = None) -> dict[str, str]:
-    env = {**os.environ, **(extra or {})}
+    # ``extra`` fills in what this process lacks: a worker's own value (its node's, a runtime_env) is kept
+    env = {**(extra or {}), **os.environ}
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[k] = str(threads)
     env.pop(DIE_WITH_PARENT_ENV, None)
@@ -152,7 +153,8 @@ def execute(cmd: Sequence[str], run_dir: str | Path, threads: int = 1, timeout: 
     """Run one train command, logging to ``run_dir/run.log``; returns its exit code (124 on time-out).
     ``blocked``: signals the trainer never receives (a blocked mask survives fork and exec). ``cwd``: where
     relative paths of the command (``media_dir=clips``) are read from (None: this process's folder). ``env``:
-    variables set on top of this process's environment (:func:`forwarded_env` of the process that launched it)."""
+    variables for the trainer that this process's environment lacks (:func:`forwarded_env` of the process that
+    launched it; a value this process has wins)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "run.log", "ab") as log:

@@ -76,14 +76,14 @@ class TrainJob:
         # die_with_parent: a job process killed outright (submitit local's cancel) stops its trainer too.
         usr = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), signal.SIGUSR2)
         return execute(self.cmd, self.run_dir, self.threads, self.timeout, on_start=keep, die_with_parent=True,
-                       blocked=(usr,), env=self.env)
+                       blocked=(usr,), env=getattr(self, "env", None))   # a job pickled before it had one
 
     def checkpoint(self, *args: Any, **kwargs: Any):
         submitit = import_submitit()
 
         if self._proc is not None:
             terminate(self._proc)
-        fresh = TrainJob(self.cmd, self.run_dir, self.threads, self.timeout, self.env)
+        fresh = TrainJob(self.cmd, self.run_dir, self.threads, self.timeout, getattr(self, "env", None))
         return submitit.helpers.DelayedSubmission(fresh, *args, **kwargs)
 
     def __getstate__(self):
