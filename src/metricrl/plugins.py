@@ -18,8 +18,9 @@ PLUGIN_GROUP = "metricrl.plugins"
 def load_plugins() -> list[str]:
     """Import the user's own methods and tasks once per process, so that `metricrl train agent=<theirs>
     task=<theirs>`, sweeps (whose trainers inherit the environment), resume and `metricrl evaluate` find their
-    presets, distances and tasks: the modules or ``.py`` files listed in ``$METRICRL_PLUGINS`` (comma-separated) and every entry point of
-    the ``metricrl.plugins`` group (an installed package of methods). Returns what was imported."""
+    presets, distances and tasks: the modules or ``.py`` files listed in ``$METRICRL_PLUGINS`` (comma-separated)
+    and every entry point of the ``metricrl.plugins`` group (an installed package of methods). Returns what was
+    imported."""
     global _PLUGINS_LOADED
     if _PLUGINS_LOADED:
         return []
@@ -34,12 +35,10 @@ def load_plugins() -> list[str]:
             raise ValueError(f"metricrl plugin entry point {ep.name!r} ({ep.value}) failed to import: "
                              f"{type(e).__name__}: {e}") from e
         done.append(ep.value)
-    for item in dict.fromkeys(x.strip() for x in os.environ.get(PLUGIN_ENV, "").split(",")):   # once each
-        if not item:
-            continue
+    for item in _entries(os.environ.get(PLUGIN_ENV)):
         try:
             if _is_path(item):
-                path = Path(item).expanduser().resolve()
+                path = _absolute(item)
                 if not path.is_file():
                     raise FileNotFoundError(f"no such file {path}")
                 name = f"metricrl_plugin_{path.stem}"
@@ -56,15 +55,21 @@ def load_plugins() -> list[str]:
     return done
 
 
+def _entries(value: str | None) -> list[str]:
+    """The comma-separated entries of a ``METRICRL_PLUGINS`` value, each once, blanks dropped."""
+    return [x for x in dict.fromkeys(x.strip() for x in (value or "").split(",")) if x]
+
+
 def _is_path(item: str) -> bool:
     return item.endswith(".py") or os.sep in item
+
+
+def _absolute(item: str) -> Path:
+    return Path(item).expanduser().resolve()
 
 
 def absolute_plugin_env(value: str | None = None) -> str | None:
     """``$METRICRL_PLUGINS`` (or ``value``) with its file paths made absolute, module names kept: what a trainer
     started in another working folder (a Ray worker's is its raylet's) must be given. None when unset or empty."""
-    value = os.environ.get(PLUGIN_ENV) if value is None else value
-    items = [x.strip() for x in (value or "").split(",") if x.strip()]
-    if not items:
-        return None
-    return ",".join(str(Path(x).expanduser().resolve()) if _is_path(x) else x for x in items)
+    items = _entries(os.environ.get(PLUGIN_ENV) if value is None else value)
+    return ",".join(str(_absolute(x)) if _is_path(x) else x for x in items) if items else None

@@ -144,12 +144,12 @@ def get_task(name: str | Task, obs: str | None = None) -> Task:
         key = _normalise(name)
         task = _lookup(key)
         if task is None:
-            valid = ALL_TASKS if obs is None else (STATE_TASKS if obs == "state" else PIXEL_TASKS)
-            valid = (*valid, *(n for n, t in TASKS.items() if n not in _PAPER and (obs is None or getattr(t, obs))))
             if _in_suite(key):
                 raise ValueError(f"Unknown task {name!r}: it is a DeepMind Control task the paper does not run; "
                                  f"register it first: register_task({key!r}) from metricrl.envs, in a file named in "
                                  f"METRICRL_PLUGINS for the command line and sweeps (docs/envs.md \"Your own task\")")
+            valid = ALL_TASKS if obs is None else (STATE_TASKS if obs == "state" else PIXEL_TASKS)
+            valid = (*valid, *(n for n, t in TASKS.items() if n not in _PAPER and (obs is None or getattr(t, obs))))
             close = difflib.get_close_matches(key, list(TASKS), n=1, cutoff=0.5)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise ValueError(f"Unknown task {name!r}.{hint} Valid tasks: {', '.join(valid)} (another DeepMind "
